@@ -1,0 +1,5 @@
+"""MonoMVSNet: monocular-prior-guided multi-view stereo."""
+
+import logging
+
+logger = logging.getLogger("monomvsnet")

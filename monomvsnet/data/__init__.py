@@ -1,0 +1,1 @@
+"""Dataset IO, loaders and the synthetic scene renderer."""

@@ -1,0 +1,1 @@
+"""Network blocks of MonoMVSNet."""
