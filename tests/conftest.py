@@ -4,14 +4,14 @@ import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-# The reference TSVs live in ../shared beside the checkout (read-only interface files).
-SHARED_REFERENCE = REPO.parent / "shared" / "reference"
+# Key names and shapes of the authors' checkpoint and the two backbone checkpoints (interfaces).
+TSV_DIR = Path(__file__).resolve().parent / "data"
 
 
 def read_tsv(name: str) -> dict[str, list[int]]:
     """Read a `key<TAB>[shape]` state-dict listing into {key: shape}."""
     out = {}
-    for line in (SHARED_REFERENCE / name).read_text().splitlines():
+    for line in (TSV_DIR / name).read_text().splitlines():
         if not line.strip():
             continue
         key, shape = line.split("\t")
