@@ -1,0 +1,188 @@
+"""Camera geometry: the one place where the camera convention is written down.
+
+Convention (OpenCV / MVSNet), used everywhere in this package:
+
+* Camera frame: x right, y down, z forward. Depth is the z coordinate in the camera frame.
+* ``extrinsics`` are 4x4 **camera-from-world** (world-to-camera) matrices ``cam_T_world``:
+  ``X_cam = E[:3, :3] @ X_world + E[:3, 3]``.
+* ``intrinsics`` are 3x3 matrices ``K`` of the **full-resolution** input image.
+* Pixel-centre convention: the pixel in column ``u`` and row ``v`` (integers from 0) has its centre
+  at image coordinates ``(u, v)``; its ray is ``K^-1 [u, v, 1]^T``. This is what
+  ``grid_sample(align_corners=True)`` with the normalisation ``u / ((W - 1) / 2) - 1`` samples, and
+  what MVSNet-format cam files assume. (COLMAP places pixel centres at ``+0.5``.)
+* Pyramid stages: the intrinsics of a map ``f`` times smaller are ``K`` with its first two rows
+  divided by ``f`` (:func:`scale_intrinsics`). This simple scaling is what the released weights
+  were trained with; it is exact for the ``+0.5`` convention and off by ``(f - 1) / (2 f)`` pixel
+  for ours, a constant sub-pixel shift that the network has learnt around.
+
+Projection matrices are 4x4 ``P = [[K @ E[:3, :4]], [E[3]]]``, mapping world points to
+``(u z, v z, z, 1)``. The single plane-sweep warp of the package, :func:`plane_sweep_warp`, is
+shared by the cost volume, the cross-view position encoding and depth-map fusion.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+
+# Projected depths exactly equal to zero are replaced by this before the perspective division.
+_Z_EPS = 1e-9
+
+
+def check_shape(x: torch.Tensor, dims: Sequence[str | int], name: str) -> None:
+    """Raise ValueError naming ``name`` unless ``x`` has the given dims.
+
+    ``dims`` entries are ints (exact size) or strings (any size; equal strings must agree).
+    """
+    if x.dim() != len(dims):
+        raise ValueError(f"{name}: expected {len(dims)} dims {list(dims)}, got shape {list(x.shape)}")
+    seen: dict[str, int] = {}
+    for i, (d, n) in enumerate(zip(dims, x.shape)):
+        if isinstance(d, int):
+            if n != d:
+                raise ValueError(f"{name}: dim {i} must be {d} (shape {list(dims)}), got {list(x.shape)}")
+        elif seen.setdefault(d, n) != n:
+            raise ValueError(f"{name}: dim {d!r} is inconsistent in shape {list(x.shape)}")
+
+
+def scale_intrinsics(K: torch.Tensor, scale: float) -> torch.Tensor:
+    """Intrinsics of an image resized by ``scale`` (first two rows multiplied).
+
+    Args:
+        K: ``[..., 3, 3]`` intrinsics.
+        scale: resize factor (0.125 for the stage-1 map of a full-resolution K).
+
+    Returns:
+        ``[..., 3, 3]`` scaled intrinsics.
+    """
+    K = K.clone()
+    K[..., :2, :] = K[..., :2, :] * scale
+    return K
+
+
+def projection_matrix(K: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
+    """4x4 projection ``P`` = E with its top 3x4 replaced by ``K @ E[:3, :4]``.
+
+    Args:
+        K: ``[..., 3, 3]`` intrinsics.
+        E: ``[..., 4, 4]`` camera-from-world extrinsics.
+
+    Returns:
+        ``[..., 4, 4]``.
+    """
+    P = E.clone()
+    P[..., :3, :4] = K @ E[..., :3, :4]
+    return P
+
+
+def relative_projection(P_src: torch.Tensor, P_ref: torch.Tensor) -> torch.Tensor:
+    """``P_src @ P_ref^-1``: maps ``(u z, v z, z, 1)`` of the reference to the source view."""
+    return P_src @ torch.inverse(P_ref)
+
+
+def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Homogeneous pixel coordinates ``[3, H*W]`` (rows ``u``, ``v``, ``1``), row-major."""
+    v, u = torch.meshgrid(
+        torch.arange(height, device=device, dtype=dtype),
+        torch.arange(width, device=device, dtype=dtype),
+        indexing="ij",
+    )
+    return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)])
+
+
+def plane_sweep_grid(src_P_ref: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """Source-view pixel coordinates of every reference pixel at every hypothesis depth.
+
+    Args:
+        src_P_ref: ``[B, 4, 4]`` relative projection (:func:`relative_projection`).
+        depth: ``[B, D, H, W]`` depth hypotheses in the reference camera.
+
+    Returns:
+        ``[B, D, H, W, 2]`` source pixel coordinates ``(u, v)`` in our pixel-centre convention.
+    """
+    B, D, H, W = depth.shape
+    rot, trans = src_P_ref[:, :3, :3], src_P_ref[:, :3, 3:4]
+    xyz = rot @ pixel_grid(H, W, depth.device, depth.dtype)  # B,3,HW
+    pts = xyz.unsqueeze(2) * depth.reshape(B, 1, D, H * W) + trans.unsqueeze(2)  # B,3,D,HW
+    z = pts[:, 2:3]
+    z = torch.where(z == 0, torch.full_like(z, _Z_EPS), z)
+    uv = pts[:, :2] / z  # B,2,D,HW
+    return uv.permute(0, 2, 3, 1).reshape(B, D, H, W, 2)
+
+
+def sample_at_pixels(src: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Bilinearly sample ``src`` at pixel coordinates, zeros outside.
+
+    Args:
+        src: ``[B, C, Hs, Ws]`` map.
+        uv: ``[B, D, H, W, 2]`` pixel coordinates in ``src``.
+
+    Returns:
+        ``[B, C, D, H, W]``.
+    """
+    B, C, Hs, Ws = src.shape
+    _, D, H, W, _ = uv.shape
+    # align_corners=True puts pixel centres at the integer coordinates (module docstring).
+    norm = uv.new_tensor([(Ws - 1) / 2, (Hs - 1) / 2])
+    grid = (uv / norm - 1).reshape(B, D * H, W, 2)
+    out = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return out.view(B, C, D, H, W)
+
+
+def plane_sweep_warp(src: torch.Tensor, src_P_ref: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """Warp a source map onto the reference grid at each hypothesis depth.
+
+    For reference pixel ``(u, v)`` and depth ``d``, the point ``P_ref^-1 (u d, v d, d, 1)`` is
+    projected into the source and ``src`` is sampled there (bilinear, zeros outside). The grid
+    carries no gradient (as in the reference); gradients reach ``src`` only.
+
+    Args:
+        src: ``[B, C, Hs, Ws]`` source feature or image.
+        src_P_ref: ``[B, 4, 4]`` relative projection ``P_src @ P_ref^-1`` at this resolution.
+        depth: ``[B, D, H, W]`` reference depth hypotheses.
+
+    Returns:
+        ``[B, C, D, H, W]`` warped source.
+    """
+    with torch.no_grad():
+        uv = plane_sweep_grid(src_P_ref, depth)
+    return sample_at_pixels(src, uv)
+
+
+def backproject(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
+    """World points of every pixel of a depth map.
+
+    Args:
+        depth: ``[B, H, W]`` depth.
+        K: ``[B, 3, 3]`` intrinsics of the depth map's resolution.
+        E: ``[B, 4, 4]`` camera-from-world extrinsics.
+
+    Returns:
+        ``[B, H, W, 3]`` world coordinates.
+    """
+    B, H, W = depth.shape
+    rays = torch.inverse(K) @ pixel_grid(H, W, depth.device, depth.dtype)  # B,3,HW
+    cam = rays * depth.reshape(B, 1, H * W)
+    world_T_cam = torch.inverse(E)
+    world = world_T_cam[:, :3, :3] @ cam + world_T_cam[:, :3, 3:4]
+    return world.transpose(1, 2).reshape(B, H, W, 3)
+
+
+def project(points: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project world points into a camera.
+
+    Args:
+        points: ``[B, N, 3]`` world points.
+        K: ``[B, 3, 3]`` intrinsics.
+        E: ``[B, 4, 4]`` camera-from-world extrinsics.
+
+    Returns:
+        ``uv [B, N, 2]`` pixel coordinates and ``z [B, N]`` depths in that camera.
+    """
+    cam = points @ E[:, :3, :3].transpose(1, 2) + E[:, None, :3, 3]
+    z = cam[..., 2]
+    pix = cam @ K.transpose(1, 2)
+    zs = torch.where(z == 0, torch.full_like(z, _Z_EPS), z)
+    return pix[..., :2] / zs.unsqueeze(-1), z

@@ -1,0 +1,73 @@
+"""Four-level feature pyramid (FPN4) shared by all views, and the monocular-feature adapter."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+class ConvBnReLU(nn.Module):
+    """Conv2d (no bias) -> BatchNorm2d -> ReLU; attribute names match the released checkpoint."""
+
+    def __init__(self, cin: int, cout: int, kernel: int = 3, stride: int = 1) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=False)
+        self.bn = nn.BatchNorm2d(cout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(self.bn(self.conv(x)), inplace=True)
+
+
+def _down_block(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(ConvBnReLU(cin, cout, 5, stride=2), ConvBnReLU(cout, cout), ConvBnReLU(cout, cout))
+
+
+def _up2(x: torch.Tensor) -> torch.Tensor:
+    return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=True)
+
+
+class FPN4(nn.Module):
+    """Encoder 1 -> 1/2 -> 1/4 -> 1/8 and a top-down decoder with outputs of 64/32/16/8 channels.
+
+    The forward is split in two so that the monocular feature can be added to the coarsest
+    encoder map of chosen views between :meth:`encode` and :meth:`decode`.
+    """
+
+    def __init__(self, base: int = 8) -> None:
+        super().__init__()
+        self.conv0 = nn.Sequential(ConvBnReLU(3, base), ConvBnReLU(base, base))
+        self.conv1 = _down_block(base, 2 * base)
+        self.conv2 = _down_block(2 * base, 4 * base)
+        self.conv3 = _down_block(4 * base, 8 * base)
+        width = 8 * base
+        self.inner1 = nn.Conv2d(4 * base, width, 1)
+        self.inner2 = nn.Conv2d(2 * base, width, 1)
+        self.inner3 = nn.Conv2d(base, width, 1)
+        self.out1 = nn.Conv2d(width, 8 * base, 1, bias=False)
+        self.out2 = nn.Conv2d(width, 4 * base, 3, padding=1, bias=False)
+        self.out3 = nn.Conv2d(width, 2 * base, 3, padding=1, bias=False)
+        self.out4 = nn.Conv2d(width, base, 3, padding=1, bias=False)
+
+    def encode(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """Encoder maps ``[conv0 (1/1), conv1 (1/2), conv2 (1/4), conv3 (1/8)]`` of ``[N, 3, H, W]``."""
+        c0 = self.conv0(images)
+        c1 = self.conv1(c0)
+        c2 = self.conv2(c1)
+        return [c0, c1, c2, self.conv3(c2)]
+
+    def decode(self, enc: list[torch.Tensor]) -> list[torch.Tensor]:
+        """Stage features coarse to fine: ``[N,64,H/8,W/8], [N,32,H/4,W/4], [N,16,H/2,W/2], [N,8,H,W]``."""
+        c0, c1, c2, t3 = enc
+        t2 = _up2(t3) + self.inner1(c2)
+        t1 = _up2(t2) + self.inner2(c1)
+        t0 = _up2(t1) + self.inner3(c0)
+        return [self.out1(t3), self.out2(t2), self.out3(t1), self.out4(t0)]
+
+
+def vit_down(cin: int, cout: int = 64) -> nn.Sequential:
+    """Adapter from monocular tokens to the FPN's coarsest width: 3 x (conv3x3, BN, SiLU)."""
+    layers: list[nn.Module] = []
+    for a, b in ((cin, 256), (256, 128), (128, cout)):
+        layers += [nn.Conv2d(a, b, 3, padding=1), nn.BatchNorm2d(b), nn.SiLU()]
+    return nn.Sequential(*layers)

@@ -1,0 +1,228 @@
+"""The MonoMVSNet network: composition of the blocks, and the per-stage loop."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+
+from ..config import IMAGENET_MEAN, IMAGENET_STD, ModelConfig
+from ..geometry import check_shape, projection_matrix, relative_projection, scale_intrinsics
+from ..sampling import initial_hypotheses, refined_hypotheses
+from .cvpe import SourceEnhancer
+from .edge import TEED, load_teed_weights, prepare_edge_input
+from .fpn import FPN4, vit_down
+from .mono import DepthAnythingV2, load_depth_anything_weights, mono_prior
+from .regularizer import CostRegularizer
+from .stage import next_inverse_range, run_stage
+from .weights import check_and_load_state_dict
+
+logger = logging.getLogger(__name__)
+
+# Input sizes must be multiples of this: stage 1 is 1/8 and its regulariser halves it 3 times.
+SIZE_MULTIPLE = 64
+
+
+class MonoMVSNet(nn.Module):
+    """Monocular-prior-guided cascade MVS network (random weights; no file I/O here).
+
+    Attribute names (``feature``, ``mono``, ``vit_down``, ``edge``, ``transformer``, ``reg``)
+    match the authors' checkpoint, so their state dict loads without renaming. ``mono``
+    (Depth Anything V2) and ``edge`` (TEED) are frozen and stay in eval mode.
+    """
+
+    def __init__(self, config: ModelConfig | None = None) -> None:
+        super().__init__()
+        cfg = self.config = config or ModelConfig()
+        self.feature = FPN4(cfg.fpn_base_channels)
+        self.mono = DepthAnythingV2(cfg.mono_encoder) if cfg.needs_mono else None
+        self.vit_down = vit_down(self.mono.embed_dim, cfg.stage_channels[0]) if cfg.use_mono_feature else None
+        self.edge = TEED() if cfg.needs_edge else None
+        self.transformer = (
+            SourceEnhancer(
+                cfg.stage_channels[0],
+                cfg.cvpe_heads,
+                cfg.cvpe_layers,
+                cfg.cvpe_planes,
+                cfg.use_cvpe,
+                cfg.cvpe_camera,
+            )
+            if cfg.use_attention
+            else None
+        )
+        self.reg = nn.ModuleList(CostRegularizer(g, cfg.reg_base_channels) for g in cfg.group_channels)
+        for frozen in self.frozen_modules():
+            frozen.requires_grad_(False)
+            frozen.eval()
+        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 1, 3, 1, 1), persistent=False)
+
+    # ------------------------------------------------------------------ forward
+    def forward(
+        self,
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        extrinsics: torch.Tensor,
+        depth_range: torch.Tensor,
+        edge_images: torch.Tensor | None = None,
+    ) -> dict:
+        """Predict the reference depth.
+
+        Args:
+            images: ``[B, V, 3, H, W]`` RGB in [0, 1]; view 0 is the reference. H, W multiples of 64.
+            intrinsics: ``[B, V, 3, 3]`` of the full-resolution images.
+            extrinsics: ``[B, V, 4, 4]`` camera-from-world.
+            depth_range: ``[B, 2]`` (d_min, d_max) of the reference.
+            edge_images: optional ``[B, 3, H, W]`` un-augmented reference image in [0, 1] for the edge
+                network (training feeds the colour-jittered image elsewhere); default ``images[:, 0]``.
+
+        Returns:
+            dict with ``depth`` ``[B, H, W]`` (final WTA depth), ``confidence`` ``[B, H, W]`` (its
+            probability), ``depth_expectation`` ``[B, H, W]``, ``mono_depth`` ``[B, H, W]`` (min-max
+            normalised relative inverse depth, 1 = nearest; None when no monocular model is built),
+            ``edge`` ``[B, H, W]`` edge probability (or None), and ``stages``: a list of 4 dicts with
+            ``depth``, ``depth_expectation``, ``confidence`` ``[B, h, w]``, ``hypotheses`` and
+            ``prob_volume`` ``[B, D, h, w]``, coarse to fine.
+        """
+        cfg = self.config
+        self._check_inputs(images, intrinsics, extrinsics, depth_range)
+        B, V, _, H, W = images.shape
+        x = (images - self.pixel_mean) / self.pixel_std if cfg.input_norm == "imagenet" else images
+
+        mono_depth = tokens = None
+        if self.mono is not None:
+            all_views = cfg.use_mono_feature and cfg.mono_feature_views == "all"
+            mono_depth, tokens = mono_prior(self.mono, x.flatten(0, 1) if all_views else x[:, 0])
+            mono_depth = mono_depth.view(B, -1, 1, H, W)[:, 0]  # B,1,H,W of the reference
+
+        enc = self.feature.encode(x.flatten(0, 1))
+        if self.vit_down is not None:
+            mono_feat = self.vit_down(tokens)
+            coarse = enc[3].view(B, V, *enc[3].shape[1:])
+            if cfg.mono_feature_views == "all":
+                coarse = coarse + mono_feat.view_as(coarse)
+            else:
+                coarse = torch.cat([coarse[:, :1] + mono_feat.unsqueeze(1), coarse[:, 1:]], dim=1)
+            enc[3] = coarse.flatten(0, 1)
+        feats = [f.view(B, V, *f.shape[1:]) for f in self.feature.decode(enc)]  # per stage B,V,C,h,w
+        ref_feats = [f[:, 0] for f in feats]
+        src_feats = [f[:, 1:] for f in feats]
+
+        edge_prob = None
+        if self.edge is not None:
+            with torch.no_grad():
+                raw = images[:, 0] if edge_images is None else edge_images
+                edge_prob = torch.sigmoid(self.edge(prepare_edge_input(raw, cfg.edge_input)))
+
+        stage_K = [scale_intrinsics(intrinsics, 0.5 ** (3 - s)) for s in range(cfg.num_stages)]
+        if self.transformer is not None:
+            src_feats = self.transformer(ref_feats[0], src_feats, stage_K[0], extrinsics, depth_range)
+
+        mono_guide = mono_depth if cfg.mono_sampling else None
+        stages: list[dict] = []
+        inv_near = inv_far = None  # per-pixel inverse bounds handed from one stage to the next
+        for s in range(cfg.num_stages):
+            h, w = ref_feats[s].shape[-2:]
+            if s == 0:
+                hyp = initial_hypotheses(
+                    depth_range,
+                    cfg.ndepths[0],
+                    (h, w),
+                    mono_guide,
+                    edge_prob,
+                    cfg.edge_threshold,
+                    cfg.mono_range_from_first_sample,
+                )
+            else:
+                prev = stages[-1]
+                hyp = refined_hypotheses(
+                    prev["depth"].detach(),
+                    inv_near,
+                    inv_far,
+                    cfg.ndepths[s],
+                    mono_guide,
+                    prev["confidence"],
+                    edge_prob,
+                    cfg.edge_threshold,
+                    cfg.mono_align_top_p,
+                )
+            P = projection_matrix(stage_K[s], extrinsics)
+            src_P_ref = relative_projection(P[:, 1:], P[:, :1])
+            out = run_stage(
+                self.reg[s], ref_feats[s], src_feats[s], src_P_ref, hyp, cfg.group_channels[s], cfg.attn_temp
+            )
+            inv_near, inv_far = next_inverse_range(out["depth"], hyp, cfg.depth_interval_ratio[s])
+            stages.append(out)
+
+        last = stages[-1]
+        return {
+            "depth": last["depth"],
+            "confidence": last["confidence"],
+            "depth_expectation": last["depth_expectation"],
+            "mono_depth": None if mono_depth is None else mono_depth[:, 0],
+            "edge": None if edge_prob is None else edge_prob[:, 0],
+            "stages": stages,
+        }
+
+    def _check_inputs(self, images, intrinsics, extrinsics, depth_range) -> None:
+        check_shape(images, ["B", "V", 3, "H", "W"], "images")
+        B, V, _, H, W = images.shape
+        if V < 2:
+            raise ValueError(f"images: need a reference and at least one source view, got V={V}")
+        m = SIZE_MULTIPLE
+        if H % m or W % m:
+            raise ValueError(
+                f"images: H and W must be multiples of {SIZE_MULTIPLE}, got {H}x{W} "
+                f"(resize or crop, e.g. to {H // m * m}x{W // m * m})"
+            )
+        check_shape(intrinsics, [B, V, 3, 3], "intrinsics")
+        check_shape(extrinsics, [B, V, 4, 4], "extrinsics")
+        check_shape(depth_range, [B, 2], "depth_range")
+        if not bool((depth_range[:, 0] > 0).all() and (depth_range[:, 1] > depth_range[:, 0]).all()):
+            raise ValueError(f"depth_range: need 0 < d_min < d_max per sample, got {depth_range.tolist()}")
+
+    # ------------------------------------------------------------------ freezing
+    def frozen_modules(self) -> list[nn.Module]:
+        """The pre-trained, frozen parts (Depth Anything V2, TEED)."""
+        return [m for m in (self.mono, self.edge) if m is not None]
+
+    def train(self, mode: bool = True) -> MonoMVSNet:
+        super().train(mode)
+        for frozen in self.frozen_modules():
+            frozen.eval()
+        return self
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """The parameters an optimiser should hold (everything but the frozen backbones)."""
+        return [p for p in self.parameters() if p.requires_grad]
+
+    # ------------------------------------------------------------------ weights
+    def load_mono_weights(self, path: str | Path) -> None:
+        """Load the official ``depth_anything_v2_vit{s,b,l}.pth`` into ``self.mono``."""
+        if self.mono is None:
+            raise ValueError("this configuration builds no monocular model; nothing to load")
+        load_depth_anything_weights(self.mono, path)
+
+    def load_edge_weights(self, path: str | Path) -> None:
+        """Load the official ``TEED_model.pth`` into ``self.edge``."""
+        if self.edge is None:
+            raise ValueError("this configuration builds no edge network (mono_sampling/edge_guide off)")
+        load_teed_weights(self.edge, path)
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: str | Path, config: ModelConfig | None = None, map_location: str | torch.device = "cpu"
+    ) -> MonoMVSNet:
+        """Build and load a model from our checkpoint or the authors' ``dtu_best.ckpt``/``bld_best.ckpt``.
+
+        Our checkpoints carry their model config, which is used unless ``config`` is given; the
+        authors' carry none, so the released configuration (or ``config``) is used.
+        """
+        from ..checkpoint import read_checkpoint
+
+        state, stored_cfg = read_checkpoint(path)
+        model = cls(config or stored_cfg or ModelConfig())
+        check_and_load_state_dict(model, state, str(path))
+        return model.to(map_location)

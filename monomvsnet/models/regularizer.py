@@ -1,0 +1,62 @@
+"""The per-stage cost regulariser: a small 3-D UNet that never downsamples the depth axis."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+class ConvBnReLU3D(nn.Module):
+    """Conv3d (no bias) -> BatchNorm3d -> ReLU; names match the released checkpoint."""
+
+    def __init__(self, cin: int, cout: int, kernel, stride=1, padding=0) -> None:
+        super().__init__()
+        self.conv = nn.Conv3d(cin, cout, kernel, stride=stride, padding=padding, bias=False)
+        self.bn = nn.BatchNorm3d(cout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.relu(self.bn(self.conv(x)), inplace=True)
+
+
+def _up(cin: int, cout: int) -> nn.Sequential:
+    """Transposed conv that doubles H and W exactly, keeps D."""
+    return nn.Sequential(
+        nn.ConvTranspose3d(
+            cin, cout, (1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1), output_padding=(0, 1, 1), bias=False
+        ),
+        nn.BatchNorm3d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class CostRegularizer(nn.Module):
+    """``[B, G, D, H, W]`` correlation volume -> ``[B, D, H, W]`` cost (logits over depth).
+
+    Spatial strides are (1, 2, 2) and depth is mixed only by the full 3x3x3 convs, so H and W
+    must be divisible by 8. The reference calls this ``reg2d``.
+    """
+
+    def __init__(self, in_channels: int, base: int = 8) -> None:
+        super().__init__()
+        flat, flat_pad, down = (1, 3, 3), (0, 1, 1), (1, 2, 2)
+        self.conv0 = ConvBnReLU3D(in_channels, base, flat, padding=flat_pad)
+        self.conv1 = ConvBnReLU3D(base, 2 * base, flat, stride=down, padding=flat_pad)
+        self.conv2 = ConvBnReLU3D(2 * base, 2 * base, 3, padding=1)
+        self.conv3 = ConvBnReLU3D(2 * base, 4 * base, flat, stride=down, padding=flat_pad)
+        self.conv4 = ConvBnReLU3D(4 * base, 4 * base, 3, padding=1)
+        self.conv5 = ConvBnReLU3D(4 * base, 8 * base, flat, stride=down, padding=flat_pad)
+        self.conv6 = ConvBnReLU3D(8 * base, 8 * base, 3, padding=1)
+        self.conv7 = _up(8 * base, 4 * base)
+        self.conv9 = _up(4 * base, 2 * base)
+        self.conv11 = _up(2 * base, base)
+        self.prob_conv = nn.Conv3d(base, 1, 1, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        c0 = self.conv0(x)
+        c2 = self.conv2(self.conv1(c0))
+        c4 = self.conv4(self.conv3(c2))
+        x = c4 + self.conv7(self.conv6(self.conv5(c4)))
+        x = c2 + self.conv9(x)
+        x = c0 + self.conv11(x)
+        return self.prob_conv(x).squeeze(1)

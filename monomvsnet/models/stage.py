@@ -1,0 +1,112 @@
+"""One cascade stage: group-wise correlation cost volume, regularisation and depth readout."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from ..geometry import plane_sweep_warp
+
+
+def group_correlation(ref: torch.Tensor, warped: torch.Tensor, groups: int) -> torch.Tensor:
+    """Mean over each group's channels of ``ref * warped``.
+
+    Args:
+        ref: ``[B, C, H, W]`` reference feature.
+        warped: ``[B, C, D, H, W]`` warped source feature.
+        groups: G, contiguous channel blocks.
+
+    Returns:
+        ``[B, G, D, H, W]``.
+    """
+    B, C, D, H, W = warped.shape
+    prod = warped.view(B, groups, C // groups, D, H, W) * ref.view(B, groups, C // groups, 1, H, W)
+    return prod.mean(dim=2)
+
+
+def fused_cost_volume(
+    ref: torch.Tensor,
+    src: torch.Tensor,
+    src_P_ref: torch.Tensor,
+    hypotheses: torch.Tensor,
+    groups: int,
+    temperature: float,
+) -> torch.Tensor:
+    """Visibility-weighted average over sources of the group-wise correlation.
+
+    Each source's weight is ``softmax_D(sum_g corr_g / T) / sqrt(C)`` per pixel, and the fused
+    volume is ``sum_n w_n corr_n / (1e-8 + sum_n w_n)``. Sources are accumulated one at a time so
+    that only one warped volume exists at once (memory scales with one source, not V - 1).
+
+    Args:
+        ref: ``[B, C, H, W]``.
+        src: ``[B, S, C, H, W]`` source features.
+        src_P_ref: ``[B, S, 4, 4]`` relative projections.
+        hypotheses: ``[B, D, H, W]`` depths.
+        groups: G.
+        temperature: T of the weighting softmax.
+
+    Returns:
+        ``[B, G, D, H, W]`` fused correlation volume.
+    """
+    C = ref.shape[1]
+    weight_sum: torch.Tensor | float = 1e-8
+    fused: torch.Tensor | float = 0.0
+    for n in range(src.shape[1]):
+        corr = group_correlation(ref, plane_sweep_warp(src[:, n], src_P_ref[:, n], hypotheses), groups)
+        weight = torch.softmax(corr.sum(dim=1) / temperature, dim=1) / C**0.5  # B,D,H,W
+        weight_sum = weight_sum + weight
+        fused = fused + weight.unsqueeze(1) * corr
+    return fused / weight_sum.unsqueeze(1)
+
+
+def depth_readout(prob: torch.Tensor, hypotheses: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Winner-take-all depth, expectation depth and confidence of a probability volume.
+
+    Args:
+        prob: ``[B, D, H, W]`` softmax over D.
+        hypotheses: ``[B, D, H, W]`` depths.
+
+    Returns:
+        ``depth`` (WTA, exactly one of the hypotheses), ``depth_expectation`` (sum P d) and
+        ``confidence`` (max P, detached), each ``[B, H, W]``.
+    """
+    conf, index = prob.detach().max(dim=1, keepdim=True)
+    return {
+        "depth": hypotheses.gather(1, index).squeeze(1),
+        "depth_expectation": (prob * hypotheses).sum(dim=1),
+        "confidence": conf.squeeze(1),
+    }
+
+
+def next_inverse_range(depth: torch.Tensor, hypotheses: torch.Tensor, ratio: float):
+    """Per-pixel inverse bounds for the next stage: ``1/depth +- ratio * (1/h_2 - 1/h_1)``.
+
+    Returns ``(inv_near, inv_far)``, each ``[B, H, W]`` and detached. The spacing is read from
+    hypotheses 1 and 2, as in the reference (a mono-replaced candidate changes it there).
+    """
+    with torch.no_grad():
+        spacing = 1.0 / hypotheses[:, 2] - 1.0 / hypotheses[:, 1]
+        inv = 1.0 / depth
+        return inv + ratio * spacing, inv - ratio * spacing
+
+
+def run_stage(
+    regularizer: nn.Module,
+    ref: torch.Tensor,
+    src: torch.Tensor,
+    src_P_ref: torch.Tensor,
+    hypotheses: torch.Tensor,
+    groups: int,
+    temperature: float,
+) -> dict[str, torch.Tensor]:
+    """Cost volume -> regulariser -> softmax -> depth for one stage.
+
+    Returns the keys of :func:`depth_readout` plus ``hypotheses`` and ``prob_volume``
+    (``[B, D, H, W]``).
+    """
+    volume = fused_cost_volume(ref, src, src_P_ref, hypotheses, groups, temperature)
+    prob = torch.softmax(regularizer(volume), dim=1)
+    out = depth_readout(prob, hypotheses)
+    out.update(hypotheses=hypotheses, prob_volume=prob)
+    return out
