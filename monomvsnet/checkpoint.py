@@ -10,7 +10,7 @@ from typing import Any
 import torch
 
 from .config import ModelConfig
-from .models.weights import read_state_dict
+from .models.weights import load_torch_file, state_dict_from
 
 
 def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], ModelConfig | None]:
@@ -23,8 +23,8 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], ModelCon
     Raises:
         FileNotFoundError / ValueError: naming the file, for a missing or non-checkpoint file.
     """
-    state = read_state_dict(path, prefixes_to_strip=("module.",))
-    raw = torch.load(Path(path), map_location="cpu", weights_only=True)
+    raw = load_torch_file(path)
+    state = state_dict_from(raw, str(path), prefixes_to_strip=("module.",))
     cfg = None
     stored = raw.get("config") if isinstance(raw, dict) else None
     if isinstance(stored, dict):

@@ -51,23 +51,36 @@ def read_state_dict(
             dict of tensors; the message names the file.
     """
     path = Path(path)
+    return state_dict_from(load_torch_file(path), str(path), prefixes_to_strip)
+
+
+def load_torch_file(path: str | Path) -> object:
+    """``torch.load(path, weights_only=True)`` onto the CPU, with errors that name the file."""
+    path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch.load raises many types (UnpicklingError, RuntimeError, EOFError, ...)
         raise ValueError(f"{path}: not a readable PyTorch checkpoint ({type(exc).__name__}: {exc})") from exc
+
+
+def state_dict_from(
+    obj: object, source: str, prefixes_to_strip: Sequence[str] = ("module.",)
+) -> dict[str, torch.Tensor]:
+    """The state dict held by a loaded checkpoint object (see :func:`read_state_dict`)."""
     if isinstance(obj, dict) and not _is_state_dict(obj):
         for key in _NESTED_KEYS:
             if _is_state_dict(obj.get(key)):
                 obj = obj[key]
                 break
     if not _is_state_dict(obj):
-        found = (
-            f"dict with keys {sorted(map(str, obj))[:10]}" if isinstance(obj, dict) else type(obj).__name__
-        )
+        if isinstance(obj, dict):
+            found = f"dict with keys {sorted(map(str, obj))[:10]}"
+        else:
+            found = type(obj).__name__
         raise ValueError(
-            f"{path}: expected a state dict (name -> tensor), optionally under one of "
+            f"{source}: expected a state dict (name -> tensor), optionally under one of "
             f"{list(_NESTED_KEYS)}; found {found}"
         )
     state = dict(obj)
