@@ -223,6 +223,13 @@ class MonoMVSNet(nn.Module):
         from ..checkpoint import read_checkpoint
 
         state, stored_cfg = read_checkpoint(path)
+        if config is None and stored_cfg is None:
+            logger.warning(
+                "%s carries no config (authors' format): using the released configuration. The released "
+                "checkpoints were most likely trained with the pre-fix CVPE camera matrix; pass "
+                "ModelConfig(cvpe_camera='legacy') to reproduce that.",
+                path,
+            )
         model = cls(config or stored_cfg or ModelConfig())
         check_and_load_state_dict(model, state, str(path))
         return model.to(map_location)
