@@ -18,13 +18,15 @@ K has fx = fy = 2.25 W and cx = (W - 1) / 2, cy = (H - 1) / 2 (fx = 1440 for W =
 The V cameras sit on two arcs (elevation 30 and 45 degrees, azimuth -60..60) about 650 mm from (0, 0, 30).
 
 Rendering: each view is ray cast once on a "raw" grid of twice the image resolution plus DTU's crop
-margin, raw size (2 (W + 160)) x (2 (H + 88)) = 1600x1200 for 640x512, with
-    K_raw = [[2 fx, 0, 2 (cx + 80)], [0, 2 fy, 2 (cy + 44)], [0, 0, 1]],
-so raw pixel (2u + 160, 2v + 88) carries exactly the ray of image pixel (u, v) and
-    depth_image = depth_raw[88::2, 160::2][:H, :W].
-That is the DTU training loader's "nearest downsample by 2 (top-left pixel of each 2x2 block), then centre
-crop rows 44..44+H-1, cols 80..80+W-1". Colours are shaded on the raw grid and filtered with the 3x3 tent
-[1, 2, 1]^T [1, 2, 1] / 16 centred on those even raw pixels, which anti-aliases and keeps the pixel centre.
+margins (mx, my) = (80, 44) * (W / 640, H / 512), rounded (:func:`crop_margins`); raw size
+2 (W + 2 mx) x 2 (H + 2 my), i.e. 1600x1200 for 640x512 (exactly DTU) and 400x300 for 160x128, with
+    K_raw = [[2 fx, 0, 2 (cx + mx)], [0, 2 fy, 2 (cy + my)], [0, 0, 1]],
+so raw pixel (2 (u + mx), 2 (v + my)) carries the ray of image pixel (u, v) and
+    depth_image = depth_raw[2 my::2, 2 mx::2][:H, :W].
+That is the DTU training loader's "nearest downsample by 2 (top-left pixel of each 2x2 block), then
+centre crop H x W" (rows 44..555, cols 80..719 of the 800x600 map for 640x512). Colours are shaded on
+the raw grid and filtered with the 3x3 tent [1, 2, 1]^T [1, 2, 1] / 16 centred on those even raw pixels,
+which anti-aliases and keeps the pixel-centre convention.
 
 Outputs under DIR (V views, vid = 0..V-1):
   generic/                        MVSNet scene layout
@@ -63,7 +65,9 @@ import hashlib
 import io
 import json
 import logging
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -78,17 +82,19 @@ from monomvsnet.data.io import write_cam_file, write_image, write_pair_file, wri
 
 logger = logging.getLogger(__name__)
 
-CROP_X, CROP_Y = 80, 44  # DTU training: columns/rows cropped from each side of the /2 raw depth
+DTU_CROP = (80, 44)  # DTU training: columns/rows cut from each side of the /2 raw depth (640x512 images)
 NUM_DEPTH = 192
 LIGHT_GAINS = (0.70, 0.80, 0.90, 1.00, 1.10, 1.20, 1.30)  # DTU's 7 lights, as brightness variations
 TEST_LIGHT = 3  # the light of the generic / dtu_test images (DTU evaluates "l3")
-GT_VOXEL_MM = 0.4  # one GT point per cube of this size (pixels are ~0.45 mm apart on the surface)
-OBS_RES_MM, OBS_MARGIN_MM = 2.0, 10.0
-PLANE = (0.0, 0.0, 1.0, -0.5)
+# One GT point per cube of this size: DTU's STL spacing is 0.2 mm, but at 640x512 pixels are ~0.45 mm
+# apart on the surface, and 0.4 mm keeps the cloud at ~1.4 M points (17 MB) instead of several times that.
+GT_VOXEL_MM = 0.4
+OBS_RES_MM, OBS_MARGIN_MM = 2.0, 10.0  # ObsMask voxel size; DTU's margin (the "_10" of ObsMask1_10.mat)
+PLANE = (0.0, 0.0, 1.0, -0.5)  # Plane1.mat: P . [X, 1] > 0 keeps points above the ground (z > 0.5 mm)
 _CELL_SIZES_MM = (1.2, 3.5, 10.0)
 _OCTAVE_WEIGHTS = (0.5, 0.3, 0.2)
 _LIGHT_DIR = np.array([0.4, -0.6, 1.0]) / np.linalg.norm([0.4, -0.6, 1.0])
-_AMBIENT, _DIFFUSE, _EXPOSURE = 0.35, 0.65, 0.8 * 255.0
+_AMBIENT, _DIFFUSE, _EXPOSURE = 0.35, 0.65, 0.95 * 255.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,7 +128,9 @@ def _face_normals(v: np.ndarray, t: np.ndarray) -> np.ndarray:
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
-def _box(name, size, centre, angle, colour, textured=True) -> SceneObject:
+def _box(
+    name: str, size: tuple, centre: tuple, angle: float, colour: tuple, textured: bool = True
+) -> SceneObject:
     """Box with edge lengths ``size``, rotated by ``angle`` about z; two triangles per face."""
     R = _rot_z(angle)
     corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
@@ -135,26 +143,24 @@ def _box(name, size, centre, angle, colour, textured=True) -> SceneObject:
             base = len(verts) * 4
             verts.append(corners[quad])
             tris += [[base, base + 1, base + 3], [base, base + 3, base + 2]]
-            n = np.zeros(3)
-            n[axis] = sign
-            normals += [R @ n] * 2
-    v = np.concatenate(verts) * np.asarray(size) @ R.T + np.asarray(centre)
+            normals += [sign * R[:, axis]] * 2
+    v = _affine(np.concatenate(verts) * np.asarray(size), R, np.asarray(centre, dtype=np.float64))
     return SceneObject(name, v, np.array(tris, np.int32), np.array(normals), np.asarray(colour), textured)
 
 
-def _from_o3d(name, mesh: o3d.geometry.TriangleMesh, offset, colour) -> SceneObject:
+def _from_o3d(name: str, mesh: o3d.geometry.TriangleMesh, offset: tuple, colour: np.ndarray) -> SceneObject:
     v = np.asarray(mesh.vertices) + np.asarray(offset)
     t = np.asarray(mesh.triangles).astype(np.int32)
     return SceneObject(name, v, t, _face_normals(v, t), np.asarray(colour))
 
 
 def build_scene(seed: int = 0) -> list[SceneObject]:
-    """The scene's objects; object i is geometry id i of :func:`raycasting_scene`."""
+    """The scene's objects (ground, sphere, box, torus, textureless_box, pole), in this order."""
     rng = np.random.default_rng(seed)
     colours = rng.uniform(0.45, 0.95, size=(5, 3))
     jitter = rng.uniform(-6.0, 6.0, size=(6, 2))
 
-    def at(k, x, y, z):
+    def at(k: int, x: float, y: float, z: float) -> tuple:
         return (x + jitter[k, 0], y + jitter[k, 1], z)
 
     ground = SceneObject(
@@ -166,10 +172,16 @@ def build_scene(seed: int = 0) -> list[SceneObject]:
     )
     return [
         ground,
-        _from_o3d("sphere", o3d.geometry.TriangleMesh.create_sphere(38.0, 60), at(1, -65, 35, 38), colours[1]),
+        _from_o3d(
+            "sphere", o3d.geometry.TriangleMesh.create_sphere(38.0, 60), at(1, -65, 35, 38), colours[1]
+        ),
         _box("box", (60, 50, 70), at(2, 60, 45, 35), rng.uniform(0.2, 1.2), colours[2]),
-        _from_o3d("torus", o3d.geometry.TriangleMesh.create_torus(32.0, 11.0, 60, 24), at(3, -55, -55, 11),
-                  colours[3]),
+        _from_o3d(
+            "torus",
+            o3d.geometry.TriangleMesh.create_torus(32.0, 11.0, 60, 24),
+            at(3, -55, -55, 11),
+            colours[3],
+        ),
         _box("textureless_box", (50, 45, 40), at(4, 40, -45, 20), 0.3, (0.80, 0.78, 0.74), textured=False),
         _box("pole", (3, 3, 110), at(5, 0, 5, 55), 0.5, colours[4]),
     ]
@@ -186,15 +198,46 @@ def scene_mesh(objects: list[SceneObject]) -> o3d.geometry.TriangleMesh:
     return mesh
 
 
-def raycasting_scene(objects: list[SceneObject]) -> o3d.t.geometry.RaycastingScene:
-    """Open3D ray-casting scene whose geometry ids are the object indices."""
-    scene = o3d.t.geometry.RaycastingScene()
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """The objects plus what rendering needs.
+
+    Attributes:
+        seed: the seed of :func:`make_scene`.
+        objects: see :func:`build_scene`; object i is geometry id i of ``raycaster``.
+        raycaster: Open3D ray-casting scene (float32 copies of the vertices).
+        normals: [T_total, 3] face normals of all objects, object i's at ``normal_offsets[i]``.
+        normal_offsets: [num_objects + 1] int.
+        lattices: per texture octave, (rotation [3, 3], offset [3]) of its cell lattice.
+    """
+
+    seed: int
+    objects: list[SceneObject]
+    raycaster: o3d.t.geometry.RaycastingScene
+    normals: np.ndarray
+    normal_offsets: np.ndarray
+    lattices: list[tuple[np.ndarray, np.ndarray]]
+
+
+def make_scene(seed: int = 0) -> Scene:
+    """Build the objects, the ray caster and the texture of one seed."""
+    objects = build_scene(seed)
+    raycaster = o3d.t.geometry.RaycastingScene()
     for i, obj in enumerate(objects):
-        gid = scene.add_triangles(
+        gid = raycaster.add_triangles(
             o3d.core.Tensor(obj.vertices.astype(np.float32)), o3d.core.Tensor(obj.triangles.astype(np.uint32))
         )
         assert gid == i, "Open3D numbers geometries in insertion order"
-    return scene
+    rng = np.random.default_rng([seed, 1])
+    lattices = [(np.linalg.qr(rng.normal(size=(3, 3)))[0], rng.uniform(0, 100, 3)) for _ in _CELL_SIZES_MM]
+    return Scene(
+        seed=seed,
+        objects=objects,
+        raycaster=raycaster,
+        normals=np.concatenate([o.normals for o in objects]),
+        normal_offsets=np.cumsum([0] + [len(o.triangles) for o in objects]),
+        lattices=lattices,
+    )
 
 
 def make_cameras(num_views: int = 16, width: int = 640, height: int = 512) -> tuple[np.ndarray, np.ndarray]:
@@ -202,12 +245,17 @@ def make_cameras(num_views: int = 16, width: int = 640, height: int = 512) -> tu
     K = np.array([[2.25 * width, 0.0, (width - 1) / 2], [0.0, 2.25 * width, (height - 1) / 2], [0, 0, 1.0]])
     target = np.array([0.0, 0.0, 30.0])
     n_low = (num_views + 1) // 2
-    rows = [(30.0, 670.0, np.linspace(-60, 60, n_low)), (45.0, 630.0, np.linspace(52, -52, num_views - n_low))]
+    rows = [
+        (30.0, 670.0, np.linspace(-60, 60, n_low)),
+        (45.0, 630.0, np.linspace(52, -52, num_views - n_low)),
+    ]
     extrinsics = []
     for elevation, radius, azimuths in rows:  # serpentine order: consecutive ids are neighbours
         el = np.deg2rad(elevation)
         for az in np.deg2rad(azimuths):
-            centre = target + radius * np.array([np.cos(el) * np.sin(az), -np.cos(el) * np.cos(az), np.sin(el)])
+            centre = target + radius * np.array(
+                [np.cos(el) * np.sin(az), -np.cos(el) * np.cos(az), np.sin(el)]
+            )
             forward = (target - centre) / np.linalg.norm(target - centre)
             right = np.cross(forward, [0.0, 0.0, 1.0])
             right /= np.linalg.norm(right)
@@ -218,42 +266,58 @@ def make_cameras(num_views: int = 16, width: int = 640, height: int = 512) -> tu
     return K, np.stack(extrinsics)
 
 
-def raw_intrinsics(K: np.ndarray) -> np.ndarray:
-    """K of the raw depth grid: raw pixel (2u + 160, 2v + 88) has the ray of image pixel (u, v)."""
+def crop_margins(width: int, height: int) -> tuple[int, int]:
+    """(mx, my): DTU's crop margins (80, 44) of a 640x512 image, scaled to a W x H image."""
+    return round(DTU_CROP[0] * width / 640), round(DTU_CROP[1] * height / 512)
+
+
+def raw_camera(K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, int, int]:
+    """K_raw, raw width and raw height of the raw depth grid of a W x H image with intrinsics K.
+
+    Raw pixel (2 (u + mx), 2 (v + my)) has the ray of image pixel (u, v), with (mx, my) from
+    :func:`crop_margins`; the raw size is 2 (W + 2 mx) x 2 (H + 2 my) (1600x1200 for 640x512).
+    """
+    mx, my = crop_margins(width, height)
     K_raw = K.copy()
     K_raw[:2] *= 2.0
-    K_raw[0, 2] += 2 * CROP_X
-    K_raw[1, 2] += 2 * CROP_Y
-    return K_raw
+    K_raw[0, 2] += 2 * mx
+    K_raw[1, 2] += 2 * my
+    return K_raw, 2 * (width + 2 * mx), 2 * (height + 2 * my)
 
 
-def cast_depth(scene: o3d.t.geometry.RaycastingScene, K: np.ndarray, E: np.ndarray, width: int, height: int):
-    """Cast the pixel-centre rays of one camera.
+def cast_depth(
+    raycaster: o3d.t.geometry.RaycastingScene, K: np.ndarray, E: np.ndarray, width: int, height: int
+) -> dict:
+    """Cast the pixel-centre rays K^-1 [u, v, 1] of one camera (K without skew), one per integer (u, v).
 
     Returns:
-        depth [H, W] float32 camera-z depth (0 = miss), object [H, W] int32 geometry id (-1 = miss),
-        prim [H, W] int64 triangle index within the object, normal [H, W, 3] float32 (unoriented).
+        dict with depth [H, W] float32 camera-z depth (0 = miss), object [H, W] int32 geometry id (-1 = miss),
+        prim [H, W] int64 triangle index within the object, rays [H, W, 6] float32 (origin, direction).
     """
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    # Camera-frame directions with z = 1, so the ray parameter t_hit is the camera-z depth.
-    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
     R, t = E[:3, :3], E[:3, 3]
+    x = (np.arange(width) - K[0, 2]) / K[0, 0]
+    y = (np.arange(height) - K[1, 2]) / K[1, 1]
     rays = np.empty((height, width, 6), np.float32)
     rays[..., :3] = -R.T @ t
-    rays[..., 3:] = d_cam @ R  # row-vector form of R^T d
-    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    # World direction R^T [x, y, 1]: its camera z is 1, so the ray parameter t_hit is the camera-z depth.
+    rays[..., 3:] = x[None, :, None] * R[0] + y[:, None, None] * R[1] + R[2]
+    hit = raycaster.cast_rays(o3d.core.Tensor(rays))
     t_hit = hit["t_hit"].numpy()
     valid = np.isfinite(t_hit)
-    obj = np.where(valid, hit["geometry_ids"].numpy().astype(np.int64), -1).astype(np.int32)
-    prim = np.where(valid, hit["primitive_ids"].numpy().astype(np.int64), 0)
-    return np.where(valid, t_hit, 0.0).astype(np.float32), obj, prim, hit["primitive_normals"].numpy()
+    return {
+        "depth": np.where(valid, t_hit, 0.0).astype(np.float32),
+        "object": np.where(valid, hit["geometry_ids"].numpy().astype(np.int64), -1).astype(np.int32),
+        "prim": np.where(valid, hit["primitive_ids"].numpy().astype(np.int64), 0),
+        "rays": rays,
+    }
 
 
-def _hash_cells(cells: np.ndarray, salt: int) -> np.ndarray:
-    """splitmix64-style hash of integer lattice cells [N, 3] -> [N] uint64."""
-    c = np.ascontiguousarray(cells, dtype=np.int64).view(np.uint64)
-    h = (c[:, 0] * np.uint64(0x9E3779B97F4A7C15)) ^ (c[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F))
-    h ^= (c[:, 2] * np.uint64(0x165667B19E3779F9)) ^ np.uint64(salt)
+def _hash_cells(cx: np.ndarray, cy: np.ndarray, cz: np.ndarray, salt: np.ndarray) -> np.ndarray:
+    """splitmix64-style hash of integer lattice cells (given as floats, one array per axis) -> uint64."""
+    h = cx.astype(np.int64).view(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+    h ^= cy.astype(np.int64).view(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F)
+    h ^= cz.astype(np.int64).view(np.uint64) * np.uint64(0x165667B19E3779F9)
+    h ^= salt
     h ^= h >> np.uint64(30)
     h *= np.uint64(0xBF58476D1CE4E5B9)
     h ^= h >> np.uint64(27)
@@ -261,55 +325,65 @@ def _hash_cells(cells: np.ndarray, salt: int) -> np.ndarray:
     return h ^ (h >> np.uint64(31))
 
 
-def _albedo(points: np.ndarray, obj_index: int, obj: SceneObject, lattices: list, seed: int) -> np.ndarray:
-    """[N, 3] albedo at world points of one object: cell noise, one hash per octave, 21 bits per channel."""
-    if not obj.textured:
-        return np.broadcast_to(obj.colour, points.shape)
-    noise = np.zeros(points.shape)
-    for k, ((R, offset), size, weight) in enumerate(zip(lattices, _CELL_SIZES_MM, _OCTAVE_WEIGHTS)):
-        cells = np.floor((points @ R.T + offset) / size)
-        h = _hash_cells(cells, salt=(seed * 1000 + obj_index * 10 + k) & 0xFFFFFFFF)
+def _affine(x: np.ndarray, M: np.ndarray, b: np.ndarray | None = None) -> np.ndarray:
+    """x @ M.T + b for [..., 3] points, by columns: faster than matmul with a 3-long inner dimension,
+    and elementwise float ops round the same on every machine (BLAS kernels need not)."""
+    out = np.stack(
+        [x[..., 0] * M[k, 0] + x[..., 1] * M[k, 1] + x[..., 2] * M[k, 2] for k in range(len(M))], -1
+    )
+    return out if b is None else out + b
+
+
+def _albedo(points: np.ndarray, ids: np.ndarray, scene: Scene) -> np.ndarray:
+    """[N, 3] albedo at world points [3, N] of objects ``ids`` [N]: cell noise, one hash per octave and
+    21 of its bits per colour channel."""
+    objects = scene.objects
+    colour = np.array([o.colour for o in objects])[ids]
+    noise = np.zeros((len(ids), 3))
+    salt = (scene.seed * 1000 + ids.astype(np.int64) * 10).astype(np.uint64)
+    for k, ((R, offset), size, weight) in enumerate(zip(scene.lattices, _CELL_SIZES_MM, _OCTAVE_WEIGHTS)):
+        M, b = R / size, offset / size
+        cells = [
+            np.floor(points[0] * M[i, 0] + points[1] * M[i, 1] + points[2] * M[i, 2] + b[i]) for i in range(3)
+        ]
+        h = _hash_cells(*cells, salt + np.uint64(k))
         for c in range(3):
-            noise[:, c] += weight * ((h >> np.uint64(21 * c)) & np.uint64(0x1FFFFF)) / float(1 << 21)
-    return obj.colour * (0.2 + 0.8 * noise)
+            noise[:, c] += ((h >> np.uint64(21 * c)) & np.uint64(0x1FFFFF)) * (weight / (1 << 21))
+    textured = np.array([o.textured for o in objects])[ids]
+    return np.where(textured[:, None], colour * (0.2 + 0.8 * noise), colour)
 
 
-def _shade(scene_data: dict, K_raw: np.ndarray, E: np.ndarray, cast: tuple, window: tuple) -> np.ndarray:
-    """Lambertian radiance (before exposure) of the raw samples in ``window`` = (row slice, col slice)."""
-    depth, obj, prim, normal = (a[window] for a in cast)
-    out = np.zeros(depth.shape + (3,))
-    hit = depth > 0
-    rows, cols = np.nonzero(hit)
-    rows, cols = rows + window[0].start, cols + window[1].start
-    d_cam = np.stack([(cols - K_raw[0, 2]) / K_raw[0, 0], (rows - K_raw[1, 2]) / K_raw[1, 1], np.ones(len(rows))], -1)
-    R, t = E[:3, :3], E[:3, 3]
-    d_world = d_cam @ R
-    points = depth[hit][:, None] * d_world - R.T @ t  # world hit points, float64
-    ids, tri = obj[hit], prim[hit]
-    n = scene_data["normals"][scene_data["normal_offsets"][ids] + tri]
-    n = np.where(np.sum(n * d_world, 1)[:, None] > 0, -n, n)  # face the ray: winding does not matter
-    shading = _AMBIENT + _DIFFUSE * np.maximum(n @ _LIGHT_DIR, 0.0)
-    colour = np.empty((len(ids), 3))
-    for i, obj_i in enumerate(scene_data["objects"]):
-        sel = ids == i
-        if sel.any():
-            colour[sel] = _albedo(points[sel], i, obj_i, scene_data["lattices"], scene_data["seed"])
-    out[hit] = colour * shading[:, None]
-    return out
+def _shade(scene: Scene, cast: dict, window: tuple) -> np.ndarray:
+    """Lambertian radiance (before exposure) [h, w, 3] of the cast samples in ``window`` = (rows, cols)."""
+    depth = cast["depth"][window]
+    flat = np.flatnonzero(depth > 0)
+    rays = cast["rays"][window].reshape(-1, 6)[flat].T.astype(np.float64)  # 6,N
+    points = rays[:3] + depth.ravel()[flat] * rays[3:]  # world hit points [3, N]
+    ids = cast["object"][window].ravel()[flat]
+    n = scene.normals[scene.normal_offsets[ids] + cast["prim"][window].ravel()[flat]]
+    n_dot_l = n[:, 0] * _LIGHT_DIR[0] + n[:, 1] * _LIGHT_DIR[1] + n[:, 2] * _LIGHT_DIR[2]
+    # Face the ray, so that triangle winding does not matter.
+    facing = n[:, 0] * rays[3] + n[:, 1] * rays[4] + n[:, 2] * rays[5] < 0
+    shading = _AMBIENT + _DIFFUSE * np.maximum(np.where(facing, n_dot_l, -n_dot_l), 0.0)
+    out = np.zeros((depth.size, 3))
+    out[flat] = _albedo(points, ids, scene) * shading[:, None]
+    return out.reshape(depth.shape + (3,))
 
 
-def render_view(scene_data: dict, K: np.ndarray, E: np.ndarray, width: int, height: int) -> dict:
+def render_view(scene: Scene, K: np.ndarray, E: np.ndarray, width: int, height: int) -> dict:
     """Render one view: raw-grid depth, image-resolution depth and the light-independent radiance.
 
     Returns:
-        dict with depth_raw [2(H+88), 2(W+160)] float32, depth [H, W] float32 (= depth_raw[88::2, 160::2]),
-        object [H, W] int32 (-1 = miss) and radiance [H, W, 3] float64 (x gain, then round, gives uint8).
+        dict with depth_raw [raw H, raw W] float32 (see :func:`raw_camera`), depth [H, W] float32
+        (= depth_raw[2 my::2, 2 mx::2][:H, :W]), object [H, W] int32 (-1 = miss) and radiance [H, W, 3]
+        float64 (times a light gain, then rounded, gives the uint8 image).
     """
-    K_raw = raw_intrinsics(K)
-    cast = cast_depth(scene_data["rays"], K_raw, E, 2 * (width + 2 * CROP_X), 2 * (height + 2 * CROP_Y))
-    y0, x0 = 2 * CROP_Y, 2 * CROP_X
+    K_raw, raw_width, raw_height = raw_camera(K, width, height)
+    cast = cast_depth(scene.raycaster, K_raw, E, raw_width, raw_height)
+    mx, my = crop_margins(width, height)
+    y0, x0 = 2 * my, 2 * mx
     window = (slice(y0 - 1, y0 + 2 * height), slice(x0 - 1, x0 + 2 * width))  # tent support, odd size
-    radiance = _shade(scene_data, K_raw, E, cast, window)
+    radiance = _shade(scene, cast, window)
     tent = (0.25, 0.5, 0.25)
     image = sum(
         tent[a] * tent[b] * radiance[a : a + 2 * height - 1 : 2, b : b + 2 * width - 1 : 2]
@@ -317,9 +391,9 @@ def render_view(scene_data: dict, K: np.ndarray, E: np.ndarray, width: int, heig
         for b in range(3)
     )
     return {
-        "depth_raw": cast[0],
-        "depth": cast[0][y0::2, x0::2][:height, :width],
-        "object": cast[1][y0::2, x0::2][:height, :width],
+        "depth_raw": cast["depth"],
+        "depth": cast["depth"][y0::2, x0::2][:height, :width],
+        "object": cast["object"][y0::2, x0::2][:height, :width],
         "radiance": image * _EXPOSURE,
     }
 
@@ -333,7 +407,7 @@ def backproject(depth: np.ndarray, K: np.ndarray, E: np.ndarray) -> np.ndarray:
     v, u = np.nonzero(depth > 0)
     d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))], -1)
     R, t = E[:3, :3], E[:3, 3]
-    return depth[v, u].astype(np.float64)[:, None] * d_cam @ R - R.T @ t
+    return depth[v, u].astype(np.float64)[:, None] * _affine(d_cam, R.T) - R.T @ t
 
 
 def _pair_scores(depths: np.ndarray, K: np.ndarray, extrinsics: np.ndarray, stride: int) -> np.ndarray:
@@ -348,7 +422,7 @@ def _pair_scores(depths: np.ndarray, K: np.ndarray, extrinsics: np.ndarray, stri
         for j in range(num_views):
             if j == i:
                 continue
-            x = X @ extrinsics[j][:3, :3].T + extrinsics[j][:3, 3]
+            x = _affine(X, extrinsics[j][:3, :3], extrinsics[j][:3, 3])
             z = x[:, 2]
             u = np.rint(K[0, 0] * x[:, 0] / z + K[0, 2]).astype(np.int64)
             v = np.rint(K[1, 1] * x[:, 1] / z + K[1, 2]).astype(np.int64)
@@ -399,7 +473,9 @@ def _write_grey_png(path: Path, mask: np.ndarray) -> None:
         raise OSError(f"could not write {path}")
 
 
-def _write_ply(path: Path, vertices: np.ndarray, triangles: np.ndarray | None = None, labels=None) -> None:
+def _write_ply(
+    path: Path, vertices: np.ndarray, triangles: np.ndarray | None = None, labels: np.ndarray | None = None
+) -> None:
     vert = np.empty(len(vertices), [("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
     vert["x"], vert["y"], vert["z"] = vertices.T
     elements = [plyfile.PlyElement.describe(vert, "vertex")]
@@ -410,112 +486,126 @@ def _write_ply(path: Path, vertices: np.ndarray, triangles: np.ndarray | None = 
     plyfile.PlyData(elements, text=False, byte_order="<").write(str(path))
 
 
-def _mkdirs(root: Path, *names: str) -> None:
-    for name in names:
-        (root / name).mkdir(parents=True, exist_ok=True)
+def _depth_range(depth: np.ndarray) -> list:
+    d_min = float(np.floor(0.95 * depth[depth > 0].min()))
+    d_max = float(np.ceil(1.05 * depth[depth > 0].max()))
+    return [d_min, (d_max - d_min) / (NUM_DEPTH - 1), NUM_DEPTH, d_max]
 
 
-def render_scene(out_dir, seed: int = 0, num_views: int = 16, width: int = 640, height: int = 512) -> dict:
+def _select_pairs(depths: np.ndarray, K: np.ndarray, extrinsics: np.ndarray) -> tuple[list, list]:
+    num_views, _, width = depths.shape
+    scores = _pair_scores(depths, K, extrinsics, stride=max(1, width // 80))
+    pairs, pair_scores = [], []
+    for i in range(num_views):
+        order = [int(j) for j in np.argsort(-scores[i], kind="stable") if j != i][: min(10, num_views - 1)]
+        pairs.append((i, order))
+        pair_scores.append([round(float(scores[i, j]), 3) for j in order])
+    return pairs, pair_scores
+
+
+def render_scene(
+    out_dir: str | os.PathLike, seed: int = 0, num_views: int = 16, width: int = 640, height: int = 512
+) -> dict:
     """Render the scene and write every layout of the module docstring under ``out_dir``.
 
     Args:
         out_dir: output folder (created; existing files with the same names are overwritten).
         seed: texture / colour / placement seed.
         num_views: number of cameras V (>= 2).
-        width, height: image size W x H; W and H must be divisible by 4 (DTU training cams are for W/4).
+        width, height: image size W x H, both divisible by 4 (DTU training cams are for W/4 x H/4).
 
     Returns:
-        The contents of ``scene.json``: seed, sizes, intrinsics (image and raw), extrinsics, per-view
-        depth ranges ``[depth_min, depth_interval, 192, depth_max]``, pairs, objects, number of GT
-        points and ``files`` = {relative path: sha256}.
+        The contents of ``scene.json``: seed, sizes (image, raw), intrinsics (image, raw, training),
+        extrinsics [V][4][4], per-view ``depth_ranges`` [depth_min, depth_interval, 192, depth_max],
+        ``pairs`` (source ids per view), objects, ``num_gt_points`` and ``files`` = {path: sha256}.
     """
     if num_views < 2 or width % 4 or height % 4:
-        raise ValueError(f"need >= 2 views and W, H divisible by 4, got {num_views}, {width}x{height}")
+        raise ValueError(f"need >= 2 views and W, H divisible by 4, got {num_views} views, {width}x{height}")
     start = time.perf_counter()
     root = Path(out_dir)
-    objects = build_scene(seed)
-    rng = np.random.default_rng([seed, 1])
-    lattices = [(np.linalg.qr(rng.normal(size=(3, 3)))[0], rng.uniform(0, 100, 3)) for _ in _CELL_SIZES_MM]
-    scene_data = {
-        "objects": objects,
-        "rays": raycasting_scene(objects),
-        "normals": np.concatenate([o.normals for o in objects]),
-        "normal_offsets": np.cumsum([0] + [len(o.triangles) for o in objects]),
-        "lattices": lattices,
-        "seed": seed,
-    }
+    scene = make_scene(seed)
     K, extrinsics = make_cameras(num_views, width, height)
     K_train = K.copy()
     K_train[:2] /= 4.0
-    views = [render_view(scene_data, K, E, width, height) for E in extrinsics]
-    depths = np.stack([view["depth"] for view in views])
-
-    ranges = []
-    for depth in depths:
-        d_min = float(np.floor(0.95 * depth[depth > 0].min()))
-        d_max = float(np.ceil(1.05 * depth[depth > 0].max()))
-        ranges.append([d_min, (d_max - d_min) / (NUM_DEPTH - 1), NUM_DEPTH, d_max])
-    scores = _pair_scores(depths, K, extrinsics, stride=max(1, width // 80))
-    num_src = min(10, num_views - 1)
-    pairs, pair_scores = [], []
-    for i in range(num_views):
-        order = [j for j in np.argsort(-scores[i], kind="stable") if j != i][:num_src]
-        pairs.append((i, [int(j) for j in order]))
-        pair_scores.append([round(float(scores[i, j]), 3) for j in order])
-
     gen, test, train = root / "generic", root / "dtu_test" / "scan1", root / "dtu_training"
-    _mkdirs(gen, "images", "cams", "depths", "masks")
-    _mkdirs(test, "images", "cams")
-    _mkdirs(train, "Cameras/train", "Rectified/scan1_train", "Depths_raw/scan1")
-    _mkdirs(root / "dtu_eval", "Points/stl", "ObsMask")
-    for path in (gen / "pair.txt", test / "pair.txt", train / "Cameras" / "pair.txt"):
-        write_pair_file(path, pairs, pair_scores)
-    for vid, (view, E, depth_range) in enumerate(zip(views, extrinsics, ranges)):
-        for path, K_file in ((gen / "cams", K), (test / "cams", K), (train / "Cameras/train", K_train)):
-            write_cam_file(path / f"{vid:08d}_cam.txt", E, K_file, *depth_range)
-        image = _to_uint8(view["radiance"])
-        write_image(gen / "images" / f"{vid:08d}.png", image)
-        write_image(test / "images" / f"{vid:08d}.jpg", image)
-        write_pfm(gen / "depths" / f"{vid:08d}.pfm", view["depth"])
-        _write_grey_png(gen / "masks" / f"{vid:08d}.png", view["depth"] > 0)
-        for light, gain in enumerate(LIGHT_GAINS):
-            out = image if light == TEST_LIGHT else _to_uint8(view["radiance"], gain)
-            write_image(train / "Rectified/scan1_train" / f"rect_{vid + 1:03d}_{light}_r5000.png", out)
-        write_pfm(train / "Depths_raw/scan1" / f"depth_map_{vid:04d}.pfm", view["depth_raw"])
-        _write_grey_png(train / "Depths_raw/scan1" / f"depth_visual_{vid:04d}.png", view["depth_raw"] > 0)
+    for folder in (
+        gen / "images",
+        gen / "cams",
+        gen / "depths",
+        gen / "masks",
+        test / "images",
+        test / "cams",
+        train / "Cameras/train",
+        train / "Rectified/scan1_train",
+        train / "Depths_raw/scan1",
+        root / "dtu_eval/Points/stl",
+        root / "dtu_eval/ObsMask",
+    ):
+        folder.mkdir(parents=True, exist_ok=True)
 
+    depths, ranges = [], []
+    # NumPy and Open3D release the GIL in the heavy loops; map() keeps the view order.
+    with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
+        rendered = pool.map(lambda E: render_view(scene, K, E, width, height), extrinsics)
+        for vid, (view, E) in enumerate(zip(rendered, extrinsics)):
+            depths.append(view["depth"])
+            ranges.append(_depth_range(view["depth"]))
+            for folder, K_file in ((gen / "cams", K), (test / "cams", K), (train / "Cameras/train", K_train)):
+                write_cam_file(folder / f"{vid:08d}_cam.txt", E, K_file, *ranges[-1])
+            image = _to_uint8(view["radiance"])
+            write_image(gen / "images" / f"{vid:08d}.png", image)
+            write_image(test / "images" / f"{vid:08d}.jpg", image)
+            write_pfm(gen / "depths" / f"{vid:08d}.pfm", view["depth"])
+            _write_grey_png(gen / "masks" / f"{vid:08d}.png", view["depth"] > 0)
+            for light, gain in enumerate(LIGHT_GAINS):
+                out = image if light == TEST_LIGHT else _to_uint8(view["radiance"], gain)
+                write_image(train / "Rectified/scan1_train" / f"rect_{vid + 1:03d}_{light}_r5000.png", out)
+            write_pfm(train / "Depths_raw/scan1" / f"depth_map_{vid:04d}.pfm", view["depth_raw"])
+            _write_grey_png(train / "Depths_raw/scan1" / f"depth_visual_{vid:04d}.png", view["depth_raw"] > 0)
+    depths = np.stack(depths)
+
+    pairs, pair_scores = _select_pairs(depths, K, extrinsics)
+    for path in (gen / "pair.txt", test / "pair.txt", train / "Cameras/pair.txt"):
+        write_pair_file(path, pairs, pair_scores)
     gt = _voxel_dedup(np.concatenate([backproject(d, K, E) for d, E in zip(depths, extrinsics)]), GT_VOXEL_MM)
     _write_ply(root / "dtu_eval/Points/stl/stl001_total.ply", gt)
     _write_mat(root / "dtu_eval/ObsMask/ObsMask1_10.mat", _obs_mask(gt))
     _write_mat(root / "dtu_eval/ObsMask/Plane1.mat", {"P": np.array(PLANE).reshape(4, 1)})
-    mesh = scene_mesh(objects)
-    labels = np.concatenate([np.full(len(o.triangles), i) for i, o in enumerate(objects)])
+    mesh = scene_mesh(scene.objects)
+    labels = np.concatenate([np.full(len(o.triangles), i) for i, o in enumerate(scene.objects)])
     _write_ply(root / "mesh.ply", np.asarray(mesh.vertices), np.asarray(mesh.triangles), labels)
 
+    K_raw, raw_width, raw_height = raw_camera(K, width, height)
     files = sorted(p for p in root.rglob("*") if p.is_file() and p.name != "scene.json")
     info = {
         "seed": seed,
         "num_views": num_views,
         "width": width,
         "height": height,
-        "raw_width": 2 * (width + 2 * CROP_X),
-        "raw_height": 2 * (height + 2 * CROP_Y),
-        "crop_offset_xy": [CROP_X, CROP_Y],
+        "raw_width": raw_width,
+        "raw_height": raw_height,
+        "crop_margins_xy": list(crop_margins(width, height)),
         "intrinsics": K.tolist(),
-        "intrinsics_raw": raw_intrinsics(K).tolist(),
+        "intrinsics_raw": K_raw.tolist(),
         "intrinsics_train": K_train.tolist(),
         "extrinsics": extrinsics.tolist(),
         "depth_ranges": ranges,
         "pairs": [src for _, src in pairs],
         "light_gains": list(LIGHT_GAINS),
-        "objects": [o.name for o in objects],
+        "objects": [o.name for o in scene.objects],
         "gt_voxel_mm": GT_VOXEL_MM,
         "num_gt_points": len(gt),
         "files": {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() for p in files},
     }
     (root / "scene.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
-    logger.info("rendered %d views %dx%d into %s in %.1f s", num_views, width, height, root,
-                time.perf_counter() - start)
+    logger.info(
+        "rendered %d views %dx%d into %s in %.1f s",
+        num_views,
+        width,
+        height,
+        root,
+        time.perf_counter() - start,
+    )
     return info
 
 
