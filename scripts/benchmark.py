@@ -1,0 +1,174 @@
+"""Measure MonoMVSNet inference (and a training step): time per reference view, peak memory, per-module split.
+
+    python scripts/benchmark.py --height 832 --width 1152 --views 5 --runs 3 --breakdown --json out.json
+    python scripts/benchmark.py --device cuda --dtype bf16 ...
+
+Random weights and random images with DTU-like cameras (the cost is independent of the weights).
+Peak memory is the CUDA allocator peak on GPU and the process's peak RSS on CPU (which includes
+the model itself, as a user's process would).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import statistics
+import sys
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
+
+DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def dtu_like_inputs(B: int, V: int, H: int, W: int, device: torch.device, seed: int = 0):
+    """Random images; cameras on an arc 650 mm from the origin, looking at it; DTU depth range."""
+    g = torch.Generator().manual_seed(seed)
+    images = torch.rand(B, V, 3, H, W, generator=g)
+    f = 1.2 * W
+    K = torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]]).expand(B, V, 3, 3).clone()
+    E = torch.eye(4).repeat(B, V, 1, 1)
+    for v in range(V):
+        a = torch.tensor(0.08 * (v - (V - 1) / 2))
+        R = torch.tensor([[torch.cos(a), 0, -torch.sin(a)], [0, 1, 0], [torch.sin(a), 0, torch.cos(a)]])
+        E[:, v, :3, :3] = R
+        E[:, v, :3, 3] = torch.tensor([0.0, 0.0, 650.0])
+    depth_range = torch.tensor([[425.0, 933.8]]).expand(B, 2).clone()
+    return [t.to(device) for t in (images, K, E, depth_range)]
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class ModuleTimer:
+    """Wall time of chosen sub-modules' forward calls (synchronised on GPU), summed per run."""
+
+    def __init__(self, model: MonoMVSNet, device: torch.device) -> None:
+        self.device, self.times, self._start = device, {}, {}
+        parts = {
+            "depth_anything": model.mono,
+            "fpn": model.feature,
+            "edge(TEED)": model.edge,
+            "vit_down": model.vit_down,
+            "cvpe_attention": model.transformer,
+        }
+        parts.update({f"regularizer_stage{i + 1}": r for i, r in enumerate(model.reg)})
+        hooked = [(name, m) for name, m in parts.items()]
+        # The FPN runs as encode()/decode(), not forward(): time its encoder blocks instead.
+        hooked += [("fpn_encoder", getattr(model.feature, f"conv{i}")) for i in range(4)]
+        for name, module in hooked:
+            if module is not None:
+                module.register_forward_pre_hook(self._pre(name))
+                module.register_forward_hook(self._post(name))
+
+    def _pre(self, name):
+        def hook(*_):
+            sync(self.device)
+            self._start[name] = time.perf_counter()
+
+        return hook
+
+    def _post(self, name):
+        def hook(*_):
+            sync(self.device)
+            self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - self._start[name]
+
+        return hook
+
+
+def peak_memory_gb(device: torch.device) -> float:
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**30
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--height", type=int, default=832)
+    p.add_argument("--width", type=int, default=1152)
+    p.add_argument("--views", type=int, default=5)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--dtype", choices=DTYPES, default="fp32", help="autocast dtype (GPU)")
+    p.add_argument("--runs", type=int, default=3)
+    p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
+    p.add_argument("--breakdown", action="store_true", help="per-module time split")
+    p.add_argument("--train-step", action="store_true", help="also time forward+backward at batch 2")
+    p.add_argument("--ndepths", default="8,8,4,4")
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    cfg = ModelConfig(ndepths=tuple(int(d) for d in args.ndepths.split(",")))
+    torch.manual_seed(0)
+    model = MonoMVSNet(cfg).to(device).eval()
+    timer = ModuleTimer(model, device) if args.breakdown else None
+    inputs = dtu_like_inputs(1, args.views, args.height, args.width, device)
+    dtype = DTYPES[args.dtype]
+    autocast = torch.autocast(device.type, dtype=dtype) if dtype is not None else nullcontext()
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    times = []
+    with torch.inference_mode(), autocast:
+        for i in range(args.warmup + args.runs):
+            if timer:
+                timer.times.clear()
+            sync(device)
+            t = time.perf_counter()
+            model(*inputs)
+            sync(device)
+            if i >= args.warmup:
+                times.append(time.perf_counter() - t)
+    result = {
+        "device": torch.cuda.get_device_name(device)
+        if device.type == "cuda"
+        else platform.processor() or "cpu",
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "size": f"{args.width}x{args.height}",
+        "views": args.views,
+        "dtype": args.dtype,
+        "ndepths": args.ndepths,
+        "seconds_per_view_median": statistics.median(times),
+        "seconds_per_view_min": min(times),
+        "seconds_per_view_max": max(times),
+        "runs": len(times),
+        "peak_memory_gb": round(peak_memory_gb(device), 3),
+        "peak_memory_kind": "cuda_max_allocated" if device.type == "cuda" else "process_peak_rss",
+    }
+    if timer:
+        result["breakdown_seconds_last_run"] = {k: round(v, 3) for k, v in timer.times.items()}
+    if args.train_step:
+        model.train()
+        batch = dtu_like_inputs(2, args.views, args.height, args.width, device)
+        step_times = []
+        for _ in range(2):
+            sync(device)
+            t = time.perf_counter()
+            with autocast:
+                out = model(*batch)
+                loss = sum(s["prob_volume"].clamp_min(1e-6).log().mean() for s in out["stages"])
+            loss.backward()
+            sync(device)
+            step_times.append(time.perf_counter() - t)
+        result["train_iterations_per_second_batch2"] = 1.0 / min(step_times)
+    print(f"{'metric':<36}value")
+    for k, v in result.items():
+        print(f"{k:<36}{v:.3f}" if isinstance(v, float) else f"{k:<36}{v}")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()
