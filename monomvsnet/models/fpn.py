@@ -59,9 +59,11 @@ class FPN4(nn.Module):
     def decode(self, enc: list[torch.Tensor]) -> list[torch.Tensor]:
         """Stage features coarse to fine: ``[N,64,H/8,W/8], [N,32,H/4,W/4], [N,16,H/2,W/2], [N,8,H,W]``."""
         c0, c1, c2, t3 = enc
-        t2 = _up2(t3) + self.inner1(c2)
-        t1 = _up2(t2) + self.inner2(c1)
-        t0 = _up2(t1) + self.inner3(c0)
+        # In-place sums onto the lateral outputs: the full-resolution 64-channel maps of all views
+        # are the largest tensors of the network, so avoid a third copy of each (same values).
+        t2 = self.inner1(c2).add_(_up2(t3))
+        t1 = self.inner2(c1).add_(_up2(t2))
+        t0 = self.inner3(c0).add_(_up2(t1))
         return [self.out1(t3), self.out2(t2), self.out3(t1), self.out4(t0)]
 
 

@@ -59,4 +59,6 @@ class CostRegularizer(nn.Module):
         x = c4 + self.conv7(self.conv6(self.conv5(c4)))
         x = c2 + self.conv9(x)
         x = c0 + self.conv11(x)
-        return self.prob_conv(x).squeeze(1)
+        # prob_conv is a 1x1x1 conv to one channel: a weighted channel sum, which tensordot computes
+        # without the slow CPU conv3d path (same maths; the module stays for the checkpoint).
+        return torch.tensordot(self.prob_conv.weight.flatten(), x, dims=([0], [1]))

@@ -1,0 +1,37 @@
+"""Lean re-formulations inside the blocks equal the straightforward computation."""
+
+import torch
+import torch.nn.functional as F
+
+from monomvsnet.models.fpn import FPN4
+from monomvsnet.models.regularizer import CostRegularizer
+
+
+def test_regularizer_prob_readout_equals_prob_conv():
+    """The tensordot readout equals the 1x1x1 prob_conv module applied to the decoder output."""
+    reg = CostRegularizer(4).eval()
+    x = torch.randn(2, 4, 4, 16, 24)
+    with torch.no_grad():
+        c0 = reg.conv0(x)
+        c2 = reg.conv2(reg.conv1(c0))
+        c4 = reg.conv4(reg.conv3(c2))
+        y = c0 + reg.conv11(c2 + reg.conv9(c4 + reg.conv7(reg.conv6(reg.conv5(c4)))))
+        torch.testing.assert_close(reg(x), reg.prob_conv(y).squeeze(1), rtol=1e-5, atol=1e-6)
+    assert reg(x).shape == (2, 4, 16, 24)
+
+
+def test_fpn_in_place_decoder_equals_plain_top_down_path():
+    """decode() with in-place sums gives bit-identical features to up2(coarse) + lateral(fine)."""
+    fpn = FPN4().eval()
+    with torch.no_grad():
+        c0, c1, c2, t3 = fpn.encode(torch.rand(3, 3, 64, 96))
+
+        def up(t):
+            return F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=True)
+
+        t2 = up(t3) + fpn.inner1(c2)
+        t1 = up(t2) + fpn.inner2(c1)
+        t0 = up(t1) + fpn.inner3(c0)
+        plain = [fpn.out1(t3), fpn.out2(t2), fpn.out3(t1), fpn.out4(t0)]
+        for a, b in zip(fpn.decode([c0, c1, c2, t3]), plain):
+            assert torch.equal(a, b)
