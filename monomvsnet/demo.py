@@ -2,6 +2,9 @@
 
 ``python -m monomvsnet.demo --out demo_out``
 
+The scene is rendered at 320x256 (the network needs multiples of 64) with only the ``generic`` and
+``dtu_eval`` layouts: about 12 MB and a few seconds on two cores.
+
 Until trained weights can be had (training lands with its own issue), the network runs with
 **random weights**: the demo proves that the pipeline runs on real multi-view data and writes its
 outputs, not that the depth is good. The summary says so and compares against a naive baseline.
@@ -24,6 +27,11 @@ from .data.io import read_cam_file, read_image, read_pair_file, read_pfm, write_
 from .data.synthetic import render_scene
 
 logger = logging.getLogger("monomvsnet.demo")
+
+# The network needs W and H divisible by 64; 320x256 is the smallest size with DTU's 5:4 shape (the
+# renderer's own default, 160x128, is not). Only the layouts the demo reads (plus the GT cloud) are written.
+SCENE_SIZE = (320, 256)
+SCENE_LAYOUTS = ("generic", "dtu_eval")
 
 
 def load_view_set(scene_dir: Path, ref: int, num_views: int) -> dict[str, torch.Tensor]:
@@ -65,10 +73,23 @@ def run_demo(out: Path, seed: int = 0, num_views: int = 5, scene_views: int = 16
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     logger.info(
-        "[1/3] rendering the synthetic scene (seed %d, %d views) into %s", seed, scene_views, out / "scene"
+        "[1/3] rendering the synthetic scene (seed %d, %d views, %dx%d, layouts %s) into %s",
+        seed,
+        scene_views,
+        *SCENE_SIZE,
+        "+".join(SCENE_LAYOUTS),
+        out / "scene",
     )
-    render_scene(out / "scene", seed=seed, num_views=scene_views)
+    info = render_scene(
+        out / "scene",
+        seed=seed,
+        num_views=scene_views,
+        width=SCENE_SIZE[0],
+        height=SCENE_SIZE[1],
+        layouts=SCENE_LAYOUTS,
+    )
     t_render = time.perf_counter() - t0
+    scene_bytes = sum((out / "scene" / rel).stat().st_size for rel in info["files"])
     scene = out / "scene" / "generic"
     batch = load_view_set(scene, ref=0, num_views=num_views)
 
@@ -99,6 +120,7 @@ def run_demo(out: Path, seed: int = 0, num_views: int = 5, scene_views: int = 16
         "views": batch["views"],
         "image_size": list(depth.shape),
         "render_seconds": round(t_render, 2),
+        "scene_megabytes": round(scene_bytes / 1e6, 2),
         "forward_seconds": round(t_model, 2),
         "network": depth_metrics(depth, gt),
         "baseline_median_plane": depth_metrics(baseline, gt),
@@ -119,7 +141,8 @@ def main(argv: list[str] | None = None) -> None:
     summary = (
         f"\nMonoMVSNet demo ({m['weights']} weights), "
         f"{m['image_size'][1]}x{m['image_size'][0]}, views {m['views']}\n"
-        f"  render {m['render_seconds']} s, network forward {m['forward_seconds']} s (CPU)\n"
+        f"  render {m['render_seconds']} s ({m['scene_megabytes']} MB), "
+        f"network forward {m['forward_seconds']} s (CPU)\n"
         f"  depth MAE {n['mae_mm']:.1f} mm vs {b['mae_mm']:.1f} mm for a fronto-parallel plane "
         "at the median depth\n"
         f"  (untrained weights: no accuracy is expected yet)\n"

@@ -62,7 +62,7 @@ class ModuleTimer:
             "cvpe_attention": model.transformer,
         }
         parts.update({f"regularizer_stage{i + 1}": r for i, r in enumerate(model.reg)})
-        hooked = [(name, m) for name, m in parts.items()]
+        hooked = list(parts.items())
         # The FPN runs as encode()/decode(), not forward(): time its encoder blocks instead.
         hooked += [("fpn_encoder", getattr(model.feature, f"conv{i}")) for i in range(4)]
         for name, module in hooked:

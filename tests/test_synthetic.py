@@ -264,3 +264,92 @@ def test_dtu_eval_files(scene_dir):
     assert plane.shape == (4, 1)
     above = (np.concatenate([gt, np.ones((len(gt), 1))], 1) @ plane)[:, 0] > 0
     assert not above[np.abs(gt[:, 2]) < 1e-3].any() and above[gt[:, 2] > 5].all()
+
+
+def _tree(root: Path) -> list[str]:
+    return sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+
+
+# "A few MB": the default render (16 views, 160x128, all layouts, 7 lights) measures 14.95 MB, of which the
+# raw DTU-training PFMs are exactly 16 x (4 x 400 x 300 + header) = 7.70 MB; PNG sizes move a little with
+# the zlib / libpng build, hence the margin. Total ~ 45 B x V x W x H + 0.34 MB (module docstring).
+DEFAULT_BUDGET_MB = 15.5
+
+
+def test_default_output_is_a_few_mb(tmp_path):
+    """The default render (all layouts) stays under DEFAULT_BUDGET_MB, and its raw PFMs are the size the
+    DTU crop rule implies."""
+    info = synthetic.render_scene(tmp_path, seed=SEED)
+    assert (info["num_views"], info["width"], info["height"]) == (16, *synthetic.DEFAULT_SIZE)
+    assert info["layouts"] == list(synthetic.LAYOUTS) and info["lights"] == list(range(7))
+    assert _tree(tmp_path) == sorted([*info["files"], "scene.json"])
+    sizes = {rel: (tmp_path / rel).stat().st_size for rel in _tree(tmp_path)}
+    total_mb = sum(sizes.values()) / 1e6
+    assert total_mb < DEFAULT_BUDGET_MB, f"default output {total_mb:.2f} MB"
+    raw = [size for rel, size in sizes.items() if rel.startswith("dtu_training/Depths_raw/") and "map" in rel]
+    raw_w, raw_h = info["raw_width"], info["raw_height"]
+    assert len(raw) == 16 and all(4 * raw_w * raw_h < size < 4 * raw_w * raw_h + 64 for size in raw)
+
+
+def test_layout_subset_writes_only_it_with_the_same_bytes(scene_dir, tmp_path):
+    """layouts=("generic",) writes the generic folder and scene.json only, byte-identical to the all-layout
+    render; ("dtu_eval",) (no shading) writes the GT cloud, ObsMask, Plane and mesh, also identical."""
+    for layouts, prefixes in ((("generic",), ("generic/",)), (("dtu_eval",), ("dtu_eval/", "mesh.ply"))):
+        out = tmp_path / layouts[0]
+        info = synthetic.render_scene(out, seed=SEED, num_views=V, width=W, height=H, layouts=layouts)
+        full = json.loads((scene_dir / "scene.json").read_text())
+        expected = sorted(rel for rel in full["files"] if rel.startswith(prefixes))
+        assert _tree(out) == sorted(expected + ["scene.json"])
+        assert sorted(info["files"]) == expected and info["layouts"] == list(layouts)
+        assert all(info["files"][rel] == full["files"][rel] for rel in expected)
+        assert info["depth_ranges"] == full["depth_ranges"] and info["pairs"] == full["pairs"]
+        assert info["num_gt_points"] == (full["num_gt_points"] if "dtu_eval" in layouts else None)
+
+
+def test_lights_subset_and_light_3_is_the_generic_image(tmp_path):
+    """lights=(0, 3) writes only those training images; light 3 is the generic image, byte for byte."""
+    info = synthetic.render_scene(
+        tmp_path,
+        seed=SEED,
+        num_views=3,
+        width=W,
+        height=H,
+        layouts=("generic", "dtu_training"),
+        lights=(3, 0),
+    )
+    rect = sorted(p.name for p in (tmp_path / "dtu_training/Rectified/scan1_train").iterdir())
+    assert rect == [f"rect_{vid + 1:03d}_{light}_r5000.png" for vid in range(3) for light in (0, 3)]
+    assert info["lights"] == [0, 3]
+    for vid in range(3):
+        light3 = tmp_path / f"dtu_training/Rectified/scan1_train/rect_{vid + 1:03d}_3_r5000.png"
+        assert light3.read_bytes() == (tmp_path / f"generic/images/{vid:08d}.png").read_bytes()
+        dark = read_image(tmp_path / f"dtu_training/Rectified/scan1_train/rect_{vid + 1:03d}_0_r5000.png")
+        bright = read_image(light3)
+        assert dark.mean() < 0.75 * bright.mean()
+
+
+def test_bad_layouts_and_lights_are_refused(tmp_path):
+    """Unknown layout names get an error that lists the valid ones; a bare string and bad lights fail."""
+    with pytest.raises(ValueError, match="valid layouts: generic, dtu_test, dtu_training, dtu_eval"):
+        synthetic.render_scene(tmp_path, layouts=("generic", "dtu_train"))
+    with pytest.raises(ValueError, match="no layout given"):
+        synthetic.render_scene(tmp_path, layouts=())
+    with pytest.raises(TypeError, match="not the string"):
+        synthetic.render_scene(tmp_path, layouts="generic")
+    for lights in (0, 8, (7,), ()):
+        with pytest.raises(ValueError, match="light"):
+            synthetic.render_scene(tmp_path, lights=lights)
+    assert not any(tmp_path.iterdir()), "nothing is written before the arguments are checked"
+
+
+def test_command_line_layouts(tmp_path, capsys):
+    """--layouts generic,dtu_eval writes those two folders, mesh.ply and scene.json; bad names exit 2."""
+    out = tmp_path / "cli"
+    synthetic.main(["--out", str(out), "--views", "3", "--size", "160x128", "--layouts", "generic, dtu_eval"])
+    assert sorted(p.name for p in out.iterdir()) == ["dtu_eval", "generic", "mesh.ply", "scene.json"]
+    assert json.loads((out / "scene.json").read_text())["layouts"] == ["generic", "dtu_eval"]
+    with pytest.raises(SystemExit) as exc:
+        synthetic.main(["--out", str(tmp_path / "bad"), "--layouts", "generic,eval"])
+    assert exc.value.code == 2
+    assert "unknown layout(s) 'eval'; valid layouts: generic, dtu_test" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

@@ -1,7 +1,30 @@
 """Synthetic DTU-scale multi-view-stereo scene, ray cast with Open3D on the CPU, deterministic per seed.
 
-Run ``python -m monomvsnet.data.synthetic --out DIR --seed N [--views 16] [--size 640x512]`` or call
+Run ``python -m monomvsnet.data.synthetic --out DIR [--seed 0] [--views 16] [--size 160x128]
+[--layouts generic,dtu_test,dtu_training,dtu_eval] [--lights 7] [--gt-voxel MM]`` or call
 :func:`render_scene`.
+
+Defaults: 16 views of 160x128 pixels (DTU's training-cam size, the DTU crop geometry at 1/4 scale), all
+four layouts, all 7 training lights: 264 files, 14.95 MB, about 4.5 s for the whole command on 2 cores.
+The network needs W and H divisible by 64: use ``--size 320x256`` for it (the demo does, with only
+``--layouts generic,dtu_eval``: 12.0 MB, about 6 s) and ``--size 640x512`` for DTU's full size.
+Measured sizes (MB = 10^6 bytes) of 16 views with all 7 lights, and whole-command times on 2 cores:
+
+                     160x128  320x256  640x512
+  generic/images        0.54     2.12     8.05   PNG, zlib level 9 (fine texture: ~1.6 B/pixel)
+  generic/depths        1.32     5.25    21.0    float32 PFM, 4 B/pixel
+  dtu_test              0.19     0.66     2.39   JPEG
+  dtu_training/Rect.    3.74    14.7     56.0    7 lights; ``lights=N`` writes N/7 of this
+  dtu_training/Depths   7.70    30.8    123.0    float32 PFM of the raw grid, 23.4 B per image pixel
+  dtu_eval              1.12     4.29    17.2    GT cloud of 89 k / 354 k / 1.43 M points, ObsMask
+  mesh.ply              0.34     0.34     0.34
+  total                14.95    58.2    228.0    ~ 44 B x V x W x H + 0.34 MB, 1.6 B x V x W x H less
+                                                 per light left out
+  time                 ~4.5 s    ~8 s    ~30 s   about 3 s of it is start-up (torch via the package,
+                                                 Open3D)
+
+The raw DTU-training depth is fixed by the DTU format (float32 PFM, twice the cropped size) and makes half
+of every total; leave ``dtu_training`` out where it is not needed.
 
 Scene (millimetres, world z up, ground at z = 0): a textured 400x400 mm ground square, a textured sphere,
 a textured rotated box, a textured torus, a uniform-colour ("textureless") box in front of the textured
@@ -43,16 +66,24 @@ Outputs under DIR (V views, vid = 0..V-1):
     Cameras/pair.txt              as generic/pair.txt
     Cameras/train/{vid:08d}_cam.txt     K for a (W/4)x(H/4) image (DTU's 160x128 cams), same depth line
     Rectified/scan1_train/rect_{vid+1:03d}_{light}_r5000.png   lights 0..6 = brightness gains 0.7..1.3
+                                  (the ``lights`` argument: a count N writes 0..N-1, default all 7)
     Depths_raw/scan1/depth_map_{vid:04d}.pfm       raw-grid depth, see above
     Depths_raw/scan1/depth_visual_{vid:04d}.png    greyscale, 255 where raw depth > 0
   dtu_eval/                       DTU evaluation layout (SampleSet "MVS Data")
     Points/stl/stl001_total.ply   visible-surface GT: all views' back-projected GT depth, one point per
-                                  gt_voxel cube (float32 x, y, z; points lie exactly on the mesh)
+                                  gt_voxel cube (float32 x, y, z; points lie exactly on the mesh); the
+                                  voxel is 0.4 mm x 640 / W by default (0.4 / 0.8 / 1.6 mm at W = 640 /
+                                  320 / 160, about the pixel footprint on the surface)
     ObsMask/ObsMask1_10.mat       ObsMask (bool [X, Y, Z]: voxels within 10 mm of a GT point), BB (2x3,
                                   voxel-centre min/max xyz), Res (voxel size, 2 mm)
     ObsMask/Plane1.mat            P = [0, 0, 1, -0.5]^T (4x1): completeness ignores the ground
-  mesh.ply                        the scene mesh (float32 vertices, faces with an "object" index)
-  scene.json                      seed, sizes, cameras, depth ranges, objects, sha256 of every other file
+  mesh.ply                        the scene mesh (float32 vertices, faces with an "object" index),
+                                  written with dtu_eval
+  scene.json                      seed, sizes, cameras, depth ranges, objects, layouts, lights, sha256 of
+                                  every file this render wrote (always written)
+
+``layouts`` picks the folders to write; the rendering and every file's bytes are the same whichever are
+chosen. PNGs are written with zlib level 9 (the images are fine texture and compress little: ~1.6 B/px).
 
 Depth ranges: per view, depth_min = floor(0.95 min GT), depth_max = ceil(1.05 max GT) and
 depth_interval = (depth_max - depth_min) / 191, so the 192 hypotheses d_min + k interval end at depth_max.
@@ -67,6 +98,7 @@ import json
 import logging
 import os
 import time
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,11 +115,15 @@ from monomvsnet.data.io import write_cam_file, write_image, write_pair_file, wri
 logger = logging.getLogger(__name__)
 
 DTU_CROP = (80, 44)  # DTU training: columns/rows cut from each side of the /2 raw depth (640x512 images)
+# Default image W x H: DTU's training-cam size, keeping all layouts at ~15 MB. The network needs multiples of
+# 64 (320x256 is the smallest DTU-shaped size it takes).
+DEFAULT_SIZE = (160, 128)
+LAYOUTS = ("generic", "dtu_test", "dtu_training", "dtu_eval")
 NUM_DEPTH = 192
 LIGHT_GAINS = (0.70, 0.80, 0.90, 1.00, 1.10, 1.20, 1.30)  # DTU's 7 lights, as brightness variations
 TEST_LIGHT = 3  # the light of the generic / dtu_test images (DTU evaluates "l3")
-# One GT point per cube of this size: DTU's STL spacing is 0.2 mm, but at 640x512 pixels are ~0.45 mm
-# apart on the surface, and 0.4 mm keeps the cloud at ~1.4 M points (17 MB) instead of several times that.
+# GT cloud voxel at W = 640 (scaled by 640 / W, see default_gt_voxel): DTU's STL spacing is 0.2 mm, but at
+# 640x512 pixels are ~0.45 mm apart on the surface, and 0.4 mm keeps the cloud at ~1.4 M points (17 MB).
 GT_VOXEL_MM = 0.4
 OBS_RES_MM, OBS_MARGIN_MM = 2.0, 10.0  # ObsMask voxel size; DTU's margin (the "_10" of ObsMask1_10.mat)
 PLANE = (0.0, 0.0, 1.0, -0.5)  # Plane1.mat: P . [X, 1] > 0 keeps points above the ground (z > 0.5 mm)
@@ -95,6 +131,7 @@ _CELL_SIZES_MM = (1.2, 3.5, 10.0)
 _OCTAVE_WEIGHTS = (0.5, 0.3, 0.2)
 _LIGHT_DIR = np.array([0.4, -0.6, 1.0]) / np.linalg.norm([0.4, -0.6, 1.0])
 _AMBIENT, _DIFFUSE, _EXPOSURE = 0.35, 0.65, 0.95 * 255.0
+_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 9, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_FILTERED]
 
 
 @dataclass(frozen=True, eq=False)
@@ -370,31 +407,35 @@ def _shade(scene: Scene, cast: dict, window: tuple) -> np.ndarray:
     return out.reshape(depth.shape + (3,))
 
 
-def render_view(scene: Scene, K: np.ndarray, E: np.ndarray, width: int, height: int) -> dict:
+def render_view(
+    scene: Scene, K: np.ndarray, E: np.ndarray, width: int, height: int, shade: bool = True
+) -> dict:
     """Render one view: raw-grid depth, image-resolution depth and the light-independent radiance.
 
     Returns:
         dict with depth_raw [raw H, raw W] float32 (see :func:`raw_camera`), depth [H, W] float32
         (= depth_raw[2 my::2, 2 mx::2][:H, :W]), object [H, W] int32 (-1 = miss) and radiance [H, W, 3]
-        float64 (times a light gain, then rounded, gives the uint8 image).
+        float64 (times a light gain, then rounded, gives the uint8 image; None when ``shade`` is False).
     """
     K_raw, raw_width, raw_height = raw_camera(K, width, height)
     cast = cast_depth(scene.raycaster, K_raw, E, raw_width, raw_height)
     mx, my = crop_margins(width, height)
     y0, x0 = 2 * my, 2 * mx
     window = (slice(y0 - 1, y0 + 2 * height), slice(x0 - 1, x0 + 2 * width))  # tent support, odd size
-    radiance = _shade(scene, cast, window)
-    tent = (0.25, 0.5, 0.25)
-    image = sum(
-        tent[a] * tent[b] * radiance[a : a + 2 * height - 1 : 2, b : b + 2 * width - 1 : 2]
-        for a in range(3)
-        for b in range(3)
-    )
+    image = None
+    if shade:
+        radiance = _shade(scene, cast, window)
+        tent = (0.25, 0.5, 0.25)
+        image = _EXPOSURE * sum(
+            tent[a] * tent[b] * radiance[a : a + 2 * height - 1 : 2, b : b + 2 * width - 1 : 2]
+            for a in range(3)
+            for b in range(3)
+        )
     return {
         "depth_raw": cast["depth"],
         "depth": cast["depth"][y0::2, x0::2][:height, :width],
         "object": cast["object"][y0::2, x0::2][:height, :width],
-        "radiance": image * _EXPOSURE,
+        "radiance": image,
     }
 
 
@@ -468,8 +509,14 @@ def _write_mat(path: Path, fields: dict) -> None:
     path.write_bytes(bytes(data))
 
 
-def _write_grey_png(path: Path, mask: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), np.where(mask, 255, 0).astype(np.uint8)):
+def _write_png(path: Path, image: np.ndarray) -> None:
+    """Write an RGB uint8 [H, W, 3] image, or a bool [H, W] mask as greyscale 0 / 255, as a PNG compressed
+    with zlib level 9 and the "filtered" strategy (about 5% smaller than OpenCV's default, level 1)."""
+    if image.dtype == bool:
+        pixels = np.where(image, 255, 0).astype(np.uint8)
+    else:
+        pixels = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(path), pixels, _PNG_PARAMS):
         raise OSError(f"could not write {path}")
 
 
@@ -503,24 +550,87 @@ def _select_pairs(depths: np.ndarray, K: np.ndarray, extrinsics: np.ndarray) -> 
     return pairs, pair_scores
 
 
+def _check_size(num_views: int, width: int, height: int) -> None:
+    if num_views < 2 or width % 4 or height % 4 or width <= 0 or height <= 0:
+        raise ValueError(f"need >= 2 views and W, H divisible by 4, got {num_views} views, {width}x{height}")
+
+
+def check_layouts(layouts: Sequence[str]) -> tuple[str, ...]:
+    """The distinct names of ``layouts`` in :data:`LAYOUTS` order; a clear error for anything else."""
+    if isinstance(layouts, str):
+        raise TypeError(
+            f"layouts must be a sequence of names, e.g. ('generic', 'dtu_eval'), not the string {layouts!r}"
+        )
+    names = list(layouts)
+    unknown = [n for n in names if n not in LAYOUTS]
+    if unknown or not names:
+        what = f"unknown layout(s) {', '.join(map(repr, unknown))}" if unknown else "no layout given"
+        raise ValueError(f"{what}; valid layouts: {', '.join(LAYOUTS)}")
+    return tuple(n for n in LAYOUTS if n in names)
+
+
+def check_lights(lights: int | Sequence[int]) -> tuple[int, ...]:
+    """Light indices to write: an int N means lights 0..N-1; a sequence names indices in 0..6."""
+    count = len(LIGHT_GAINS)
+    if isinstance(lights, (int, np.integer)):
+        if not 1 <= lights <= count:
+            raise ValueError(
+                f"lights must be 1..{count} (a count) or light indices 0..{count - 1}, got {lights}"
+            )
+        return tuple(range(int(lights)))
+    indices = sorted({int(k) for k in lights})
+    if not indices or indices[0] < 0 or indices[-1] >= count:
+        raise ValueError(f"light indices must be in 0..{count - 1} (at least one), got {list(lights)}")
+    return tuple(indices)
+
+
+def default_gt_voxel(width: int) -> float:
+    """GT cloud voxel (mm) for W pixel wide images: GT_VOXEL_MM at W = 640, scaled like the pixel size."""
+    return round(GT_VOXEL_MM * 640 / width, 6)
+
+
 def render_scene(
-    out_dir: str | os.PathLike, seed: int = 0, num_views: int = 16, width: int = 640, height: int = 512
+    out_dir: str | os.PathLike,
+    seed: int = 0,
+    num_views: int = 16,
+    width: int = DEFAULT_SIZE[0],
+    height: int = DEFAULT_SIZE[1],
+    *,
+    layouts: Sequence[str] = LAYOUTS,
+    lights: int | Sequence[int] = 7,
+    gt_voxel_mm: float | None = None,
 ) -> dict:
-    """Render the scene and write every layout of the module docstring under ``out_dir``.
+    """Render the scene and write the chosen layouts of the module docstring under ``out_dir``.
 
     Args:
-        out_dir: output folder (created; existing files with the same names are overwritten).
+        out_dir: output folder (created; existing files with the same names are overwritten, other files
+            are left alone and are not listed in scene.json).
         seed: texture / colour / placement seed.
         num_views: number of cameras V (>= 2).
-        width, height: image size W x H, both divisible by 4 (DTU training cams are for W/4 x H/4).
+        width, height: image size W x H, both divisible by 4 (DTU training cams are for W/4 x H/4);
+            the network needs multiples of 64.
+        layouts: which of :data:`LAYOUTS` to write ("generic", "dtu_test", "dtu_training", "dtu_eval");
+            mesh.ply comes with "dtu_eval", scene.json always. The rendering does not depend on the choice:
+            a file is byte-identical whichever layouts are written with it.
+        lights: the DTU-training lights to write, a count N (lights 0..N-1) or indices in 0..6.
+        gt_voxel_mm: GT cloud voxel, default :func:`default_gt_voxel` (1.6 / 0.8 / 0.4 mm at W = 160 /
+            320 / 640).
 
     Returns:
         The contents of ``scene.json``: seed, sizes (image, raw), intrinsics (image, raw, training),
         extrinsics [V][4][4], per-view ``depth_ranges`` [depth_min, depth_interval, 192, depth_max],
-        ``pairs`` (source ids per view), objects, ``num_gt_points`` and ``files`` = {path: sha256}.
+        ``pairs`` (source ids per view), objects, ``layouts``, ``lights``, ``gt_voxel_mm``,
+        ``num_gt_points`` (None without "dtu_eval") and ``files`` = {path: sha256} of the files written.
+
+    Raises:
+        ValueError, TypeError: bad sizes, layouts or lights.
     """
-    if num_views < 2 or width % 4 or height % 4:
-        raise ValueError(f"need >= 2 views and W, H divisible by 4, got {num_views} views, {width}x{height}")
+    _check_size(num_views, width, height)
+    layouts = check_layouts(layouts)
+    light_ids = check_lights(lights)
+    gt_voxel = default_gt_voxel(width) if gt_voxel_mm is None else float(gt_voxel_mm)
+    if not gt_voxel > 0:
+        raise ValueError(f"gt_voxel_mm must be > 0, got {gt_voxel_mm}")
     start = time.perf_counter()
     root = Path(out_dir)
     scene = make_scene(seed)
@@ -528,55 +638,77 @@ def render_scene(
     K_train = K.copy()
     K_train[:2] /= 4.0
     gen, test, train = root / "generic", root / "dtu_test" / "scan1", root / "dtu_training"
-    for folder in (
-        gen / "images",
-        gen / "cams",
-        gen / "depths",
-        gen / "masks",
-        test / "images",
-        test / "cams",
-        train / "Cameras/train",
-        train / "Rectified/scan1_train",
-        train / "Depths_raw/scan1",
-        root / "dtu_eval/Points/stl",
-        root / "dtu_eval/ObsMask",
-    ):
-        folder.mkdir(parents=True, exist_ok=True)
+    folders = {
+        "generic": (gen / "images", gen / "cams", gen / "depths", gen / "masks"),
+        "dtu_test": (test / "images", test / "cams"),
+        "dtu_training": (
+            train / "Cameras/train",
+            train / "Rectified/scan1_train",
+            train / "Depths_raw/scan1",
+        ),
+        "dtu_eval": (root / "dtu_eval/Points/stl", root / "dtu_eval/ObsMask"),
+    }
+    root.mkdir(parents=True, exist_ok=True)
+    for layout in layouts:
+        for folder in folders[layout]:
+            folder.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
 
+    def out(path: Path) -> Path:
+        written.append(path)
+        return path
+
+    cam_folders = [(gen / "cams", K)] if "generic" in layouts else []
+    cam_folders += [(test / "cams", K)] if "dtu_test" in layouts else []
+    cam_folders += [(train / "Cameras/train", K_train)] if "dtu_training" in layouts else []
+    shade = bool({"generic", "dtu_test", "dtu_training"} & set(layouts))
     depths, ranges = [], []
     # NumPy and Open3D release the GIL in the heavy loops; map() keeps the view order.
     with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as pool:
-        rendered = pool.map(lambda E: render_view(scene, K, E, width, height), extrinsics)
+        rendered = pool.map(lambda E: render_view(scene, K, E, width, height, shade=shade), extrinsics)
         for vid, (view, E) in enumerate(zip(rendered, extrinsics)):
             depths.append(view["depth"])
             ranges.append(_depth_range(view["depth"]))
-            for folder, K_file in ((gen / "cams", K), (test / "cams", K), (train / "Cameras/train", K_train)):
-                write_cam_file(folder / f"{vid:08d}_cam.txt", E, K_file, *ranges[-1])
-            image = _to_uint8(view["radiance"])
-            write_image(gen / "images" / f"{vid:08d}.png", image)
-            write_image(test / "images" / f"{vid:08d}.jpg", image)
-            write_pfm(gen / "depths" / f"{vid:08d}.pfm", view["depth"])
-            _write_grey_png(gen / "masks" / f"{vid:08d}.png", view["depth"] > 0)
-            for light, gain in enumerate(LIGHT_GAINS):
-                out = image if light == TEST_LIGHT else _to_uint8(view["radiance"], gain)
-                write_image(train / "Rectified/scan1_train" / f"rect_{vid + 1:03d}_{light}_r5000.png", out)
-            write_pfm(train / "Depths_raw/scan1" / f"depth_map_{vid:04d}.pfm", view["depth_raw"])
-            _write_grey_png(train / "Depths_raw/scan1" / f"depth_visual_{vid:04d}.png", view["depth_raw"] > 0)
+            for folder, K_file in cam_folders:
+                write_cam_file(out(folder / f"{vid:08d}_cam.txt"), E, K_file, *ranges[-1])
+            image = _to_uint8(view["radiance"]) if shade else None
+            if "generic" in layouts:
+                _write_png(out(gen / "images" / f"{vid:08d}.png"), image)
+                write_pfm(out(gen / "depths" / f"{vid:08d}.pfm"), view["depth"])
+                _write_png(out(gen / "masks" / f"{vid:08d}.png"), view["depth"] > 0)
+            if "dtu_test" in layouts:
+                write_image(out(test / "images" / f"{vid:08d}.jpg"), image)
+            if "dtu_training" in layouts:
+                raw_dir, rect_dir = train / "Depths_raw/scan1", train / "Rectified/scan1_train"
+                for light in light_ids:
+                    rgb = image if light == TEST_LIGHT else _to_uint8(view["radiance"], LIGHT_GAINS[light])
+                    _write_png(out(rect_dir / f"rect_{vid + 1:03d}_{light}_r5000.png"), rgb)
+                write_pfm(out(raw_dir / f"depth_map_{vid:04d}.pfm"), view["depth_raw"])
+                _write_png(out(raw_dir / f"depth_visual_{vid:04d}.png"), view["depth_raw"] > 0)
     depths = np.stack(depths)
 
     pairs, pair_scores = _select_pairs(depths, K, extrinsics)
-    for path in (gen / "pair.txt", test / "pair.txt", train / "Cameras/pair.txt"):
-        write_pair_file(path, pairs, pair_scores)
-    gt = _voxel_dedup(np.concatenate([backproject(d, K, E) for d, E in zip(depths, extrinsics)]), GT_VOXEL_MM)
-    _write_ply(root / "dtu_eval/Points/stl/stl001_total.ply", gt)
-    _write_mat(root / "dtu_eval/ObsMask/ObsMask1_10.mat", _obs_mask(gt))
-    _write_mat(root / "dtu_eval/ObsMask/Plane1.mat", {"P": np.array(PLANE).reshape(4, 1)})
-    mesh = scene_mesh(scene.objects)
-    labels = np.concatenate([np.full(len(o.triangles), i) for i, o in enumerate(scene.objects)])
-    _write_ply(root / "mesh.ply", np.asarray(mesh.vertices), np.asarray(mesh.triangles), labels)
+    pair_files = {
+        "generic": gen / "pair.txt",
+        "dtu_test": test / "pair.txt",
+        "dtu_training": train / "Cameras/pair.txt",
+    }
+    for layout in layouts:
+        if layout in pair_files:
+            write_pair_file(out(pair_files[layout]), pairs, pair_scores)
+    num_gt_points = None
+    if "dtu_eval" in layouts:
+        points = np.concatenate([backproject(d, K, E) for d, E in zip(depths, extrinsics)])
+        gt = _voxel_dedup(points, gt_voxel)
+        num_gt_points = len(gt)
+        _write_ply(out(root / "dtu_eval/Points/stl/stl001_total.ply"), gt)
+        _write_mat(out(root / "dtu_eval/ObsMask/ObsMask1_10.mat"), _obs_mask(gt))
+        _write_mat(out(root / "dtu_eval/ObsMask/Plane1.mat"), {"P": np.array(PLANE).reshape(4, 1)})
+        mesh = scene_mesh(scene.objects)
+        labels = np.concatenate([np.full(len(o.triangles), i) for i, o in enumerate(scene.objects)])
+        _write_ply(out(root / "mesh.ply"), np.asarray(mesh.vertices), np.asarray(mesh.triangles), labels)
 
     K_raw, raw_width, raw_height = raw_camera(K, width, height)
-    files = sorted(p for p in root.rglob("*") if p.is_file() and p.name != "scene.json")
     info = {
         "seed": seed,
         "num_views": num_views,
@@ -591,35 +723,80 @@ def render_scene(
         "extrinsics": extrinsics.tolist(),
         "depth_ranges": ranges,
         "pairs": [src for _, src in pairs],
+        "layouts": list(layouts),
+        "lights": list(light_ids),
         "light_gains": list(LIGHT_GAINS),
         "objects": [o.name for o in scene.objects],
-        "gt_voxel_mm": GT_VOXEL_MM,
-        "num_gt_points": len(gt),
-        "files": {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() for p in files},
+        "gt_voxel_mm": gt_voxel,
+        "num_gt_points": num_gt_points,
+        "files": {
+            p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(set(written))
+        },
     }
     (root / "scene.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    total = sum(p.stat().st_size for p in set(written)) + (root / "scene.json").stat().st_size
     logger.info(
-        "rendered %d views %dx%d into %s in %.1f s",
+        "rendered %d views %dx%d (%s) into %s in %.1f s: %d files, %.2f MB",
         num_views,
         width,
         height,
+        ", ".join(layouts),
         root,
         time.perf_counter() - start,
+        len(info["files"]) + 1,
+        total / 1e6,
     )
     return info
 
 
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(s) for s in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 320x256, got {text!r}") from None
+    return width, height
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Command line: ``python -m monomvsnet.data.synthetic --out DIR [--seed N] [--views V] [--size WxH]``."""
+    """Command line, see the module docstring."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--views", type=int, default=16)
-    parser.add_argument("--size", default="640x512", help="image size WxH (both divisible by 4)")
+    default_size = "{}x{}".format(*DEFAULT_SIZE)
+    size_help = f"image size WxH, both divisible by 4 (by 64 for the network), default {default_size}"
+    parser.add_argument("--size", type=_parse_size, default=DEFAULT_SIZE, help=size_help)
+    parser.add_argument(
+        "--layouts",
+        default=",".join(LAYOUTS),
+        help=f"comma-separated layouts to write, from {','.join(LAYOUTS)} (default: all)",
+    )
+    parser.add_argument("--lights", type=int, default=7, help="DTU-training lights 0..N-1 to write (1..7)")
+    parser.add_argument(
+        "--gt-voxel", type=float, default=None, help="GT cloud voxel, mm (default 0.4 * 640 / W)"
+    )
     args = parser.parse_args(argv)
-    width, height = (int(s) for s in args.size.lower().split("x"))
+    try:
+        layouts = check_layouts([name.strip() for name in args.layouts.split(",") if name.strip()])
+        check_lights(args.lights)
+        _check_size(args.views, *args.size)
+        if args.gt_voxel is not None and not args.gt_voxel > 0:
+            raise ValueError(f"--gt-voxel must be > 0, got {args.gt_voxel}")
+    except ValueError as exc:
+        parser.error(str(exc))
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    render_scene(args.out, seed=args.seed, num_views=args.views, width=width, height=height)
+    width, height = args.size
+    render_scene(
+        args.out,
+        seed=args.seed,
+        num_views=args.views,
+        width=width,
+        height=height,
+        layouts=layouts,
+        lights=args.lights,
+        gt_voxel_mm=args.gt_voxel,
+    )
 
 
 if __name__ == "__main__":
