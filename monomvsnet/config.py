@@ -66,6 +66,11 @@ class ModelConfig:
     cvpe_layers: int = 4  # number of (self, cross) attention pairs
     cvpe_heads: int = 8
 
+    # --- Efficiency (results are identical) ------------------------------------------------
+    # Run the FPN decoder on this many images at a time (0 = all B*V at once). Its full-resolution
+    # 64-channel maps dominate peak memory: 1 keeps 832x1152 inference with 5 views near 2 GB.
+    fpn_decode_chunk: int = 0
+
     # --- Reference defects, correct behaviour by default ------------------------------------
     # Camera matrix fed to the CVPE camera encoder: "inverse" = inv(E) @ inv(K) (the authors' fix
     # f8a99d6); "legacy" = E @ inv(K scaled by the feature size), what the released checkpoints
@@ -138,6 +143,8 @@ class ModelConfig:
             raise ValueError(f"model.mono_align_top_p={self.mono_align_top_p} must be in (0, 1]")
         if self.use_cvpe and not self.use_attention:
             raise ValueError("model.use_cvpe=true needs model.use_attention=true (CVPE feeds the attention)")
+        if self.fpn_decode_chunk < 0:
+            raise ValueError(f"model.fpn_decode_chunk={self.fpn_decode_chunk} must be >= 0 (0 = all at once)")
         if self.cvpe_planes < 2:
             raise ValueError(f"model.cvpe_planes={self.cvpe_planes} must be >= 2")
 

@@ -104,12 +104,15 @@ def main(argv=None) -> dict:
     p.add_argument("--breakdown", action="store_true", help="per-module time split")
     p.add_argument("--train-step", action="store_true", help="also time forward+backward at batch 2")
     p.add_argument("--ndepths", default="8,8,4,4")
+    p.add_argument("--fpn-decode-chunk", type=int, default=0, help="ModelConfig.fpn_decode_chunk")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    cfg = ModelConfig(ndepths=tuple(int(d) for d in args.ndepths.split(",")))
+    cfg = ModelConfig(
+        ndepths=tuple(int(d) for d in args.ndepths.split(",")), fpn_decode_chunk=args.fpn_decode_chunk
+    )
     torch.manual_seed(0)
     model = MonoMVSNet(cfg).to(device).eval()
     timer = ModuleTimer(model, device) if args.breakdown else None
@@ -139,6 +142,7 @@ def main(argv=None) -> dict:
         "views": args.views,
         "dtype": args.dtype,
         "ndepths": args.ndepths,
+        "fpn_decode_chunk": args.fpn_decode_chunk,
         "seconds_per_view_median": statistics.median(times),
         "seconds_per_view_min": min(times),
         "seconds_per_view_max": max(times),

@@ -35,3 +35,18 @@ def test_fpn_in_place_decoder_equals_plain_top_down_path():
         plain = [fpn.out1(t3), fpn.out2(t2), fpn.out3(t1), fpn.out4(t0)]
         for a, b in zip(fpn.decode([c0, c1, c2, t3]), plain):
             assert torch.equal(a, b)
+
+
+def test_smish_in_place_path_matches_literal_formula():
+    """Without autograd, smish's in-place chain gives the literal formula's values (float32 rounding)."""
+    from monomvsnet.models.edge import smish
+
+    x = torch.randn(10000) * 20
+    literal = x * torch.tanh(torch.log(1 + torch.sigmoid(x)))
+    with torch.no_grad():
+        torch.testing.assert_close(smish(x), literal, rtol=2e-7, atol=1e-12)
+    x.requires_grad_(True)
+    y = smish(x)
+    y.sum().backward()
+    torch.testing.assert_close(y.detach(), literal, rtol=2e-7, atol=1e-12)
+    assert x.grad is not None

@@ -56,8 +56,19 @@ class FPN4(nn.Module):
         c2 = self.conv2(c1)
         return [c0, c1, c2, self.conv3(c2)]
 
-    def decode(self, enc: list[torch.Tensor]) -> list[torch.Tensor]:
-        """Stage features coarse to fine: ``[N,64,H/8,W/8], [N,32,H/4,W/4], [N,16,H/2,W/2], [N,8,H,W]``."""
+    def decode(self, enc: list[torch.Tensor], chunk: int = 0) -> list[torch.Tensor]:
+        """Stage features coarse to fine: ``[N,64,H/8,W/8], [N,32,H/4,W/4], [N,16,H/2,W/2], [N,8,H,W]``.
+
+        Args:
+            enc: the maps of :meth:`encode`.
+            chunk: decode this many images at a time (0 = all at once). The top-down path holds
+                64-channel maps at full resolution, the largest tensors of the network; chunking
+                bounds the peak memory by ``chunk`` images instead of N, with identical results.
+        """
+        n = enc[0].shape[0]
+        if 0 < chunk < n:
+            parts = [self.decode([e[i : i + chunk] for e in enc]) for i in range(0, n, chunk)]
+            return [torch.cat(level) for level in zip(*parts)]
         c0, c1, c2, t3 = enc
         # In-place sums onto the lateral outputs: the full-resolution 64-channel maps of all views
         # are the largest tensors of the network, so avoid a third copy of each (same values).

@@ -109,7 +109,7 @@ class Scratch(nn.Module):
         # The trailing Identity keeps the published indices (0 conv, 2 conv) of this Sequential.
         self.output_conv2 = nn.Sequential(
             nn.Conv2d(features // 2, 32, 3, padding=1),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),  # a full-resolution 32-channel map: no second copy
             nn.Conv2d(32, 1, 1),
             nn.ReLU(),
             nn.Identity(),

@@ -106,7 +106,8 @@ class MonoMVSNet(nn.Module):
             else:
                 coarse = torch.cat([coarse[:, :1] + mono_feat.unsqueeze(1), coarse[:, 1:]], dim=1)
             enc[3] = coarse.flatten(0, 1)
-        feats = [f.view(B, V, *f.shape[1:]) for f in self.feature.decode(enc)]  # per stage B,V,C,h,w
+        decoded = self.feature.decode(enc, cfg.fpn_decode_chunk)
+        feats = [f.view(B, V, *f.shape[1:]) for f in decoded]  # per stage B,V,C,h,w
         ref_feats = [f[:, 0] for f in feats]
         src_feats = [f[:, 1:] for f in feats]
 
