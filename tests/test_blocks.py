@@ -50,3 +50,14 @@ def test_smish_in_place_path_matches_literal_formula():
     y.sum().backward()
     torch.testing.assert_close(y.detach(), literal, rtol=2e-7, atol=1e-12)
     assert x.grad is not None
+
+
+def test_chunked_fpn_decoding_equals_all_at_once():
+    """decode(chunk=1 or 2) gives the same features as decoding all images in one batch."""
+    fpn = FPN4().eval()
+    with torch.no_grad():
+        enc = fpn.encode(torch.rand(5, 3, 64, 64))
+        whole = fpn.decode(enc)
+        for chunk in (1, 2):
+            for a, b in zip(fpn.decode(enc, chunk=chunk), whole):
+                torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
