@@ -1,0 +1,484 @@
+"""Tanks and Temples: leaderboard submission packager and offline evaluator for the training scenes.
+
+    python -m monomvsnet.eval.tanks package --input FUSED_DIR --split intermediate --out submission/ \\
+        [--logs /path/to/tankandtemples/intermediate]
+    python -m monomvsnet.eval.tanks evaluate --ply Barn.ply --gt-dir /path/to/trainingdata/Barn \\
+        --scene Barn [--log Barn.log] [--out-dir eval/Barn]
+
+**Submission.** The leaderboard takes, per scene of a group, ``<Scene>.ply`` (the fused cloud, in the frame
+of its cameras) and ``<Scene>.log`` (the camera trajectory). Pipelines on MVSNet's preprocessed cameras,
+like this one, submit the ``<Scene>.log`` that ships with that data (same cameras). ``package`` finds
+both files for every scene of the split (scene names from ``datasets/tnt/{split}.txt``; a file is taken
+from ``DIR/<Scene>.ext`` or ``DIR/<Scene>/<Scene>.ext``), checks that the PLY has vertices and the log
+parses, copies them into ``--out`` and writes ``md5_check.txt`` as the official ``upload_t2_results.py``
+does; run that script (with your credentials) inside ``--out``.
+
+**Evaluation** (port of the official ``python_toolbox/evaluation`` to ``open3d.pipelines.registration``).
+``--gt-dir`` holds the toolbox's files for the scene: ``<Scene>.ply`` (GT points), ``<Scene>.json`` (crop
+volume), ``<Scene>_trans.txt`` (reference COLMAP frame -> GT frame) and, with ``--log``,
+``<Scene>_COLMAP_SfM.log`` (and ``<Scene>_mapping_reference.txt`` for logs of more than 1600 frames).
+
+1. Initial alignment: with ``--log`` (the reconstruction's trajectory), a similarity fitted by RANSAC to
+   the camera centres of the log and of the reference COLMAP log mapped by ``_trans.txt`` (index-to-index
+   correspondences, 0.2 max distance, 6 points, point-to-point with scaling); without it the
+   reconstruction is taken to be in the reference COLMAP frame and ``_trans.txt`` is the alignment.
+2. Refinement, three rounds of point-to-point ICP with scaling on the cropped clouds: voxel tau with max
+   distance 80 tau, voxel tau/2 with 20 tau, then (at most 4 M points, uniform subsampling) 2 tau.
+3. Metric: reconstruction transformed, both clouds cropped and voxel-downsampled to tau/2; precision =
+   fraction of reconstruction points within tau of the GT, recall = fraction of GT points within tau of
+   the reconstruction, F = 2PR / (P + R).
+
+The toolbox calls ``ICPConvergenceCriteria(1e-6, max_itr)`` positionally, which in the open3d API (0.9,
+as today) sets ``relative_rmse = max_itr = 20`` and leaves ``max_iteration`` at 30: a round stops as soon
+as the inlier fraction changes by less than 1e-6, i.e. after an iteration or two in the first two rounds,
+where every point is an inlier. We pass those effective values by keyword (``--icp toolbox``, the
+default, so numbers match the toolbox's); ``--icp converged`` runs the 20 iterations per round it meant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import copy
+import hashlib
+import json
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from ..data.common import read_scan_list
+
+logger = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+SPLITS = ("intermediate", "advanced")
+# Distance threshold tau per training scene (toolbox config.py; GT units, metres).
+TRAINING_TAU = {
+    "Barn": 0.01,
+    "Caterpillar": 0.005,
+    "Church": 0.025,
+    "Courthouse": 0.025,
+    "Ignatius": 0.003,
+    "Meetingroom": 0.01,
+    "Truck": 0.005,
+}
+MAX_POINTS = 4_000_000  # the toolbox's MAX_POINT_NUMBER for the last ICP round
+FULL_VIDEO_FRAMES = 1600  # logs longer than this are full videos, mapped by _mapping_reference.txt
+PLOT_STRETCH = 5  # cumulative histograms run to 5 tau in steps of tau / 100
+ICP_CRITERIA = ("toolbox", "converged")
+
+
+class SubmissionError(FileNotFoundError):
+    """Files missing or unusable for a submission; the message lists every problem."""
+
+
+# ------------------------------------------------------------------------------------------ trajectory
+
+
+def read_trajectory(path: str | Path) -> list[tuple[list[int], np.ndarray]]:
+    """Read a ``.log`` trajectory: per camera a metadata line of 3 ints and a 4x4 camera-to-world pose.
+
+    Raises:
+        ValueError: naming the file and line for a malformed entry.
+    """
+    lines = [line for line in Path(path).read_text().splitlines() if line.strip()]
+    if not lines or len(lines) % 5:
+        raise ValueError(
+            f"{path}: expected 5 lines per camera (metadata + 4x4 pose), found {len(lines)} lines"
+        )
+    entries = []
+    for i in range(0, len(lines), 5):
+        try:
+            meta = [int(t) for t in lines[i].split()]
+            pose = np.array([[float(t) for t in lines[i + r].split()] for r in range(1, 5)])
+        except ValueError as exc:
+            raise ValueError(f"{path} lines {i + 1}-{i + 5}: not a trajectory entry ({exc})") from None
+        if len(meta) != 3 or pose.shape != (4, 4):
+            raise ValueError(f"{path} lines {i + 1}-{i + 5}: expected 3 ints then 4 rows of 4 numbers")
+        entries.append((meta, pose))
+    return entries
+
+
+def write_trajectory(
+    path: str | Path, poses: list[np.ndarray], metadata: list[list[int]] | None = None
+) -> None:
+    """Write camera-to-world 4x4 poses as a ``.log`` file (metadata ``i i 0`` by default)."""
+    metadata = metadata or [[i, i, 0] for i in range(len(poses))]
+    with open(path, "w") as f:
+        for meta, pose in zip(metadata, poses):
+            f.write(" ".join(str(int(m)) for m in meta) + "\n")
+            f.write("\n".join(" ".join(f"{v:.12f}" for v in row) for row in np.asarray(pose)) + "\n")
+
+
+def _centres(entries: list[tuple[list[int], np.ndarray]]) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.array([pose[:3, 3] for _, pose in entries])))
+
+
+def _read_mapping(path: Path) -> list[int]:
+    """Frame indices (1-based) of the sampled frames in a full-video log (``_mapping_reference.txt``)."""
+    lines = path.read_text().split("\n")
+    count = int(lines[0])
+    return [int(lines[3 + k].split()[1]) for k in range(count)]
+
+
+def trajectory_alignment(
+    log: list, reference_log: list, gt_trans: np.ndarray, mapping: Path | None = None
+) -> np.ndarray:
+    """4x4 similarity from the reconstruction's frame to the GT frame, by RANSAC on camera centres."""
+    if len(log) > FULL_VIDEO_FRAMES:
+        if mapping is None or not mapping.is_file():
+            raise FileNotFoundError(f"a log of {len(log)} frames needs the scene's _mapping_reference.txt")
+        log = [log[i - 1] for i in _read_mapping(mapping)]
+    if len(log) != len(reference_log):
+        raise ValueError(f"the log has {len(log)} cameras, the reference COLMAP log {len(reference_log)}")
+    target = _centres(reference_log).transform(gt_trans)
+    corres = o3d.utility.Vector2iVector(np.stack([np.arange(len(log))] * 2, axis=1).astype(np.int32))
+    reg = o3d.pipelines.registration
+    o3d.utility.random.seed(0)
+    result = reg.registration_ransac_based_on_correspondence(
+        _centres(log),
+        target,
+        corres,
+        0.2,
+        reg.TransformationEstimationPointToPoint(with_scaling=True),
+        6,
+        [],
+        criteria=reg.RANSACConvergenceCriteria(max_iteration=100000, confidence=0.999),
+    )
+    return np.asarray(result.transformation)
+
+
+# ------------------------------------------------------------------------------------------ evaluation
+
+
+def read_crop_volume(path: str | Path) -> o3d.visualization.SelectionPolygonVolume:
+    """The toolbox's crop volume JSON (``SelectionPolygonVolume``: axis, axis_min/max, bounding_polygon)."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"crop volume not found: {path}")
+    return o3d.visualization.read_selection_polygon_volume(str(path))
+
+
+def write_crop_volume(
+    path: str | Path, polygon: np.ndarray, axis_min: float, axis_max: float, axis: str = "Z"
+) -> None:
+    """Write a crop volume JSON that :func:`read_crop_volume` (and the toolbox) reads."""
+    data = {
+        "class_name": "SelectionPolygonVolume",
+        "orthogonal_axis": axis,
+        "axis_min": float(axis_min),
+        "axis_max": float(axis_max),
+        "bounding_polygon": np.asarray(polygon, dtype=float).tolist(),
+        "version_major": 1,
+        "version_minor": 0,
+    }
+    Path(path).write_text(json.dumps(data, indent=1))
+
+
+def crop_and_downsample(
+    pcd: o3d.geometry.PointCloud,
+    volume,
+    voxel: float | None = None,
+    trans: np.ndarray | None = None,
+) -> o3d.geometry.PointCloud:
+    """Transform, crop, then voxel-downsample (``voxel``) or cap at :data:`MAX_POINTS` (``voxel`` None)."""
+    pcd = copy.deepcopy(pcd)
+    if trans is not None:
+        pcd.transform(trans)
+    pcd = volume.crop_point_cloud(pcd)
+    if voxel is not None:
+        return pcd.voxel_down_sample(voxel)
+    if len(pcd.points) > MAX_POINTS:
+        return pcd.uniform_down_sample(int(round(len(pcd.points) / MAX_POINTS)))
+    return pcd
+
+
+def _icp(source, target, init, volume, voxel: float | None, threshold: float, max_itr: int, criteria: str):
+    reg = o3d.pipelines.registration
+    s = crop_and_downsample(source, volume, voxel, init)
+    t = crop_and_downsample(target, volume, voxel)
+    if criteria == "toolbox":  # ICPConvergenceCriteria(1e-6, max_itr) as the toolbox's open3d reads it
+        stop = reg.ICPConvergenceCriteria(
+            relative_fitness=1e-6, relative_rmse=float(max_itr), max_iteration=30
+        )
+    else:
+        stop = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=max_itr)
+    result = reg.registration_icp(
+        s, t, threshold, np.eye(4), reg.TransformationEstimationPointToPoint(with_scaling=True), stop
+    )
+    return np.asarray(result.transformation) @ init
+
+
+def refine_alignment(
+    pcd: o3d.geometry.PointCloud,
+    gt: o3d.geometry.PointCloud,
+    init: np.ndarray,
+    volume,
+    tau: float,
+    criteria: str = "toolbox",
+) -> np.ndarray:
+    """The toolbox's three ICP rounds (voxel tau / 80 tau, voxel tau/2 / 20 tau, <= 4 M points / 2 tau).
+
+    Args:
+        criteria: "toolbox" (what the official code effectively runs, see the module docstring: the
+            first two rounds, where every point is an inlier, stop after an iteration or two) or
+            "converged" (the 20 iterations per round the toolbox meant, to 1e-6 relative change).
+    """
+    if criteria not in ICP_CRITERIA:
+        raise ValueError(f"criteria must be one of {ICP_CRITERIA}, got {criteria!r}")
+    trans = _icp(pcd, gt, init, volume, tau, 80 * tau, 20, criteria)
+    trans = _icp(pcd, gt, trans, volume, tau / 2, 20 * tau, 20, criteria)
+    return _icp(pcd, gt, trans, volume, None, 2 * tau, 20, criteria)
+
+
+def precision_recall(
+    pcd: o3d.geometry.PointCloud, gt: o3d.geometry.PointCloud, trans: np.ndarray, volume, tau: float
+) -> dict:
+    """Precision, recall and F-score at ``tau`` after transforming, cropping and downsampling to tau/2.
+
+    Returns:
+        dict with ``precision``, ``recall``, ``fscore`` (fractions), ``tau``, the distances
+        ``d_precision`` (reconstruction to GT) and ``d_recall`` (GT to reconstruction) and the two
+        cropped clouds ``source`` and ``target``.
+    """
+    s = crop_and_downsample(pcd, volume, tau / 2, trans)
+    t = crop_and_downsample(gt, volume, tau / 2)
+    d1 = np.asarray(s.compute_point_cloud_distance(t))
+    d2 = np.asarray(t.compute_point_cloud_distance(s))
+    p = float((d1 < tau).mean()) if len(d1) and len(d2) else 0.0
+    r = float((d2 < tau).mean()) if len(d1) and len(d2) else 0.0
+    f = 2 * p * r / (p + r) if p + r > 0 else 0.0
+    return {"precision": p, "recall": r, "fscore": f, "tau": tau, "d_precision": d1, "d_recall": d2,
+            "source": s, "target": t}  # fmt: skip
+
+
+def hot_r(x: np.ndarray) -> np.ndarray:
+    """matplotlib's ``hot_r`` colour map (the toolbox's error colours) for x in [0, 1] -> [N, 3] RGB."""
+    x = 1.0 - np.clip(x, 0.0, 1.0)
+    r = np.interp(x, [0.0, 0.365079, 1.0], [0.0416, 1.0, 1.0])
+    g = np.interp(x, [0.0, 0.365079, 0.746032, 1.0], [0.0, 0.0, 1.0, 1.0])
+    b = np.interp(x, [0.0, 0.746032, 1.0], [0.0, 0.0, 1.0])
+    return np.stack([r, g, b], axis=1)
+
+
+def evaluate_scene(
+    ply: str | Path,
+    gt_dir: str | Path,
+    scene: str,
+    log: str | Path | None = None,
+    tau: float | None = None,
+    out_dir: str | Path | None = None,
+    icp_criteria: str = "toolbox",
+) -> dict:
+    """Align a reconstruction to the scene's GT and score it (module docstring).
+
+    Args:
+        ply: the reconstruction.
+        gt_dir: folder with the toolbox's files of ``scene``.
+        log: the reconstruction's trajectory; None: it is in the reference COLMAP frame.
+        tau: threshold; default the scene's entry of :data:`TRAINING_TAU`.
+        icp_criteria: see :func:`refine_alignment`.
+        out_dir: if given, write ``{scene}.precision.ply`` / ``.recall.ply`` (errors coloured, clipped at
+            3 tau), the cumulative histograms ``{scene}.precision.txt`` / ``.recall.txt`` and
+            ``{scene}.json`` with the numbers and the final alignment.
+
+    Returns:
+        dict with ``scene``, ``tau``, ``precision``, ``recall``, ``fscore``, ``alignment`` (4x4 list).
+    """
+    gt_dir = Path(gt_dir)
+    if tau is None:
+        if scene not in TRAINING_TAU:
+            raise ValueError(
+                f"no tau for scene {scene!r} (training scenes: {sorted(TRAINING_TAU)}); pass tau"
+            )
+        tau = TRAINING_TAU[scene]
+    files = {
+        "gt": gt_dir / f"{scene}.ply",
+        "crop": gt_dir / f"{scene}.json",
+        "trans": gt_dir / f"{scene}_trans.txt",
+    }
+    if log is not None:
+        files["reference_log"] = gt_dir / f"{scene}_COLMAP_SfM.log"
+    missing = [str(p) for p in [Path(ply), *files.values()] if not p.is_file()]
+    if missing:
+        raise FileNotFoundError(f"evaluation of {scene}: missing file(s) {missing}")
+    pcd = o3d.io.read_point_cloud(str(ply))
+    gt = o3d.io.read_point_cloud(str(files["gt"]))
+    if not len(pcd.points) or not len(gt.points):
+        raise ValueError(f"empty point cloud: {ply if not len(pcd.points) else files['gt']}")
+    gt_trans = np.loadtxt(files["trans"]).reshape(4, 4)
+    volume = read_crop_volume(files["crop"])
+    if log is None:
+        init = gt_trans
+    else:
+        mapping = gt_dir / f"{scene}_mapping_reference.txt"
+        init = trajectory_alignment(
+            read_trajectory(log), read_trajectory(files["reference_log"]), gt_trans, mapping
+        )
+    trans = refine_alignment(pcd, gt, init, volume, tau, icp_criteria)
+    result = precision_recall(pcd, gt, trans, volume, tau)
+    summary = {k: result[k] for k in ("precision", "recall", "fscore", "tau")}
+    summary.update(scene=scene, alignment=trans.tolist(), initial_alignment=np.asarray(init).tolist())
+    if out_dir is not None:
+        _write_outputs(Path(out_dir), scene, result, summary)
+    return summary
+
+
+def _write_outputs(out: Path, scene: str, result: dict, summary: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    tau = result["tau"]
+    bins = np.arange(0, tau * PLOT_STRETCH, tau / 100)
+    for name, cloud, d in (
+        ("precision", result["source"], result["d_precision"]),
+        ("recall", result["target"], result["d_recall"]),
+    ):
+        cloud = copy.deepcopy(cloud)
+        cloud.colors = o3d.utility.Vector3dVector(hot_r(d / (3 * tau)))
+        o3d.io.write_point_cloud(str(out / f"{scene}.{name}.ply"), cloud)
+        hist, _ = np.histogram(d, bins)
+        np.savetxt(out / f"{scene}.{name}.txt", np.cumsum(hist) / max(len(d), 1))
+    (out / f"{scene}.json").write_text(json.dumps(summary, indent=2))
+
+
+# ------------------------------------------------------------------------------------------ submission
+
+
+def split_scenes(split: str) -> list[str]:
+    """Scene names of a split, from ``datasets/tnt/{split}.txt``."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    return read_scan_list(REPO_ROOT / "datasets" / "tnt" / f"{split}.txt")
+
+
+def _find(folder: Path, scene: str, suffix: str) -> Path | None:
+    for path in (folder / f"{scene}{suffix}", folder / scene / f"{scene}{suffix}"):
+        if path.is_file():
+            return path
+    return None
+
+
+def _ply_vertex_count(path: Path) -> int:
+    """Vertex count from a PLY header (0 if the header is not a PLY header)."""
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            return 0
+        for raw in f:
+            line = raw.decode("ascii", "replace").split()
+            if line[:2] == ["element", "vertex"] and len(line) == 3:
+                return int(line[2])
+            if line[:1] == ["end_header"]:
+                break
+    return 0
+
+
+def md5_base64(path: Path) -> str:
+    """base64 of the file's MD5 digest (``upload_t2_results.py``'s ``md5_check.txt`` entries)."""
+    digest = hashlib.md5()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return base64.b64encode(digest.digest()).decode("ascii")
+
+
+def package_submission(
+    input_dir: str | Path, split: str, out_dir: str | Path, logs_dir: str | Path | None = None
+) -> list[Path]:
+    """Collect ``<Scene>.ply`` and ``<Scene>.log`` of every scene of ``split`` into ``out_dir``.
+
+    Args:
+        input_dir: fused clouds (and logs, unless ``logs_dir`` is given).
+        logs_dir: where the ``<Scene>.log`` files are (e.g. the preprocessed data's split folder).
+
+    Returns:
+        The files written, ``md5_check.txt`` last.
+
+    Raises:
+        SubmissionError: listing every missing or unusable file (nothing is written then).
+    """
+    input_dir, out_dir = Path(input_dir), Path(out_dir)
+    logs = Path(logs_dir) if logs_dir is not None else input_dir
+    problems, pairs = [], []
+    for scene in split_scenes(split):
+        ply, log = _find(input_dir, scene, ".ply"), _find(logs, scene, ".log")
+        if ply is None:
+            problems.append(f"{scene}.ply: not in {input_dir} (nor {input_dir / scene})")
+        elif _ply_vertex_count(ply) <= 0:
+            problems.append(f"{ply}: not a PLY file with vertices")
+        if log is None:
+            problems.append(f"{scene}.log: not in {logs} (nor {logs / scene})")
+        else:
+            try:
+                read_trajectory(log)
+            except ValueError as exc:
+                problems.append(str(exc))
+        pairs.append((scene, ply, log))
+    if problems:
+        raise SubmissionError(f"cannot package the {split} submission:\n  " + "\n  ".join(problems))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for scene, ply, log in pairs:
+        for src, suffix in ((ply, ".ply"), (log, ".log")):
+            dst = out_dir / f"{scene}{suffix}"
+            if src.resolve() != dst.resolve():
+                shutil.copyfile(src, dst)
+            written.append(dst)
+    # As upload_t2_results.py: every scene of both groups, an empty digest for a file not present.
+    lines = []
+    for scene in sorted(split_scenes("intermediate") + split_scenes("advanced")):
+        for suffix in (".ply", ".log"):
+            path = out_dir / f"{scene}{suffix}"
+            lines.append(f"{scene}{suffix}###{md5_base64(path) if path.is_file() else ''}")
+    (out_dir / "md5_check.txt").write_text("\n".join(lines) + "\n")
+    written.append(out_dir / "md5_check.txt")
+    logger.info("%s submission (%d scenes) in %s", split, len(pairs), out_dir)
+    return written
+
+
+# ------------------------------------------------------------------------------------------ CLI
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m monomvsnet.eval.tanks", description=__doc__.splitlines()[0]
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    pack = sub.add_parser("package", help="assemble a leaderboard submission folder")
+    pack.add_argument("--input", required=True, help="folder with <Scene>.ply (and <Scene>.log)")
+    pack.add_argument("--split", required=True, choices=SPLITS)
+    pack.add_argument("--out", required=True, help="submission folder to write")
+    pack.add_argument("--logs", default=None, help="folder with the <Scene>.log files (default: --input)")
+    ev = sub.add_parser("evaluate", help="score a reconstruction of a training scene")
+    ev.add_argument("--ply", required=True)
+    ev.add_argument("--gt-dir", required=True, help="folder with <Scene>.ply, .json, _trans.txt, ...")
+    ev.add_argument("--scene", required=True)
+    ev.add_argument("--log", default=None, help="trajectory of the reconstruction (default: reference frame)")
+    ev.add_argument("--tau", type=float, default=None, help="threshold (default: the scene's)")
+    ev.add_argument("--out-dir", default=None, help="write coloured error clouds, histograms and a json")
+    ev.add_argument("--icp", default="toolbox", choices=ICP_CRITERIA, help="ICP stopping rule (see the docs)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    try:
+        if args.command == "package":
+            for path in package_submission(args.input, args.split, args.out, args.logs):
+                logger.info("  %s", path)
+        else:
+            r = evaluate_scene(args.ply, args.gt_dir, args.scene, args.log, args.tau, args.out_dir, args.icp)
+            logger.info(
+                "%s (tau %.4g): precision %.2f %%, recall %.2f %%, F-score %.2f %%",
+                r["scene"],
+                r["tau"],
+                100 * r["precision"],
+                100 * r["recall"],
+                100 * r["fscore"],
+            )
+    except (FileNotFoundError, ValueError) as exc:
+        logger.error("%s", exc)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
