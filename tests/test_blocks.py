@@ -61,3 +61,11 @@ def test_chunked_fpn_decoding_equals_all_at_once():
         for chunk in (1, 2):
             for a, b in zip(fpn.decode(enc, chunk=chunk), whole):
                 torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_regularizer_runs_under_bf16_autocast():
+    """The readout keeps working when autocast hands it lower-precision activations."""
+    reg = CostRegularizer(4).eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = reg(torch.randn(1, 4, 4, 16, 16))
+    assert out.shape == (1, 4, 16, 16) and torch.isfinite(out.float()).all()

@@ -61,4 +61,4 @@ class CostRegularizer(nn.Module):
         x = c0 + self.conv11(x)
         # prob_conv is a 1x1x1 conv to one channel: a weighted channel sum, which tensordot computes
         # without the slow CPU conv3d path (same maths; the module stays for the checkpoint).
-        return torch.tensordot(self.prob_conv.weight.flatten(), x, dims=([0], [1]))
+        return torch.tensordot(self.prob_conv.weight.flatten().to(x.dtype), x, dims=([0], [1]))

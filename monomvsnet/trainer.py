@@ -1,0 +1,562 @@
+"""One dataset-agnostic trainer: epochs of steps, DDP through torchrun, AMP, TensorBoard, exact resume.
+
+    python train.py --config configs/dtu.yaml data.train.fields.root=/path/to/dtu_training ...
+    torchrun --nproc_per_node=4 train.py --config configs/dtu.yaml ...
+    python train.py --resume outputs/train/dtu
+
+:class:`Trainer` knows no MVS: it calls ``model(**batch[k] for k in model_inputs)``, logs every scalar
+of ``loss_fn(pred, batch)`` (``"total"`` is minimised) and of ``metrics_fn``, and the images of
+``visuals_fn``. :func:`build_trainer` wires the MVS pieces (model, loss, metrics, datasets) from a
+:class:`~monomvsnet.run_config.RunConfig`.
+
+Randomness: the model is initialised from ``train.seed`` on every rank (DDP also broadcasts rank 0's
+weights); everything else draws from per-rank streams derived from ``(train.seed, rank, stream)``:
+the global torch/NumPy/Python RNGs, the loss's ``torch.Generator`` (RC pair sampling) and the
+DataLoader's generator. The data order is a permutation of ``(train.seed, epoch)`` split over the ranks
+(DistributedSampler's), and a dataset sample depends on ``(its seed, epoch, index)`` only.
+
+Exact resume: a checkpoint holds model, optimizer, scheduler, scaler, epoch, step, the position in the
+epoch, the best validation value, every rank's RNG states and the resolved config. ``--resume RUN_DIR``
+rebuilds everything from ``RUN_DIR/config.yaml``, skips the consumed part of the epoch's permutation
+(without loading it) and restores the RNGs, so the following steps are those of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import logging
+import math
+import re
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from functools import partial
+from pathlib import Path
+
+import torch
+import torch.distributed as tdist
+from torch.nn.parallel import DistributedDataParallel
+from torch.optim.lr_scheduler import LambdaLR
+from torch.utils.data import DataLoader, Dataset
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
+
+from .checkpoint import atomic_torch_save, read_checkpoint
+from .config_io import ConfigError, save_yaml, to_dict
+from .data.registry import DATASETS
+from .distributed import (
+    STREAM_LOADER,
+    STREAM_LOSS,
+    STREAM_VAL,
+    DistInfo,
+    ShardSampler,
+    capture_rng_state,
+    derive_seed,
+    gather_objects,
+    init_distributed,
+    mean_over_ranks,
+    restore_rng_state,
+    seed_process,
+)
+from .losses import MonoMVSLoss
+from .metrics import mvs_metrics, mvs_visuals
+from .models.monomvsnet import MonoMVSNet
+from .models.weights import check_and_load_state_dict, load_torch_file
+from .run_config import RunConfig, check_run_config, dataset_config, load_run_config
+
+logger = logging.getLogger(__name__)
+
+MODEL_INPUTS = ("images", "intrinsics", "extrinsics", "depth_range", "edge_images")
+_CHECKPOINT = re.compile(r"^step_(\d+)\.pt$")
+
+
+def warmup_multistep(
+    steps_per_epoch: int, milestones: Sequence[int], gamma: float, warmup_iters: int, warmup_factor: float
+) -> Callable[[int], float]:
+    """LR factor of iteration ``it`` (facts §3): linear warm-up from ``warmup_factor`` to 1 over
+    ``warmup_iters`` iterations, times ``gamma`` per milestone epoch reached (``it >= epoch x steps``)."""
+    steps = [m * steps_per_epoch for m in milestones]
+
+    def factor(it: int) -> float:
+        alpha = it / warmup_iters if it < warmup_iters else 1.0
+        return (warmup_factor * (1.0 - alpha) + alpha) * gamma ** bisect.bisect_right(steps, it)
+
+    return factor
+
+
+def to_device(x, device: torch.device):
+    """Tensors of a (nested) batch moved to ``device``; other values as they are."""
+    if isinstance(x, torch.Tensor):
+        return x.to(device, non_blocking=True)
+    if isinstance(x, dict):
+        return {k: to_device(v, device) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(to_device(v, device) for v in x)
+    return x
+
+
+def _scalars(d: dict) -> dict[str, torch.Tensor]:
+    return {k: v.detach().float() for k, v in d.items() if isinstance(v, torch.Tensor) and v.numel() == 1}
+
+
+class Trainer:
+    """Epoch/step loop with DDP, AMP, gradient clipping, a NaN guard, TensorBoard and checkpoints.
+
+    Args:
+        cfg: the run configuration (``train``, ``log`` and ``data.num_workers`` are used here).
+        model: the initialised network; its ``requires_grad`` parameters are trained, and every one of
+            them must receive a gradient (DDP runs without ``find_unused_parameters``).
+        loss_fn: ``(pred, batch) -> dict`` whose ``"total"`` is minimised; its ``generator``
+            attribute, if any, is checkpointed and reseeded for each validation.
+        train_set, val_set: map-style datasets of dict samples; ``set_epoch(e)`` is called if present.
+        metrics_fn: ``(pred, batch) -> dict`` of further scalars to log.
+        visuals_fn: ``(pred, batch) -> {name: [C, H, W] in [0, 1]}`` images to log.
+        model_inputs: batch keys passed to the model as keyword arguments.
+        dist: this process's place in the process group.
+    """
+
+    def __init__(
+        self,
+        cfg: RunConfig,
+        model: torch.nn.Module,
+        loss_fn: Callable[[dict, dict], dict],
+        train_set: Dataset,
+        val_set: Dataset | None = None,
+        metrics_fn: Callable[[dict, dict], dict] | None = None,
+        visuals_fn: Callable[[dict, dict], dict] | None = None,
+        model_inputs: Sequence[str] = MODEL_INPUTS,
+        dist: DistInfo | None = None,
+    ) -> None:
+        self.cfg, t = cfg, cfg.train
+        self.dist = dist = dist or DistInfo()
+        self.device = dist.device
+        self.model = model.to(self.device)
+        self.loss_fn, self.metrics_fn, self.visuals_fn = loss_fn, metrics_fn, visuals_fn
+        self.model_inputs = tuple(model_inputs)
+        self.train_set, self.val_set = train_set, val_set
+        self.named_params = [(n, p) for n, p in self.model.named_parameters() if p.requires_grad]
+        self.params = [p for _, p in self.named_params]
+        self.optimizer = torch.optim.Adam(self.params, t.lr, betas=t.betas, weight_decay=t.weight_decay)
+        ids = [dist.local_rank] if self.device.type == "cuda" else None
+        self.net = (
+            DistributedDataParallel(self.model, ids, find_unused_parameters=False)
+            if dist.enabled
+            else self.model
+        )
+
+        amp = t.amp
+        if amp != "none" and self.device.type != "cuda":
+            logger.warning("train.amp=%s needs CUDA; training on %s in float32", amp, self.device)
+            amp = "none"
+        self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=amp == "fp16")
+
+        bs, workers = t.batch_size, cfg.data.num_workers
+        self.sampler = ShardSampler(train_set, dist.world_size, dist.rank, t.seed)
+        self.steps_per_epoch = len(self.sampler) // bs
+        if self.steps_per_epoch == 0:
+            raise ConfigError(
+                f"train.batch_size={bs}: {len(train_set)} training samples give {len(self.sampler)} per "
+                f"process ({dist.world_size} processes), less than one batch"
+            )
+        if val_set is not None and len(val_set) < dist.world_size:
+            raise ConfigError(f"data.val: {len(val_set)} samples, fewer than the {dist.world_size} processes")
+        self.loader_generator = torch.Generator()
+        loader = partial(DataLoader, num_workers=workers, pin_memory=self.device.type == "cuda")
+        self.train_loader = loader(
+            train_set, bs, sampler=self.sampler, drop_last=True, generator=self.loader_generator
+        )
+        self.val_loader = None
+        if val_set is not None:
+            shard = list(range(dist.rank, len(val_set), dist.world_size))  # no padding: exact means
+            self.val_loader = loader(val_set, bs, sampler=shard, generator=self.loader_generator)
+        factor = warmup_multistep(
+            self.steps_per_epoch, t.milestones, t.lr_gamma, t.warmup_iters, t.warmup_factor
+        )
+        self.scheduler = LambdaLR(self.optimizer, factor)
+
+        self.epoch = self.step = self.step_in_epoch = self.nonfinite_run = 0
+        self.best: float | None = None
+        self.history: list[dict[str, float]] = []  # one record per step of this process
+        self._grads_checked = False
+        self._tic, self._tic_step = time.perf_counter(), 0
+        self.run_dir = Path(cfg.log.run_dir)
+        self.writer = None
+        if dist.is_main:
+            (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+            save_yaml(cfg, self.run_dir / "config.yaml")
+            self.writer = SummaryWriter(str(self.run_dir / "tb"))
+            if t.random_backbones:
+                self.writer.add_text("warnings/random_backbones", RANDOM_BACKBONES_WARNING, 0)
+        self._seed()
+
+    # ------------------------------------------------------------------ randomness
+    def _generators(self) -> dict[str, torch.Generator]:
+        gens = {"loader": self.loader_generator}
+        if getattr(self.loss_fn, "generator", None) is not None:
+            gens["loss"] = self.loss_fn.generator
+        return gens
+
+    def _seed(self) -> None:
+        streams = {"loader": STREAM_LOADER, "loss": STREAM_LOSS}
+        gens = {k: (g, streams[k]) for k, g in self._generators().items()}
+        seed_process(self.cfg.train.seed, self.dist.rank, gens)
+
+    # ------------------------------------------------------------------ loop
+    def fit(self) -> list[dict[str, float]]:
+        """Train until ``train.epochs`` (or ``train.max_steps``); returns this process's step records."""
+        t = self.cfg.train
+        max_steps = t.max_steps if t.max_steps is not None else math.inf
+        trained, total = sum(p.numel() for p in self.params), sum(p.numel() for p in self.model.parameters())
+        world = f"{self.dist.world_size} x {self.device}"
+        batch = f"{t.batch_size} x {self.dist.world_size} samples"
+        logger.info(
+            "training %d of %d parameters on %s: %d steps/epoch of %s, amp %s",
+            *(trained, total, world, self.steps_per_epoch, batch, self.amp_dtype or "off"),
+        )
+        while self.epoch < t.epochs and self.step < max_steps:
+            self._run_epoch(max_steps)
+        if self.writer is not None:
+            self.writer.flush()
+        return self.history
+
+    def _run_epoch(self, max_steps: float) -> None:
+        cfg, bs = self.cfg, self.cfg.train.batch_size
+        if hasattr(self.train_set, "set_epoch"):
+            self.train_set.set_epoch(self.epoch)
+        self.sampler.set_epoch(self.epoch, start=self.step_in_epoch * bs)
+        self.net.train()
+        show = self.dist.is_main and cfg.log.progress
+        desc = f"epoch {self.epoch + 1}/{cfg.train.epochs}"
+        bar = tqdm(total=self.steps_per_epoch, initial=self.step_in_epoch, desc=desc, disable=not show)
+        with logging_redirect_tqdm():  # log lines above the bar, not through it
+            self._run_steps(bar, max_steps)
+        bar.close()
+
+    def _run_steps(self, bar: tqdm, max_steps: float) -> None:
+        cfg = self.cfg
+        for batch in self.train_loader:
+            record = self.train_step(batch)
+            bar.update(1)
+            bar.set_postfix(loss=f"{record['total']:.4f}", lr=f"{record['lr']:.2e}")
+            epoch_done = self.step_in_epoch == self.steps_per_epoch
+            improved = False
+            if epoch_done:
+                self.epoch, self.step_in_epoch = self.epoch + 1, 0
+                improved = self._update_best(self.validate())
+            stop = self.step >= max_steps
+            every = cfg.log.checkpoint_every
+            if epoch_done or stop or (every and self.step % every == 0):
+                self.save_checkpoint(improved)
+            if epoch_done or stop:
+                break
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, self.amp_dtype, enabled=self.amp_dtype is not None)
+
+    def _forward(self, net: torch.nn.Module, batch: dict) -> dict:
+        return net(**{k: batch[k] for k in self.model_inputs if k in batch})
+
+    def train_step(self, batch: dict) -> dict[str, float]:
+        """One optimiser step (skipped when the loss or gradient is not finite); returns its record."""
+        t = self.cfg.train
+        batch = to_device(batch, self.device)
+        lr = self.optimizer.param_groups[0]["lr"]
+        with self._autocast():
+            pred = self._forward(self.net, batch)
+            losses = self.loss_fn(pred, batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(losses["total"]).backward()
+        if not self._grads_checked:
+            self._check_every_parameter_has_grad()
+        self.scaler.unscale_(self.optimizer)
+        norm = torch.nn.utils.clip_grad_norm_(self.params, t.grad_clip if t.grad_clip > 0 else math.inf)
+        # fp16: the GradScaler itself skips steps with overflowing gradients and lowers its scale.
+        finite = torch.isfinite(losses["total"].detach()) & (torch.isfinite(norm) | self.scaler.is_enabled())
+        if self.dist.enabled:  # all ranks must take the same decision
+            finite = finite.to(torch.int32)
+            tdist.all_reduce(finite, op=tdist.ReduceOp.MIN)
+        ok = bool(finite)
+        if ok:
+            self.scaler.step(self.optimizer)
+        self.scaler.update()
+        with warnings.catch_warnings():  # the schedule counts iterations, skipped or not
+            warnings.filterwarnings("ignore", "Detected call of `lr_scheduler.step")
+            self.scheduler.step()
+        self.step, self.step_in_epoch = self.step + 1, self.step_in_epoch + 1
+
+        values = _scalars(losses)
+        record = dict(zip(values, torch.stack(list(values.values())).tolist()))
+        record.update(step=self.step, lr=lr, grad_norm=float(norm))
+        self.history.append(record)
+        self._guard(ok, record)
+        if self.step % self.cfg.log.summary_every == 0:
+            with torch.no_grad():
+                values.update(_scalars(self.metrics_fn(pred, batch)) if self.metrics_fn else {})
+            self._log_scalars("train", mean_over_ranks(values, self.dist), lr=lr, grad_norm=float(norm))
+        every = self.cfg.log.image_every
+        if every and self.step % every == 0:
+            self._log_images("train", pred, batch)
+        return record
+
+    def _check_every_parameter_has_grad(self) -> None:
+        self._grads_checked = True
+        unused = [n for n, p in self.named_params if p.grad is None]
+        if unused:
+            raise RuntimeError(
+                f"{len(unused)} trainable parameter tensors got no gradient in the first step, e.g. "
+                f"{unused[:8]}. DDP runs without find_unused_parameters: a configuration that leaves "
+                "parameters unused must freeze them (requires_grad_(False)) or not build them."
+            )
+
+    def _guard(self, ok: bool, record: dict) -> None:
+        if ok:
+            self.nonfinite_run = 0
+            return
+        self.nonfinite_run += 1
+        limit = self.cfg.train.max_nonfinite_steps
+        logger.warning(
+            "step %d: non-finite loss %s or gradient norm %s; step skipped (%d in a row, limit %d)",
+            *(self.step, record["total"], record["grad_norm"], self.nonfinite_run, limit),
+        )
+        if self.writer is not None:
+            self.writer.add_scalar("train/skipped_step", 1.0, self.step)
+        if self.nonfinite_run >= limit:
+            raise FloatingPointError(
+                f"{limit} consecutive steps with a non-finite loss or gradient (last: step {self.step}); "
+                f"stopping. The last checkpoint in {self.run_dir / 'checkpoints'} is from before them."
+            )
+
+    # ------------------------------------------------------------------ validation and logging
+    @torch.no_grad()
+    def validate(self) -> dict[str, float] | None:
+        """Mean losses and metrics over the validation set (all ranks), logged under ``val/``."""
+        if self.val_loader is None:
+            return None
+        if self.dist.enabled:  # evaluate the weights that are saved: rank 0's BN statistics
+            for buf in self.model.buffers():
+                tdist.broadcast(buf, 0)
+        gen = getattr(self.loss_fn, "generator", None)
+        saved = gen.get_state() if gen is not None else None
+        if gen is not None:
+            gen.manual_seed(derive_seed(self.cfg.train.seed, self.dist.rank, STREAM_VAL))
+        self.model.eval()
+        sums: dict[str, float] = {}
+        counts: dict[str, int] = {}
+        try:
+            for i, batch in enumerate(self.val_loader):
+                batch = to_device(batch, self.device)
+                with self._autocast():
+                    pred = self._forward(self.model, batch)
+                    values = _scalars(self.loss_fn(pred, batch))
+                values.update(_scalars(self.metrics_fn(pred, batch)) if self.metrics_fn else {})
+                n = len(batch[self.model_inputs[0]])
+                for k, v in zip(values, torch.stack(list(values.values())).tolist()):
+                    ok = math.isfinite(v)
+                    sums[k] = sums.get(k, 0.0) + (v * n if ok else 0.0)
+                    counts[k] = counts.get(k, 0) + (n if ok else 0)
+                if i == 0:
+                    self._log_images("val", pred, batch)
+        finally:
+            if gen is not None:
+                gen.set_state(saved)
+            self.net.train()
+        keys = sorted(sums)
+        totals = torch.tensor([sums[k] for k in keys] + [counts[k] for k in keys], dtype=torch.float64)
+        if self.dist.enabled:
+            totals = totals.to(self.device)
+            tdist.all_reduce(totals)
+        totals = totals.tolist()
+        means = {k: totals[i] / c if (c := totals[len(keys) + i]) else math.nan for i, k in enumerate(keys)}
+        self._log_scalars("val", means)
+        logger.info(
+            "validation after epoch %d: %s", self.epoch, ", ".join(f"{k} {v:.4g}" for k, v in means.items())
+        )
+        return means
+
+    def _log_scalars(self, split: str, values: dict[str, float], **extra: float) -> None:
+        if self.writer is None:
+            return
+        for k, v in {**values, **extra}.items():
+            self.writer.add_scalar(f"{split}/{k}", v, self.step)
+        if split == "train":
+            now = time.perf_counter()
+            rate = (self.step - self._tic_step) * self.cfg.train.batch_size * self.dist.world_size
+            self.writer.add_scalar("train/samples_per_second", rate / max(now - self._tic, 1e-9), self.step)
+            self._tic, self._tic_step = now, self.step
+
+    def _log_images(self, split: str, pred: dict, batch: dict) -> None:
+        if self.writer is None or self.visuals_fn is None:
+            return
+        for name, image in self.visuals_fn(pred, batch).items():
+            self.writer.add_image(f"{split}/{name}", image.detach().float().cpu(), self.step)
+
+    # ------------------------------------------------------------------ checkpoints
+    def _update_best(self, val: dict[str, float] | None) -> bool:
+        key, mode = self.cfg.log.best_metric, self.cfg.log.best_mode
+        value = None if val is None else val.get(key)
+        if value is None or not math.isfinite(value):
+            return False
+        if self.best is None or (value < self.best if mode == "min" else value > self.best):
+            self.best = value
+            return True
+        return False
+
+    def state_dict(self) -> dict:
+        """The full training state (a collective call under DDP: every rank's RNG states are gathered)."""
+        rngs = gather_objects(capture_rng_state(self._generators(), self.device), self.dist)
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "epoch": self.epoch,
+            "step": self.step,
+            "step_in_epoch": self.step_in_epoch,
+            "best": self.best,
+            "world_size": self.dist.world_size,
+            "rng": rngs,
+            "config": to_dict(self.cfg),
+        }
+
+    def load_state_dict(self, state: dict, source: str = "checkpoint") -> None:
+        """Continue from :meth:`state_dict` (RNG states last, so nothing after this draws before training)."""
+        check_and_load_state_dict(self.model, state["model"], source)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if state["scaler"]:
+            self.scaler.load_state_dict(state["scaler"])
+        self.epoch, self.step, self.step_in_epoch = state["epoch"], state["step"], state["step_in_epoch"]
+        self.best = state["best"]
+        if state["world_size"] == self.dist.world_size:
+            restore_rng_state(state["rng"][self.dist.rank], self._generators(), self.device)
+        else:
+            logger.warning(
+                "%s was written by %d processes, this run has %d: the data order and random streams "
+                "continue differently from the original run",
+                *(source, state["world_size"], self.dist.world_size),
+            )
+        logger.info("resumed from %s at epoch %d, step %d", source, self.epoch, self.step)
+
+    def save_checkpoint(self, best: bool = False) -> Path:
+        """Write ``checkpoints/step_{step:08d}.pt`` (and ``best.pt``) on rank 0; keep the last N."""
+        state = self.state_dict()
+        folder = self.run_dir / "checkpoints"
+        path = folder / f"step_{self.step:08d}.pt"
+        if self.dist.is_main:
+            atomic_torch_save(state, path)
+            if best:
+                atomic_torch_save(state, folder / "best.pt")
+            for old in list_checkpoints(self.run_dir)[: -self.cfg.log.keep_last]:
+                old.unlink()
+            logger.info("saved %s%s", path, " (best)" if best else "")
+        return path
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def list_checkpoints(run_dir: str | Path) -> list[Path]:
+    """The step checkpoints of a run folder, oldest first."""
+    folder = Path(run_dir) / "checkpoints"
+    found = [(int(m.group(1)), p) for p in folder.glob("step_*.pt") if (m := _CHECKPOINT.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+RANDOM_BACKBONES_WARNING = (
+    "train.random_backbones=true: Depth Anything V2 and TEED have RANDOM frozen weights. The monocular "
+    "features, the monocular depth prior, the edge mask and the RC loss are meaningless; use this for "
+    "tests and the CPU demo only."
+)
+
+
+# ---------------------------------------------------------------------------- wiring the MVS pieces
+def build_datasets(cfg: RunConfig) -> tuple[Dataset, Dataset | None]:
+    """The train and (if configured) validation loaders; a loader's complaint names its config key."""
+    out = []
+    for split in ("train", "val"):
+        if split == "val" and cfg.data.val is None:
+            out.append(None)
+            continue
+        name, ds_cfg = dataset_config(cfg.data, split)
+        try:
+            out.append(DATASETS[name](ds_cfg))
+        except (ValueError, OSError) as exc:
+            key = "num_views" if re.search(r"num_views|source", str(exc)) else ""
+            raise ConfigError(f"data.{split}.fields{'.' + key if key else ''} ({name}): {exc}") from exc
+    return out[0], out[1]
+
+
+def build_model(cfg: RunConfig, resuming: bool = False) -> MonoMVSNet:
+    """The network, initialised from ``train.seed`` (same on every rank), ``init_from`` and the weights."""
+    t = cfg.train
+    torch.manual_seed(t.seed)
+    model = MonoMVSNet(cfg.model)
+    if resuming:  # the run's checkpoint holds every weight
+        return model
+    if t.init_from:
+        state, _ = read_checkpoint(t.init_from)
+        check_and_load_state_dict(model, state, t.init_from)
+    if t.mono_weights and model.mono is not None:
+        model.load_mono_weights(t.mono_weights)
+    if t.edge_weights and model.edge is not None:
+        model.load_edge_weights(t.edge_weights)
+    if t.random_backbones:
+        logger.warning(RANDOM_BACKBONES_WARNING)
+    return model
+
+
+def build_trainer(
+    cfg: RunConfig, checkpoint: str | Path | None = None, dist: DistInfo | None = None
+) -> Trainer:
+    """Process group, datasets, model, loss and :class:`Trainer`; resumed from ``checkpoint`` if given."""
+    dist = dist or init_distributed(cfg.train.device)
+    train_set, val_set = build_datasets(cfg)
+    model = build_model(cfg, resuming=checkpoint is not None)
+    loss = MonoMVSLoss(cfg.loss, generator=torch.Generator(device=dist.device))
+    visuals = partial(mvs_visuals, error_max=cfg.log.error_vis_max)
+    trainer = Trainer(cfg, model, loss, train_set, val_set, mvs_metrics, visuals, MODEL_INPUTS, dist)
+    if checkpoint is not None:
+        trainer.load_state_dict(load_torch_file(checkpoint), str(checkpoint))
+    return trainer
+
+
+def prepare(argv: Sequence[str] | None = None) -> tuple[RunConfig, Path | None]:
+    """Parse the command line, merge and check the configuration (nothing is built or written yet)."""
+    parser = argparse.ArgumentParser(prog="train.py", description="Train MonoMVSNet.")
+    parser.add_argument("--config", help="YAML file of overrides of the defaults (configs/*.yaml)")
+    parser.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR exactly")
+    parser.add_argument(
+        "overrides", nargs="*", metavar="KEY=VALUE", help="dotted overrides, e.g. train.lr=5e-4"
+    )
+    args = parser.parse_args(argv)
+    checkpoint = None
+    if args.resume:
+        if args.config:
+            raise ConfigError("--resume uses RUN_DIR/config.yaml; give overrides only, not --config")
+        run_dir = Path(args.resume)
+        found = list_checkpoints(run_dir)
+        if not (run_dir / "config.yaml").is_file() or not found:
+            raise ConfigError(f"--resume {run_dir}: no config.yaml or no checkpoints/step_*.pt there")
+        cfg, checkpoint = load_run_config(run_dir / "config.yaml", args.overrides), found[-1]
+        cfg.log.run_dir = str(run_dir)
+    else:
+        cfg = load_run_config(args.config, args.overrides)
+    check_run_config(cfg, resuming=checkpoint is not None)
+    return cfg, checkpoint
+
+
+def main(argv: Sequence[str] | None = None) -> Trainer:
+    """``train.py``: check the configuration, build everything, train."""
+    cfg, checkpoint = prepare(argv)
+    trainer = build_trainer(cfg, checkpoint)
+    try:
+        trainer.fit()
+    finally:
+        trainer.close()
+        if tdist.is_initialized():
+            tdist.destroy_process_group()
+    return trainer

@@ -1,0 +1,348 @@
+"""Training: configs, the generic Trainer, overfitting, exact resume, TensorBoard, checkpoints, bad configs.
+
+Runs on a 64x64 synthetic scene (4 views, DTU-training layout) with random frozen backbones, on one
+torch thread: on a shared 2-core machine two OpenMP threads are many times slower than one.
+"""
+
+import logging
+import math
+
+import pytest
+import torch
+from torch.utils.data import ConcatDataset, Subset, default_collate
+
+from monomvsnet.config_io import ConfigError
+from monomvsnet.data.synthetic import render_scene
+from monomvsnet.losses import MonoMVSLoss
+from monomvsnet.metrics import depth_error_metrics, mvs_metrics
+from monomvsnet.models.weights import load_torch_file
+from monomvsnet.run_config import RunConfig, check_run_config, load_run_config
+from monomvsnet.trainer import (
+    MODEL_INPUTS,
+    Trainer,
+    build_datasets,
+    build_model,
+    build_trainer,
+    list_checkpoints,
+    main,
+    prepare,
+    warmup_multistep,
+)
+from monomvsnet.trainer import main as train_main
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    render_scene(root, seed=0, num_views=4, width=SIZE, height=SIZE, layouts=("dtu_training",), lights=1)
+    return root / "dtu_training"
+
+
+def overrides(scene, run_dir, *extra: str) -> list[str]:
+    """A CPU-sized run: 3 views, lights [0] (4 samples), random backbones, no workers or progress bar."""
+    return [
+        "data.train.name=dtu_train",
+        f"data.train.fields={{root: '{scene}', scans: [scan1], num_views: 3, lights: [0], mode: train}}",
+        "data.val={fields: {mode: val}}",
+        "data.num_workers=0",
+        f"log.run_dir='{run_dir}'",
+        "log.progress=false",
+        "train.random_backbones=true",
+        "train.batch_size=1",
+        "train.warmup_iters=2",
+        *extra,
+    ]
+
+
+# ---------------------------------------------------------------------------- configs
+def test_shipped_configs_hold_the_authors_schedule():
+    """dtu.yaml / blendedmvs_ft.yaml / synthetic.yaml parse, and carry the reference schedule and sizes."""
+    dtu = load_run_config("configs/dtu.yaml")
+    t = dtu.train
+    assert (t.lr, t.weight_decay, t.epochs, t.milestones, t.lr_gamma) == (1e-3, 1e-4, 15, (10, 12, 14), 0.5)
+    assert (t.warmup_iters, t.warmup_factor, t.batch_size) == (500, pytest.approx(1 / 3), 4)
+    assert dtu.data.train.fields["num_views"] == 5 and dtu.model.ndepths == (8, 8, 4, 4)
+    assert dtu.model.input_norm == "imagenet" and dtu.data.train.fields["root"] == "???"
+    bld = load_run_config("configs/blendedmvs_ft.yaml")
+    assert bld.train.milestones == (6, 8, 10, 12) and bld.model.input_norm == "none"
+    assert bld.data.train.fields["num_views"] == 9 and bld.train.init_from == "???"
+    syn = load_run_config("configs/synthetic.yaml")
+    assert syn.train.random_backbones and syn.data.train.name == "dtu_train"
+
+
+def test_required_values_of_shipped_config_are_named():
+    """The DTU config without a dataset root and weight paths fails naming every missing key."""
+    with pytest.raises(ConfigError) as err:
+        prepare(["--config", "configs/dtu.yaml"])
+    for key in ("data.train.fields.root", "train.mono_weights", "train.edge_weights"):
+        assert key in str(err.value)
+
+
+def test_booleans_switch_both_ways(scene, tmp_path):
+    """Booleans that default to true or false can be set either way from the command line."""
+    cfg = load_run_config(None, overrides(scene, tmp_path, "log.progress=true", "model.use_cvpe=false"))
+    assert cfg.log.progress is True and cfg.model.use_cvpe is False
+    assert load_run_config(None, ["model.use_cvpe=true", "train.random_backbones=false"]).model.use_cvpe
+
+
+@pytest.mark.parametrize(
+    "extra, key",
+    [
+        (["train.lr_typo=1"], "train.lr_typo"),
+        (["train.batch_size=four"], "train.batch_size"),
+        (["data.train.fields.num_view=3"], "data.train.fields.num_view"),
+        (["data.train.fields.root=/does/not/exist"], "data.train.fields.root"),
+        (["train.random_backbones=false", "train.mono_weights=/nope/dav2.pth"], "train.mono_weights"),
+        (["train.random_backbones=false"], "train.mono_weights"),
+        (["data.train.fields.num_views=5"], "data.train.fields.num_views"),  # 3 sources per view
+        (["train.amp=fp8"], "train.amp"),
+        (["train.mono_weights=/some/dav2.pth"], "train.mono_weights"),  # contradicts random_backbones
+    ],
+)
+def test_bad_config_fails_before_any_work_naming_the_key(scene, tmp_path, monkeypatch, extra, key):
+    """Unknown key, wrong type, missing dataset root or weight file, too many views: a ConfigError naming
+    the key, raised before a model is built or the run folder is written."""
+
+    def no_model(*args, **kwargs):
+        raise AssertionError("a model was built for a bad configuration")
+
+    monkeypatch.setattr("monomvsnet.trainer.build_model", no_model)
+    run_dir = tmp_path / "run"
+    with pytest.raises(ConfigError) as err:
+        main(overrides(scene, run_dir, *extra))
+    assert key in str(err.value)
+    assert not run_dir.exists()
+
+
+def test_resume_needs_a_run_folder_with_checkpoints(tmp_path):
+    """--resume on a folder without config.yaml and checkpoints, or together with --config, is an error."""
+    with pytest.raises(ConfigError, match="no config.yaml or no checkpoints"):
+        prepare(["--resume", str(tmp_path)])
+    with pytest.raises(ConfigError, match="overrides only"):
+        prepare(["--resume", str(tmp_path), "--config", "configs/dtu.yaml"])
+
+
+def test_missing_weights_fail_before_data_loading(scene, tmp_path, monkeypatch):
+    """A missing weight file is reported before any dataset is opened (even with a broken dataset)."""
+    monkeypatch.setattr("monomvsnet.trainer.build_datasets", lambda cfg: pytest.fail("data was loaded"))
+    argv = overrides(scene, tmp_path, "train.random_backbones=false", "train.edge_weights=/nope/teed.pth")
+    with pytest.raises(ConfigError, match="train.mono_weights"):
+        main(argv)
+
+
+# ---------------------------------------------------------------------------- generic trainer (toy model)
+class Toy(torch.nn.Module):
+    def __init__(self, unused: bool = False) -> None:
+        super().__init__()
+        self.lin = torch.nn.Linear(2, 1)
+        self.extra = torch.nn.Linear(2, 1) if unused else None
+
+    def forward(self, x):
+        return {"y": self.lin(x)}
+
+
+def toy_cfg(tmp_path, *extra: str) -> RunConfig:
+    return load_run_config(None, [f"log.run_dir='{tmp_path}'", "log.progress=false", *extra])
+
+
+TOY_DATA = [{"x": torch.tensor([float(i), 1.0]), "t": torch.tensor([2.0 * i])} for i in range(8)]
+
+
+def toy_loss(pred, batch):
+    return {"total": ((pred["y"][:, 0] - batch["t"]) ** 2).mean()}
+
+
+def test_nonfinite_steps_are_skipped_then_stop(tmp_path, caplog):
+    """A NaN loss skips the step (weights unchanged, logged), a good step resets the count, and
+    train.max_nonfinite_steps consecutive failures stop the run."""
+    calls = []
+
+    def loss(pred, batch):
+        calls.append(1)
+        out = toy_loss(pred, batch)
+        return {"total": out["total"] * (math.nan if len(calls) != 2 else 1.0)}
+
+    cfg = toy_cfg(tmp_path, "train.max_nonfinite_steps=3", "train.batch_size=2")
+    model = Toy()
+    before = [p.detach().clone() for p in model.parameters()]
+    trainer = Trainer(cfg, model, loss, TOY_DATA, model_inputs=("x",))
+    with caplog.at_level(logging.WARNING), pytest.raises(FloatingPointError, match="3 consecutive"):
+        trainer.fit()
+    assert len(trainer.history) == 5 and "step skipped" in caplog.text  # NaN, good, NaN, NaN, NaN -> stop
+    after = list(model.parameters())
+    assert not all(torch.equal(a, b) for a, b in zip(before, after))  # the good step was taken
+    assert all(torch.isfinite(p).all() for p in after)
+
+
+def test_unused_parameters_fail_loudly(tmp_path):
+    """A trainable parameter that gets no gradient is an error naming it (DDP runs without
+    find_unused_parameters)."""
+    trainer = Trainer(toy_cfg(tmp_path), Toy(unused=True), toy_loss, TOY_DATA, model_inputs=("x",))
+    with pytest.raises(RuntimeError, match="extra.weight"):
+        trainer.fit()
+
+
+def test_amp_on_cpu_warns_and_uses_float32(tmp_path, caplog):
+    """train.amp=bf16/fp16 on the CPU logs a warning and trains in float32 without a GradScaler."""
+    with caplog.at_level(logging.WARNING):
+        trainer = Trainer(toy_cfg(tmp_path, "train.amp=fp16"), Toy(), toy_loss, TOY_DATA, model_inputs=("x",))
+    assert "needs CUDA" in caplog.text
+    assert trainer.amp_dtype is None and not trainer.scaler.is_enabled()
+
+
+def test_lr_schedule_warmup_and_milestones(tmp_path):
+    """LR factor: 1/3 at iteration 0, linear to 1 at 500, halved at each milestone epoch; the trainer
+    steps it every iteration."""
+    f = warmup_multistep(100, (10, 12, 14), 0.5, 500, 1 / 3)
+    assert f(0) == pytest.approx(1 / 3) and f(250) == pytest.approx(2 / 3) and f(500) == 1.0
+    assert (f(999), f(1000), f(1199), f(1200), f(1400)) == (1.0, 0.5, 0.5, 0.25, 0.125)
+    cfg = toy_cfg(tmp_path, "train.warmup_iters=4", "train.milestones=[1]", "train.epochs=2", "train.lr=0.3")
+    history = Trainer(cfg, Toy(), toy_loss, TOY_DATA, model_inputs=("x",)).fit()
+    g = warmup_multistep(2, (1,), 0.5, 4, 1 / 3)  # 8 samples, batch 4 -> 2 steps per epoch
+    assert [r["lr"] for r in history] == pytest.approx([0.3 * g(i) for i in range(4)])
+
+
+# ---------------------------------------------------------------------------- MonoMVSNet on the scene
+def test_optimizer_holds_exactly_the_trainable_parameters(scene, tmp_path):
+    """With the released configuration the optimiser holds the 2,833,944 trainable parameters and no
+    frozen (Depth Anything V2, TEED) one."""
+    trainer = build_trainer(load_run_config(None, overrides(scene, tmp_path)))
+    held = [p for g in trainer.optimizer.param_groups for p in g["params"]]
+    assert {id(p) for p in held} == {id(p) for p in trainer.model.trainable_parameters()}
+    assert sum(p.numel() for p in held) == 2_833_944
+    frozen = {id(p) for m in trainer.model.frozen_modules() for p in m.parameters()}
+    assert not frozen & {id(p) for p in held}
+    trainer.close()
+
+
+def test_overfit_few_samples(scene, tmp_path):
+    """On two fixed (val-mode) samples, 40 steps halve the loss and cut the final-stage depth error."""
+    cfg = load_run_config(
+        None,
+        overrides(scene, tmp_path, "data.train.fields.mode=val", "train.lr=3e-3", "train.warmup_iters=0")
+        + ["train.batch_size=2", "train.epochs=1", "log.summary_every=10", "log.image_every=0"],
+    )
+    train_set, _ = build_datasets(cfg)
+    fixed = Subset(train_set, [0, 1])
+    batch = default_collate([fixed[0], fixed[1]])
+    model = build_model(cfg)
+
+    def depth_error() -> float:
+        model.eval()
+        with torch.no_grad():
+            pred = model(**{k: batch[k] for k in MODEL_INPUTS})
+        model.train()
+        return mvs_metrics(pred, batch)["abs_depth_error"].item()
+
+    err_before = depth_error()
+    loss = MonoMVSLoss(cfg.loss, torch.Generator())
+    history = Trainer(cfg, model, loss, ConcatDataset([fixed] * 40)).fit()
+    err_after = depth_error()
+    first, last = history[0]["total"], sum(r["total"] for r in history[-3:]) / 3
+    print(f"overfit: loss {first:.3f} -> {last:.3f}, abs depth error {err_before:.1f} -> {err_after:.1f} mm")
+    assert len(history) == 40
+    assert last <= 0.5 * first
+    assert err_after <= 0.5 * err_before
+
+
+@pytest.fixture(scope="module")
+def full_run(scene, tmp_path_factory):
+    """An uninterrupted 6-step run: 4 steps per epoch, validation and checkpoint at step 4, stop at 6."""
+    run_dir = tmp_path_factory.mktemp("full")
+    argv = overrides(scene, run_dir, "train.epochs=2", "train.max_steps=6", "log.summary_every=1")
+    argv.append("log.image_every=2")
+    trainer = train_main(argv)
+    return run_dir, argv, trainer.history
+
+
+def test_resume_is_exact(full_run, tmp_path):
+    """Stopping after 3 steps (mid-epoch) and resuming from the run folder in a fresh trainer gives the
+    same losses at every later step and the same final weights as the uninterrupted run."""
+    full_dir, argv, full_history = full_run
+    run_dir = tmp_path / "interrupted"
+    argv = [a.replace(str(full_dir), str(run_dir)) for a in argv]
+    first = train_main([*argv, "train.max_steps=3"])
+    assert [r["step"] for r in first.history] == [1, 2, 3]
+    resumed = train_main(["--resume", str(run_dir), "train.max_steps=6"])
+    assert [r["step"] for r in resumed.history] == [4, 5, 6]
+    assert resumed.history == full_history[3:]
+    assert first.history == full_history[:3]
+    ours = load_torch_file(list_checkpoints(run_dir)[-1])
+    full = load_torch_file(list_checkpoints(full_dir)[-1])
+    assert (ours["epoch"], ours["step"], ours["step_in_epoch"]) == (1, 6, 2)
+    for key, value in full["model"].items():
+        torch.testing.assert_close(ours["model"][key], value, rtol=0, atol=0, msg=key)
+    assert ours["rng"][0]["generators"]["loss"].equal(full["rng"][0]["generators"]["loss"])
+
+
+def test_checkpoints_config_and_best(full_run):
+    """The run folder holds config.yaml (the resolved config), the last checkpoints with every training
+    state, and best.pt from the validation after epoch 1."""
+    run_dir, _, _ = full_run
+    assert load_run_config(run_dir / "config.yaml").train.max_steps == 6
+    names = [p.name for p in list_checkpoints(run_dir)]
+    assert names == ["step_00000004.pt", "step_00000006.pt"]
+    ckpt = load_torch_file(run_dir / "checkpoints" / "step_00000006.pt")
+    assert {"model", "optimizer", "scheduler", "scaler", "epoch", "step", "config", "rng"} <= set(ckpt)
+    assert ckpt["config"]["train"]["max_steps"] == 6
+    best = load_torch_file(run_dir / "checkpoints" / "best.pt")
+    assert best["step"] == 4 and math.isfinite(best["best"])
+
+
+def test_tensorboard_scalars_images_and_warning(full_run):
+    """TensorBoard holds the loss/metric scalars of train and val, the six images at the final stage's
+    resolution, and the random-backbone warning as text."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run_dir, _, _ = full_run
+    events = EventAccumulator(str(run_dir / "tb"), size_guidance={"images": 0, "scalars": 0, "tensors": 0})
+    events.Reload()
+    tags = events.Tags()
+    stats = [f"ce_stage{s}" for s in range(1, 5)] + [f"range_err_stage{s}" for s in range(1, 5)]
+    stats += ["total", "rc", "abs_depth_error", "thres2mm_error", "thres4mm_error", "thres8mm_error"]
+    expected = {f"train/{k}" for k in stats + ["lr", "grad_norm", "samples_per_second"]}
+    expected |= {f"val/{k}" for k in stats}
+    assert expected <= set(tags["scalars"]), expected - set(tags["scalars"])
+    assert len(events.Scalars("train/total")) == 6 and len(events.Scalars("val/total")) == 1
+    pictures = ["ref_image", "depth_pred", "depth_gt", "depth_error", "mono_depth", "edge"]
+    images = {f"{split}/{name}" for split in ("train", "val") for name in pictures}
+    assert images <= set(tags["images"]), images - set(tags["images"])
+    for tag in images:
+        event = events.Images(tag)[-1]
+        assert (event.height, event.width) == (SIZE, SIZE), tag
+    assert "warnings/random_backbones/text_summary" in tags["tensors"]
+
+
+def test_init_from_our_and_the_authors_checkpoint(full_run, scene, tmp_path):
+    """train.init_from loads our checkpoint and an authors'-style one ({model: 'module.'-prefixed, epoch,
+    optimizer}) into the new run's model."""
+    run_dir, _, _ = full_run
+    ours = run_dir / "checkpoints" / "best.pt"
+    state = load_torch_file(ours)["model"]
+    authors = tmp_path / "dtu_best.ckpt"
+    torch.save({"epoch": 3, "model": {f"module.{k}": v for k, v in state.items()}, "optimizer": {}}, authors)
+    for path in (ours, authors):
+        cfg = load_run_config(None, overrides(scene, tmp_path, f"train.init_from='{path}'"))
+        check_run_config(cfg)
+        loaded = build_model(cfg).state_dict()
+        assert all(torch.equal(loaded[k], v) for k, v in state.items())
+
+
+def test_depth_error_metrics_known_answer():
+    """abs error and threshold fractions per image over its mask, averaged over images with GT."""
+    gt = torch.full((2, 1, 4), 100.0)
+    depth = gt + torch.tensor([[[1.0, 3.0, 5.0, 9.0]], [[0.0, 0.0, 0.0, 0.0]]])
+    mask = torch.tensor([[[True, True, True, True]], [[False, False, False, False]]])
+    m = depth_error_metrics(depth, gt, mask)
+    assert m["abs_depth_error"].item() == pytest.approx(4.5)
+    assert [m[f"thres{t}mm_error"].item() for t in (2, 4, 8)] == [0.75, 0.5, 0.25]
