@@ -1,2 +1,3 @@
-"""Evaluation: the DTU point-cloud protocol (:mod:`.dtu`), depth-map metrics (:mod:`.depth`) and the
-point-cloud primitives they share with fusion (:mod:`.pointcloud`)."""
+"""Evaluation: the DTU point-cloud protocol (:mod:`.dtu`), depth-map metrics (:mod:`.depth`), Tanks and
+Temples packaging and offline scoring (:mod:`.tanks`), and the point-cloud primitives that DTU evaluation
+shares with fusion (:mod:`.pointcloud`)."""

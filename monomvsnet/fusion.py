@@ -1,0 +1,571 @@
+"""Depth-map fusion: geometrically consistent reference depths lifted into one coloured cloud per scan.
+
+A separate stage after inference, re-runnable on its outputs (``python fusion.py --config
+configs/fusion_dtu.yaml --input OUT_DIR [KEY=VALUE ...]``). Input, per scan (written by test.py)::
+
+    OUT_DIR/{scan}/depth_est/{id:08d}.pfm     final depth (processed resolution)
+    OUT_DIR/{scan}/confidence/{id:08d}.pfm    its confidence
+    OUT_DIR/{scan}/cams/{id:08d}_cam.txt      E (world-to-camera) and K of that resolution
+    OUT_DIR/{scan}/images/{id:08d}.jpg        the reference image at that resolution (point colours)
+    OUT_DIR/{scan}/pair.txt                   or {pair_dir}/{scan}/{pair_name}
+
+Output: ``{output}/{ply_name}`` per scan (binary PLY, float32 xyz + uint8 rgb, vertices in pair-file
+order of the references and row-major within a view) and, with ``save_masks``,
+``{output}/{scan}/mask/{id:08d}_{photo,geo,final}.png``. A scan where no point survives gets a
+warning naming it and no PLY (a stale one from an earlier run is removed).
+
+Per reference view and source (reference facts 5.2): back-project each reference pixel with its depth,
+project into the source (:func:`geometry.plane_sweep_grid`), sample the source depth there
+(:func:`geometry.sample_at_pixels`: bilinear, zeros outside), lift that sample and project it back
+into the reference: reprojected depth ``d'`` = its z, ``dist`` = pixel distance to the start pixel,
+``rel = |d' - D_ref| / D_ref``. A :class:`ConsistencyRule` holds strict thresholds per level l; a source
+passes level l if ``dist < dist_l`` and ``rel < rel_l``; the pixel is geometrically consistent if for
+some l at least ``min_count_l`` sources pass; the fused depth averages the reference depth with the
+``d'`` of the sources passing the last (loosest) level; the final mask is that and
+``confidence > conf``. ``dynamic`` (DTU, facts 5.3): levels i = s..e-1 with ``dist_i = i dist_base``
+and ``rel_i = log10(max(i, 1.05)) rel_base`` (law "log"; TnT's law "linear": ``i rel_base``),
+``min_count_i = i``, and the fused depth replaced by the own depth where ``confidence >
+conf_override``. The reference also accepts ``count_last >= e``; that is implied by ``count_last >=
+e - 1`` and left out. ``normal`` (facts 5.4): one level, ``dist < 0.25``, ``rel < 0.001``, at least 2.
+
+Implementation: all depth maps and cameras of a scan are read once; for each reference all sources
+(``source_chunk`` at a time) go through one batched torch pass, on the GPU when there is one.
+Camera matrices are combined in float64, per-pixel work runs in the depth maps' float32. Only pixels
+with depth > 0 that pass the photometric test are checked (all pixels with depth > 0 when masks are
+saved), which gives the same points.
+
+Known, intended deviations from the reference (NumPy + cv2.remap):
+* cv2.remap (OpenCV 4.x) rounds the sub-pixel position to 1/32 pixel before the bilinear weights;
+  ``grid_sample(align_corners=True)`` does not, so sampled depths differ by up to 1/64 pixel times the
+  depth gradient. Both sample bilinearly with zeros outside the image (cv2's BORDER_CONSTANT).
+* Per-pixel float32 (the reference: float32 cameras, float64 pixel maths): the masks equal a float64
+  evaluation except where a value lies within float32 rounding of a threshold (about 1e-4 of pixels).
+* A reprojected z of exactly 0 is not replaced by 1e-5 before the division: inf/NaN fail every
+  threshold, as the guarded huge coordinates do in the reference.
+* Colours are decoded with OpenCV (the reference uses PIL); JPEG decoders may differ by a grey level.
+* NaN depths are read as 0 (invalid).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import math
+import os
+import re
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .config_io import ConfigError, check_required, load_config, merge
+from .data.io import read_cam_file, read_image, read_pair_file, read_pfm
+from .eval.pointcloud import write_ply
+from .geometry import (
+    backproject,
+    pixel_grid,
+    plane_sweep_grid,
+    projection_matrix,
+    relative_projection,
+    sample_at_pixels,
+)
+
+logger = logging.getLogger(__name__)
+
+
+class FusionError(RuntimeError):
+    """A fusion input or output problem; the message names the scan and the file."""
+
+
+@dataclass
+class DynamicFusionConfig:
+    """D2HC-style dynamic consistency (reference facts 5.3; defaults = the authors' DTU values)."""
+
+    conf: float = 0.55  # photometric mask: confidence > conf
+    # Where confidence > conf_override the fused depth is the reference's own depth; null disables (TnT).
+    conf_override: float | None = 0.75
+    # "log": rel_i = log10(max(i, 1.05)) * rel_base (DTU); "linear": rel_i = i * rel_base (TnT).
+    threshold_law: str = "log"
+    dist_base: float = 0.5  # dist_i = i * dist_base (pixels)
+    rel_base: float = 0.001
+    level_start: int = 1  # s: first level i
+    fusion_view: int = 11  # e: levels i = s .. e-1
+
+
+@dataclass
+class NormalFusionConfig:
+    """Fixed-threshold consistency (reference facts 5.4, the paper's Table 3 ablation)."""
+
+    conf: float = 0.6
+    dist: float = 0.25  # pixels, strict
+    rel: float = 0.001  # relative depth difference, strict
+    min_views: int = 2  # consistent sources needed
+
+
+@dataclass
+class FusionConfig:
+    """The fusion stage. ``scenes`` maps a scan name to overrides of the method's section (TnT table)."""
+
+    input: str = "???"  # the inference output folder (OUT_DIR)
+    output: str | None = None  # where PLYs (and masks) go; null = input
+    scans: list[str] = field(default_factory=list)  # empty = every folder of input with depth_est/
+    method: str = "dynamic"  # "dynamic" or "normal"
+    dynamic: DynamicFusionConfig = field(default_factory=DynamicFusionConfig)
+    normal: NormalFusionConfig = field(default_factory=NormalFusionConfig)
+    scenes: dict = field(default_factory=dict)
+    pair_dir: str | None = None  # read {pair_dir}/{scan}/{pair_name}; null = {input}/{scan}/{pair_name}
+    pair_name: str = "pair.txt"
+    # Keys: scan (the folder name) and scan_number (its digits, for DTU's mvsnet001_l3.ply).
+    ply_name: str = "mvsnet{scan_number:03d}_l3.ply"
+    save_masks: bool = False
+    device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:1", ...
+    source_chunk: int = 10  # sources per batched pass (memory: about 80 bytes x H x W per source)
+
+    def __post_init__(self) -> None:
+        if self.method not in RULES:
+            raise ValueError(f"method={self.method!r}; expected one of {sorted(RULES)}")
+        if self.source_chunk < 1:
+            raise ValueError(f"source_chunk={self.source_chunk} must be >= 1")
+
+
+@dataclass(frozen=True)
+class ConsistencyRule:
+    """Strict per-level thresholds (nondecreasing, so the level masks are nested).
+
+    Attributes:
+        dist: per level, reprojection distance bound (pixels).
+        rel: per level, relative depth difference bound.
+        min_count: per level, sources needed; a pixel is consistent if any level has enough.
+        conf: photometric threshold, confidence > conf.
+        conf_override: where confidence > this, the fused depth is the reference depth (None: never).
+    """
+
+    dist: tuple[float, ...]
+    rel: tuple[float, ...]
+    min_count: tuple[int, ...]
+    conf: float
+    conf_override: float | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.dist)
+        if n == 0 or len(self.rel) != n or len(self.min_count) != n:
+            raise ValueError(f"ConsistencyRule: need >= 1 level and equal lengths, got {self}")
+        for name in ("dist", "rel"):
+            v = getattr(self, name)
+            if any(b < a for a, b in zip(v, v[1:])):
+                raise ValueError(f"ConsistencyRule: {name} thresholds must be nondecreasing, got {v}")
+
+
+def dynamic_rule(cfg: DynamicFusionConfig) -> ConsistencyRule:
+    """Levels i = s .. e-1: dist < i dist_base, rel < law(i) rel_base, at least i sources."""
+    levels = range(cfg.level_start, cfg.fusion_view)
+    if cfg.level_start < 1 or not levels:
+        raise ConfigError(
+            f"dynamic: need 1 <= level_start < fusion_view, got {cfg.level_start}, {cfg.fusion_view}"
+        )
+    laws: dict[str, Callable[[int], float]] = {"log": lambda i: math.log10(max(i, 1.05)), "linear": float}
+    if cfg.threshold_law not in laws:
+        raise ConfigError(f"dynamic.threshold_law={cfg.threshold_law!r}; expected one of {sorted(laws)}")
+    law = laws[cfg.threshold_law]
+    return ConsistencyRule(
+        dist=tuple(i * cfg.dist_base for i in levels),
+        rel=tuple(law(i) * cfg.rel_base for i in levels),
+        min_count=tuple(levels),
+        conf=cfg.conf,
+        conf_override=cfg.conf_override,
+    )
+
+
+def normal_rule(cfg: NormalFusionConfig) -> ConsistencyRule:
+    """One level: dist < dist, rel < rel, at least min_views sources; no confidence override."""
+    return ConsistencyRule((cfg.dist,), (cfg.rel,), (cfg.min_views,), cfg.conf, None)
+
+
+RULES: dict[str, Callable] = {"dynamic": dynamic_rule, "normal": normal_rule}
+
+
+def rule_for_scan(cfg: FusionConfig, scan: str) -> ConsistencyRule:
+    """The method's section with ``scenes[scan]`` merged in (type-checked), as a rule."""
+    section = getattr(cfg, cfg.method)
+    overrides = cfg.scenes.get(scan)
+    if overrides is not None:
+        if not isinstance(overrides, dict):
+            raise ConfigError(f"scenes.{scan}: expected a mapping of {cfg.method} keys, got {overrides!r}")
+        section = merge(section, overrides, f"scenes.{scan}")
+    return RULES[cfg.method](section)
+
+
+def load_fusion_config(
+    path: str | os.PathLike | None, overrides: list[str] | None = None, input_dir: str | None = None
+) -> FusionConfig:
+    """Defaults, then the YAML, then ``input=`` (from ``--input``) and the dotted overrides; checked."""
+    extra = ([f"input={input_dir}"] if input_dir is not None else []) + list(overrides or [])
+    cfg = load_config(FusionConfig, path, extra)
+    check_required(cfg)
+    for scan in cfg.scenes:
+        rule_for_scan(cfg, scan)
+    return cfg
+
+
+# ----------------------------------------------------------------------------------------------------
+# The batched kernel
+
+
+def reproject_sources(
+    ref_depth: torch.Tensor,
+    src_depths: torch.Tensor,
+    src_P_ref: torch.Tensor,
+    ref_P_src: torch.Tensor,
+    pixels: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reference depth checked against S source depth maps (reference facts 5.2).
+
+    Args:
+        ref_depth: [H, W] reference depth.
+        src_depths: [S, Hs, Ws] source depths.
+        src_P_ref: [S, 4, 4] ``P_src @ P_ref^-1`` (same dtype as the depths).
+        ref_P_src: [S, 4, 4] ``P_ref @ P_src^-1``.
+        pixels: [K] row-major indices of the reference pixels to check; None = all H*W.
+
+    Returns:
+        ``depth`` [S, K]: reprojected depth d' (z in the reference camera of the lifted source sample);
+        ``dist`` [S, K]: pixel distance between the reprojected and the start pixel (inf or NaN where
+        d' = 0; both fail every threshold downstream).
+    """
+    S = src_depths.shape[0]
+    H, W = ref_depth.shape
+    uv = plane_sweep_grid(src_P_ref, ref_depth.expand(S, 1, H, W))  # S,1,H,W,2
+    # plane_sweep_grid's result is a channel-last view of a channel-first tensor: this is free.
+    uv_src = uv.permute(0, 4, 1, 2, 3).reshape(S, 2, H * W)
+    grid = pixel_grid(H, W, ref_depth.device, ref_depth.dtype)[:2]  # 2,HW
+    if pixels is not None:
+        # A 2-D index_select is about 3x faster than one along the last dim of a 3-D tensor.
+        uv_src = uv_src.reshape(S * 2, H * W).index_select(1, pixels).view(S, 2, -1)
+        grid = grid.index_select(1, pixels)
+    K = uv_src.shape[2]
+    sampled = sample_at_pixels(src_depths.unsqueeze(1), uv_src.transpose(1, 2)[:, None, None])  # S,1,1,1,K
+    R, t = ref_P_src[:, :3, :3], ref_P_src[:, :3, 3:]
+    # (u d, v d, d) of each source sample, mapped into the reference: R (u, v, 1) d + t.
+    pts = torch.baddbmm(R[:, :, 2:], R[:, :, :2], uv_src)  # S,3,K
+    pts = torch.addcmul(t.expand_as(pts), pts, sampled.view(S, 1, K), out=pts)
+    z = pts[:, 2]
+    # Per coordinate: [S, K] rows with a contiguous inner dim stay on the vectorised path.
+    dx, dy = pts[:, 0].div_(z).sub_(grid[0]), pts[:, 1].div_(z).sub_(grid[1])
+    return z, torch.hypot(dx, dy)
+
+
+class LevelIndex:
+    """For nondecreasing thresholds t_0..t_{L-1}: the first level l with ``v < t_l`` (L if none; NaN -> L).
+
+    Equal to ``searchsorted(t, v, right=True)`` for v >= 0, without its branchy binary search: with a
+    power-of-two bin width w, ``floor(v / w)`` is exact and a table gives the number of thresholds <= the
+    bin start; when every threshold is a multiple of w that is the answer, otherwise w is below the
+    smallest gap, at most one threshold lies in the bin and one comparison corrects the table value.
+    """
+
+    def __init__(self, thresholds: tuple[float, ...], device: torch.device, dtype: torch.dtype) -> None:
+        thr = torch.tensor(thresholds, dtype=dtype).double()
+        levels = thr.tolist()
+        gaps = [b - a for a, b in zip([0.0] + levels, levels) if b > a]
+        self.searchsorted = len(set(levels)) != len(levels) or not gaps or levels[0] < 0
+        self.thr = thr.to(device, dtype)
+        if self.searchsorted:
+            return
+        exact = [2.0**e for e in range(6, -40, -1) if all((x / 2.0**e).is_integer() for x in levels)]
+        self.exact = bool(exact) and levels[-1] / exact[0] < 4096
+        width = exact[0] if self.exact else 2.0 ** math.floor(math.log2(min(gaps)) - 1)
+        bins = int(levels[-1] / width) + 2
+        if bins > 1 << 16:
+            self.searchsorted = True
+            return
+        starts = torch.arange(bins, dtype=torch.float64) * width
+        self.table = torch.searchsorted(thr, starts, right=True).to(device, torch.int32)
+        self.inv_width, self.cap = 1.0 / width, float(bins - 1)
+        self.thr_ext = torch.cat([self.thr, self.thr.new_tensor([float("nan")])])  # v >= NaN is False
+
+    def __call__(self, v: torch.Tensor) -> torch.Tensor:
+        """[...] float -> [...] int32 (values below 0 count as 0)."""
+        if self.searchsorted:
+            return torch.searchsorted(self.thr, v.nan_to_num(float("inf")), right=True, out_int32=True)
+        q = torch.mul(v, self.inv_width)  # exact: a power-of-two scale
+        q.clamp_(0.0, self.cap).nan_to_num_(self.cap)  # NaN and inf -> the last bin
+        level = self.table.index_select(0, q.int().view(-1)).view(v.shape)
+        if not self.exact:
+            level += v >= self.thr_ext.index_select(0, level.view(-1)).view(v.shape)
+        return level
+
+
+def fuse_view(
+    ref_depth: torch.Tensor,
+    ref_conf: torch.Tensor,
+    ref_P: torch.Tensor,
+    src_depths: torch.Tensor,
+    src_P: torch.Tensor,
+    rule: ConsistencyRule,
+    source_chunk: int = 10,
+    all_pixels: bool = False,
+) -> dict[str, torch.Tensor]:
+    """Consistency masks and fused depth of one reference view.
+
+    Only pixels with depth > 0 can be consistent, and only those that also pass the photometric test
+    are checked unless ``all_pixels`` (the points are the same; ``geo`` then covers every pixel).
+
+    Args:
+        ref_depth: [H, W] float32 depth.
+        ref_conf: [H, W] its confidence.
+        ref_P: [4, 4] float64 projection (:func:`geometry.projection_matrix`).
+        src_depths: [S, Hs, Ws] float32 source depths (S may be 0), on any device.
+        src_P: [S, 4, 4] float64 source projections.
+        rule: thresholds.
+        source_chunk: sources per batched pass.
+        all_pixels: check every pixel with depth > 0, not only the photometrically valid ones.
+
+    Returns:
+        ``depth`` [H, W] float64 fused depth (the own depth where not checked), bool [H, W] masks
+        ``photo``, ``geo``, ``final``.
+    """
+    H, W = ref_depth.shape
+    device, dtype, L = ref_depth.device, ref_depth.dtype, len(rule.dist)
+    photo = ref_conf > rule.conf
+    checked = (ref_depth > 0) & (photo | all_pixels)
+    pixels = checked.view(-1).nonzero().squeeze(1)  # K
+    ref = ref_depth.reshape(-1)[pixels]
+    dist_level, rel_level = LevelIndex(rule.dist, device, dtype), LevelIndex(rule.rel, device, dtype)
+    hist = torch.zeros(L + 1, len(pixels), dtype=torch.int32, device=device)  # sources by first level passed
+    depth_sum = torch.zeros(len(pixels), dtype=dtype, device=device)
+    for start in range(0, src_depths.shape[0] if len(pixels) else 0, source_chunk):
+        P = src_P[start : start + source_chunk].to(device)
+        depth, dist = reproject_sources(
+            ref_depth,
+            src_depths[start : start + source_chunk].to(device, dtype),
+            relative_projection(P, ref_P).to(dtype),
+            relative_projection(ref_P.expand_as(P), P).to(dtype),
+            pixels,
+        )
+        rel = torch.sub(depth, ref).abs_().div_(ref)
+        # Both bounds are nondecreasing, so a source passes level l iff l >= its first passing level.
+        first = torch.maximum(dist_level(dist), rel_level(rel))  # S,K
+        ones = torch.ones(1, 1, dtype=torch.int32, device=device).expand_as(first)
+        try:
+            hist.scatter_add_(0, first, ones)
+        except RuntimeError:  # torch versions whose scatter takes int64 indices only
+            hist.scatter_add_(0, first.long(), ones)
+        depth_sum += torch.where(first < L, depth, 0.0).sum(0)
+    count = hist[0].clone()  # sources passing level l (running sum over the histogram)
+    consistent = count >= rule.min_count[0]
+    for level in range(1, L):
+        count += hist[level]
+        consistent |= count >= rule.min_count[level]
+    geo = torch.zeros(H * W, dtype=torch.bool, device=device)
+    geo[pixels] = consistent
+    fused = ref_depth.reshape(-1).to(torch.float64, copy=True)
+    fused[pixels] = (depth_sum.double() + ref.double()) / (count.double() + 1.0)
+    fused = fused.view(H, W)
+    if rule.conf_override is not None:
+        fused = torch.where(ref_conf > rule.conf_override, ref_depth.double(), fused)
+    geo = geo.view(H, W)
+    return {"depth": fused, "photo": photo, "geo": geo, "final": photo & geo}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Scans
+
+
+@dataclass
+class ScanResult:
+    """What fusing one scan produced."""
+
+    scan: str
+    num_points: int
+    ply: Path | None  # None when no point survived
+    seconds: float
+    num_views: int
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def find_scans(input_dir: Path) -> list[str]:
+    """Sorted names of the folders of ``input_dir`` that hold a ``depth_est/`` folder."""
+    if not input_dir.is_dir():
+        raise FusionError(f"input folder not found: {input_dir}")
+    scans = sorted(p.name for p in input_dir.iterdir() if (p / "depth_est").is_dir())
+    if not scans:
+        raise FusionError(f"no scan folder with a depth_est/ folder under {input_dir}")
+    return scans
+
+
+def check_writable(folder: Path) -> None:
+    """Create ``folder`` if needed and prove that a file can be written there."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise FusionError(f"output folder {folder} is not writable: {exc}") from exc
+
+
+def ply_name_for(template: str, scan: str) -> str:
+    digits = re.findall(r"\d+", scan)
+    try:
+        return template.format(scan=scan, scan_number=int("".join(digits)) if digits else None)
+    except (TypeError, ValueError, KeyError) as exc:
+        raise FusionError(
+            f"scan {scan}: ply_name {template!r} cannot be filled (scan_number needs digits in the scan "
+            f"name; use e.g. ply_name='{{scan}}.ply'): {exc}"
+        ) from exc
+
+
+def _scan_files(scan_dir: Path, vid: int) -> dict[str, Path]:
+    return {
+        "depth": scan_dir / "depth_est" / f"{vid:08d}.pfm",
+        "confidence": scan_dir / "confidence" / f"{vid:08d}.pfm",
+        "cam": scan_dir / "cams" / f"{vid:08d}_cam.txt",
+        "image": scan_dir / "images" / f"{vid:08d}.jpg",
+    }
+
+
+def _check_inputs(scan: str, pair_path: Path, pairs: list, scan_dir: Path) -> None:
+    """Fail before any work if a file that the pair list needs is missing (name the first one)."""
+    refs = [r for r, _ in pairs]
+    needed = {
+        (v, kind, f"reference view {v}") for v in refs for kind in ("depth", "confidence", "cam", "image")
+    }
+    for ref, srcs in pairs:
+        needed |= {(s, kind, f"source of reference view {ref}") for s in srcs for kind in ("depth", "cam")}
+    missing = sorted(
+        (v, kind, why) for v, kind, why in needed if not _scan_files(scan_dir, v)[kind].is_file()
+    )
+    if missing:
+        v, kind, why = missing[0]
+        raise FusionError(
+            f"scan {scan}: {kind} of view {v} ({why} in {pair_path}) not found: "
+            f"{_scan_files(scan_dir, v)[kind]}"
+            + (f" (and {len(missing) - 1} more missing files)" if len(missing) > 1 else "")
+        )
+
+
+def _write_mask(path: Path, mask: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), mask.astype(np.uint8) * 255):
+        raise FusionError(f"could not write {path}")
+
+
+def fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) -> ScanResult:
+    """Fuse one scan of ``cfg.input`` into ``{output}/{ply_name}`` (see the module docstring)."""
+    start = time.perf_counter()
+    keep_freed_memory()
+    device = device or resolve_device(cfg.device)
+    scan_dir = Path(cfg.input) / scan
+    out_dir = Path(cfg.output or cfg.input)
+    pair_path = (Path(cfg.pair_dir) if cfg.pair_dir else Path(cfg.input)) / scan / cfg.pair_name
+    if not pair_path.is_file():
+        raise FusionError(f"scan {scan}: pair file not found: {pair_path}")
+    pairs = read_pair_file(pair_path)
+    _check_inputs(scan, pair_path, pairs, scan_dir)
+    rule = rule_for_scan(cfg, scan)
+    ply_path = out_dir / ply_name_for(cfg.ply_name, scan)
+    check_writable(out_dir)
+    if cfg.save_masks:
+        check_writable(out_dir / scan / "mask")
+
+    # Every depth map and camera of the scan is read once (the reference re-reads them per pair).
+    views = sorted({v for r, s in pairs for v in (r, *s)})
+    row = {v: k for k, v in enumerate(views)}
+    depth_list = [np.nan_to_num(read_pfm(_scan_files(scan_dir, v)["depth"]), nan=0.0) for v in views]
+    shapes = {d.shape for d in depth_list}
+    if len(shapes) != 1 or len(next(iter(shapes))) != 2:
+        raise FusionError(f"scan {scan}: depth maps must be single-channel and of one size, found {shapes}")
+    depths = torch.from_numpy(np.stack(depth_list))  # V,H,W on the CPU; sources move per batch
+    del depth_list
+    cams = [read_cam_file(_scan_files(scan_dir, v)["cam"]) for v in views]
+    K = torch.tensor(np.stack([c.intrinsic for c in cams]), dtype=torch.float64)
+    E = torch.tensor(np.stack([c.extrinsic for c in cams]), dtype=torch.float64)
+    P = projection_matrix(K, E)
+    H, W = depths.shape[1:]
+
+    xyz_parts, rgb_parts = [], []
+    for ref, srcs in tqdm(pairs, desc=f"fusion {scan}", unit="view"):
+        files = _scan_files(scan_dir, ref)
+        conf = read_pfm(files["confidence"])
+        image = read_image(files["image"])
+        if conf.shape != (H, W) or image.shape[:2] != (H, W):
+            raise FusionError(
+                f"scan {scan} view {ref}: confidence {conf.shape} / image {image.shape[:2]} do not match "
+                f"the depth size {(H, W)} ({files['confidence']}, {files['image']})"
+            )
+        r = row[ref]
+        idx = torch.tensor([row[s] for s in srcs], dtype=torch.long)
+        with torch.no_grad():
+            out = fuse_view(
+                depths[r].to(device),
+                torch.from_numpy(conf).to(device),
+                P[r].to(device),
+                depths[idx],
+                P[idx],
+                rule,
+                cfg.source_chunk,
+                all_pixels=cfg.save_masks,
+            )
+            final = out["final"]
+            pts = backproject(out["depth"][None], K[r : r + 1].to(device), E[r : r + 1].to(device))[0]
+            xyz_parts.append(pts[final].float().cpu().numpy())
+        final_np = final.cpu().numpy()
+        rgb_parts.append(image[final_np])
+        if cfg.save_masks:
+            for name in ("photo", "geo", "final"):
+                _write_mask(out_dir / scan / "mask" / f"{ref:08d}_{name}.png", out[name].cpu().numpy())
+
+    xyz = np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3), np.float32)
+    rgb = np.concatenate(rgb_parts) if rgb_parts else np.zeros((0, 3), np.uint8)
+    seconds = time.perf_counter() - start
+    if len(xyz) == 0:
+        stale = ply_path.is_file()
+        ply_path.unlink(missing_ok=True)
+        logger.warning(
+            "scan %s: no point survived fusion (method %s, %d views); no PLY written%s",
+            scan,
+            cfg.method,
+            len(pairs),
+            f" and the stale {ply_path} removed" if stale else "",
+        )
+        return ScanResult(scan, 0, None, seconds, len(pairs))
+    write_ply(ply_path, xyz, rgb)
+    logger.info("scan %s: %d points -> %s (%.1f s)", scan, len(xyz), ply_path, seconds)
+    return ScanResult(scan, len(xyz), ply_path, seconds, len(pairs))
+
+
+def keep_freed_memory() -> None:
+    """Make glibc keep freed large blocks for reuse instead of unmapping them.
+
+    glibc serves blocks above 32 MB with mmap and unmaps them on free, so every per-view temporary of
+    the fusion is page-faulted and zeroed again: on CPU that doubles the fusion time. Raising the mmap
+    and trim thresholds (process-wide, for the rest of the process) keeps them in the heap. No effect
+    on other C libraries or platforms.
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 1 << 30)  # M_MMAP_THRESHOLD
+        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
+def run_fusion(cfg: FusionConfig) -> list[ScanResult]:
+    """Fuse every scan of ``cfg.scans`` (default: all scan folders of ``cfg.input``)."""
+    check_required(cfg)
+    scans = list(cfg.scans) or find_scans(Path(cfg.input))
+    for scan in scans:
+        if not (Path(cfg.input) / scan).is_dir():
+            raise FusionError(f"scan folder not found: {Path(cfg.input) / scan}")
+    check_writable(Path(cfg.output or cfg.input))
+    device = resolve_device(cfg.device)
+    return [fuse_scan(cfg, scan, device) for scan in scans]
