@@ -1,0 +1,507 @@
+"""COLMAP sparse model -> generic MVSNet scene folder (images/, cams/, pair.txt).
+
+``monomvsnet-colmap2mvs MODEL OUT [--images DIR]`` or :func:`convert_model`. MODEL is a COLMAP sparse
+model folder (``cameras``, ``images``, ``points3D`` as ``.bin`` or ``.txt``, read through pycolmap), or a
+COLMAP workspace holding ``sparse/`` or ``sparse/0/`` (then ``images/`` next to it is used when
+``--images`` is not given, the layout of ``colmap image_undistorter``).
+
+What the conversion does:
+
+* **Cameras.** Only PINHOLE and SIMPLE_PINHOLE cameras are accepted (and SIMPLE_RADIAL / RADIAL / OPENCV
+  / FULL_OPENCV ones whose distortion terms are all zero). A model with any other (distorted)
+  camera is refused with the instruction to undistort it first, or, when its images are given, it is
+  undistorted here with ``pycolmap.undistort_images`` into a temporary folder and that result is
+  converted.
+* **Views by name.** The registered images, sorted by name, become views 0..V-1; COLMAP's image ids
+  (extraction order, not necessarily contiguous) are never used as view ids. ``image_names.txt`` lists
+  ``view_id name`` for every view.
+* **Convention.** COLMAP's ``cam_from_world`` is already the MVSNet world-to-camera extrinsic. COLMAP puts
+  pixel centres at +0.5 (the image origin is the corner of the first pixel), MVSNet and this package at
+  integers (see :mod:`monomvsnet.geometry`), so ``cx_mvs = cx_colmap - 0.5`` and ``cy_mvs = cy_colmap - 0.5``.
+* **Depth range** per view, from the z of the sparse points that view observes (its track entries):
+  ``depth_min = (1 - near_margin) * P_lo`` and ``depth_max = (1 + far_margin) * P_hi`` with the
+  percentiles ``(P_lo, P_hi) = (1, 99)`` and margins of 10 % near and 15 % far by default
+  (:class:`ConvertConfig`). The percentiles drop outlier points; the margins cover the surface
+  between and around the sparse points (sparse points sit on texture, so the nearest and farthest surface
+  is rarely a point). A view that observes fewer than ``min_view_points`` points uses every point in
+  front of it that projects into the image instead. The cam files carry
+  ``depth_min depth_interval num_depth depth_max`` with ``depth_interval = (max - min) / (num_depth - 1)``.
+* **Source views** by the MVSNet score: ``s(i, j) = sum over points seen by both of G(theta)``, where theta
+  is the angle (degrees) between the rays from the point to the two camera centres and
+  ``G = exp(-(theta - theta0)^2 / (2 sigma^2))`` with ``sigma = sigma1`` for ``theta <= theta0`` and
+  ``sigma2`` above (theta0 5, sigma1 1, sigma2 10). Each view keeps its best ``num_sources`` (10) views
+  with a positive score, best first, in pair.txt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .data.io import write_cam_file, write_pair_file
+
+logger = logging.getLogger(__name__)
+
+PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
+# Perspective models that are a pinhole when all their distortion terms are zero (COLMAP's undistorter
+# copies such cameras unchanged). Fisheye models are not: their projection differs even with zero terms.
+RADIAL_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+COPY_SUFFIXES = (".jpg", ".jpeg", ".png")  # what the generic loader reads; anything else becomes PNG
+INSTALL_HINT = "pip install 'pycolmap>=4' (or: pip install 'monomvsnet[colmap]')"
+# Tested with 4.0.0 and 4.2.1. 3.13 differs in the SfM principal point (1 px), 3.12 has no
+# FeatureExtractionOptions, 3.10-3.11 expose Image.cam_from_world as a property, not a method.
+MIN_PYCOLMAP = (4, 0)
+
+
+class ColmapError(RuntimeError):
+    """A COLMAP model or image folder that cannot be converted; the message says what to do."""
+
+
+def import_pycolmap():
+    """The pycolmap module, or a ColmapError with the install command (pycolmap is an optional extra)."""
+    try:
+        import pycolmap
+    except ImportError as exc:
+        raise ColmapError(f"this step needs pycolmap, which is not installed: {INSTALL_HINT}") from exc
+    version = getattr(pycolmap, "__version__", "0")
+    numbers = tuple(int(x) for x in version.split(".")[:2] if x.isdigit())
+    if numbers < MIN_PYCOLMAP:
+        raise ColmapError(f"pycolmap {version} is too old, this needs >= 4.0: {INSTALL_HINT}")
+    return pycolmap
+
+
+@dataclass
+class ConvertConfig:
+    """Parameters of the COLMAP -> MVSNet conversion (see the module docstring for the rules).
+
+    Attributes:
+        num_depth: hypotheses declared on the cam files' depth line (MVSNet's 192).
+        depth_percentiles: (low, high) percentiles of a view's sparse-point depths, in [0, 100].
+        near_margin: depth_min = (1 - near_margin) * low percentile.
+        far_margin: depth_max = (1 + far_margin) * high percentile.
+        min_view_points: below this many observed points a view falls back to all points in front of it.
+        num_sources: source views kept per reference in pair.txt.
+        theta0, sigma1, sigma2: MVSNet view-selection score parameters (degrees).
+    """
+
+    num_depth: int = 192
+    # 1/99 as colmap2mvsnet: a few mismatched points must not stretch the range.
+    depth_percentiles: tuple[float, float] = (1.0, 99.0)
+    # Measured on the project's synthetic scene (320x256, 16 views, ~1250 SIFT points): without margins
+    # the percentile range misses 8 % of a view's GT depths on average, 13 % at worst (mostly the far
+    # ground at the image borders: P_hi is up to 11 % short of the farthest surface); with 10 % / 15 %
+    # every view holds 100 % of its GT depths, at 0.90-0.93 x the nearest and 1.02-1.12 x the farthest.
+    near_margin: float = 0.1
+    far_margin: float = 0.15
+    min_view_points: int = 10
+    num_sources: int = 10
+    theta0: float = 5.0
+    sigma1: float = 1.0
+    sigma2: float = 10.0
+
+    def __post_init__(self) -> None:
+        lo, hi = self.depth_percentiles
+        if not 0.0 <= lo < hi <= 100.0:
+            raise ValueError(
+                f"depth_percentiles must satisfy 0 <= low < high <= 100, got {self.depth_percentiles}"
+            )
+        if not 0.0 <= self.near_margin < 1.0 or self.far_margin < 0.0:
+            raise ValueError(
+                f"need 0 <= near_margin < 1 and far_margin >= 0, got {self.near_margin}, {self.far_margin}"
+            )
+        if self.num_depth < 2 or self.num_sources < 1:
+            raise ValueError(
+                f"need num_depth >= 2 and num_sources >= 1, got {self.num_depth}, {self.num_sources}"
+            )
+
+
+@dataclass(eq=False)
+class SparseScene:
+    """A registered COLMAP model in MVSNet conventions, views sorted by image name.
+
+    Attributes:
+        names: [V] image names as stored in the model (paths relative to its image folder).
+        intrinsics: [V, 3, 3] K in the MVSNet pixel-centre convention.
+        extrinsics: [V, 4, 4] world-to-camera.
+        sizes: [V, 2] image (width, height).
+        points: [P, 3] sparse 3-D points.
+        obs_point, obs_view: [M] one entry per observation: point index and view index.
+    """
+
+    names: list[str]
+    intrinsics: np.ndarray
+    extrinsics: np.ndarray
+    sizes: np.ndarray
+    points: np.ndarray
+    obs_point: np.ndarray
+    obs_view: np.ndarray
+
+
+def find_model_dir(path: str | os.PathLike) -> Path:
+    """The sparse-model folder of ``path``: itself, ``path/sparse`` or ``path/sparse/0``.
+
+    Raises:
+        ColmapError: none of them holds ``cameras.bin`` or ``cameras.txt``.
+    """
+    path = Path(path)
+    for cand in (path, path / "sparse", path / "sparse" / "0"):
+        if (cand / "cameras.bin").is_file() or (cand / "cameras.txt").is_file():
+            return cand
+    if not path.exists():
+        raise ColmapError(f"COLMAP model folder {path} does not exist")
+    raise ColmapError(
+        f"no COLMAP sparse model in {path}: expected cameras/images/points3D (.bin or .txt) there, "
+        "in sparse/ or in sparse/0/"
+    )
+
+
+def read_reconstruction(model_dir: str | os.PathLike):
+    """pycolmap.Reconstruction of a model folder (see :func:`find_model_dir`), with a clear error."""
+    pycolmap = import_pycolmap()
+    model_dir = find_model_dir(model_dir)
+    try:
+        return pycolmap.Reconstruction(model_dir)
+    except Exception as exc:  # pycolmap raises plain RuntimeErrors (or ValueError) for broken files
+        raise ColmapError(f"could not read the COLMAP model in {model_dir}: {exc}") from exc
+
+
+def is_pinhole(camera) -> bool:
+    """True for PINHOLE / SIMPLE_PINHOLE, and for the radial / OpenCV models with all distortion terms 0."""
+    name = camera.model.name
+    if name in PINHOLE_MODELS:
+        return True
+    extra = np.asarray(camera.params, dtype=np.float64)[list(camera.extra_params_idxs())]
+    return name in RADIAL_MODELS and not np.any(extra)
+
+
+def distorted_cameras(rec) -> dict[int, str]:
+    """{camera_id: model name} of the registered images' cameras that are no pinhole (:func:`is_pinhole`)."""
+    used = {rec.images[i].camera_id for i in rec.reg_image_ids()}
+    return {c: rec.cameras[c].model.name for c in sorted(used) if not is_pinhole(rec.cameras[c])}
+
+
+def _intrinsic(camera) -> np.ndarray:
+    # COLMAP pixel centres are at +0.5, ours at integers.
+    cx, cy = camera.principal_point_x - 0.5, camera.principal_point_y - 0.5
+    return np.array([[camera.focal_length_x, 0.0, cx], [0.0, camera.focal_length_y, cy], [0.0, 0.0, 1.0]])
+
+
+def sparse_scene(rec, min_images: int = 2) -> SparseScene:
+    """Convert a pycolmap Reconstruction with pinhole cameras to a :class:`SparseScene`.
+
+    Raises:
+        ColmapError: fewer than ``min_images`` registered images, a distorted camera, or two images with
+            the same name.
+    """
+    reg = list(rec.reg_image_ids())
+    if len(reg) < min_images:
+        raise ColmapError(
+            f"the model has {len(reg)} registered image(s); MVS needs at least {min_images} "
+            "(SfM could not register more: add overlapping, textured photos)"
+        )
+    bad = distorted_cameras(rec)
+    if bad:
+        listed = ", ".join(f"camera {c}: {m}" for c, m in bad.items())
+        raise ColmapError(
+            f"the model has distorted cameras ({listed}); MVS needs PINHOLE or SIMPLE_PINHOLE. "
+            "Undistort first (colmap image_undistorter --input_path MODEL --image_path IMAGES "
+            "--output_path DENSE, then convert DENSE), or pass the images (--images) and the model is "
+            "undistorted here with pycolmap"
+        )
+    by_name = {rec.images[i].name: i for i in reg}
+    if len(by_name) != len(reg):
+        raise ColmapError(
+            "two registered images share a name; views are mapped by name, names must be unique"
+        )
+    names = sorted(by_name)
+    view_of = {by_name[n]: v for v, n in enumerate(names)}
+    Ks, Es, sizes = [], [], []
+    for name in names:
+        image = rec.images[by_name[name]]
+        camera = rec.cameras[image.camera_id]
+        E = np.eye(4)
+        E[:3] = image.cam_from_world().matrix()
+        Ks.append(_intrinsic(camera))
+        Es.append(E)
+        sizes.append((camera.width, camera.height))
+    points, obs_point, obs_view = [], [], []
+    for point in rec.points3D.values():
+        views = [view_of[e.image_id] for e in point.track.elements if e.image_id in view_of]
+        if views:
+            obs_point += [len(points)] * len(views)
+            obs_view += views
+            points.append(point.xyz)
+    return SparseScene(
+        names=names,
+        intrinsics=np.stack(Ks),
+        extrinsics=np.stack(Es),
+        sizes=np.array(sizes, dtype=np.int64),
+        points=np.array(points, dtype=np.float64).reshape(-1, 3),
+        obs_point=np.array(obs_point, dtype=np.int64),
+        obs_view=np.array(obs_view, dtype=np.int64),
+    )
+
+
+def _camera_z(scene: SparseScene, view: int, points: np.ndarray) -> np.ndarray:
+    E = scene.extrinsics[view]
+    return points @ E[2, :3] + E[2, 3]
+
+
+def _in_front_and_inside(scene: SparseScene, view: int) -> np.ndarray:
+    """Mask [P] of the points in front of ``view`` that project into its image."""
+    E, K = scene.extrinsics[view], scene.intrinsics[view]
+    x = scene.points @ E[:3, :3].T + E[:3, 3]
+    z = x[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (x @ K.T)[:, :2] / z[:, None]
+    w, h = scene.sizes[view]
+    return (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
+
+
+def depth_ranges(scene: SparseScene, cfg: ConvertConfig) -> np.ndarray:
+    """Per-view [depth_min, depth_max] from robust percentiles of the sparse depths, widened by the margins.
+
+    Returns:
+        [V, 2] float64.
+
+    Raises:
+        ColmapError: a view with no sparse point in front of it.
+    """
+    out = np.zeros((len(scene.names), 2))
+    for v in range(len(scene.names)):
+        z = _camera_z(scene, v, scene.points[scene.obs_point[scene.obs_view == v]])
+        z = z[z > 0]
+        if len(z) < cfg.min_view_points:
+            z_all = _camera_z(scene, v, scene.points[_in_front_and_inside(scene, v)])
+            logger.warning(
+                "view %d (%s) observes %d sparse points; its depth range uses the %d points in view instead",
+                v,
+                scene.names[v],
+                len(z),
+                len(z_all),
+            )
+            z = z_all
+        if len(z) == 0:
+            raise ColmapError(
+                f"view {v} ({scene.names[v]}) has no sparse point in front of it: no depth range"
+            )
+        lo, hi = np.percentile(z, cfg.depth_percentiles)
+        out[v] = (1.0 - cfg.near_margin) * lo, (1.0 + cfg.far_margin) * hi
+    return out
+
+
+def view_selection_scores(scene: SparseScene, cfg: ConvertConfig) -> np.ndarray:
+    """Symmetric MVSNet scores [V, V] (zero diagonal) over the points that both views observe."""
+    num_views = len(scene.names)
+    centres = np.stack([-E[:3, :3].T @ E[:3, 3] for E in scene.extrinsics])  # V,3
+    scores = np.zeros((num_views, num_views))
+    order = np.lexsort((scene.obs_view, scene.obs_point))
+    pts, views = scene.obs_point[order], scene.obs_view[order]
+    starts = np.flatnonzero(np.r_[True, pts[1:] != pts[:-1]])
+    lengths = np.diff(np.r_[starts, len(pts)])
+    # Group tracks by length so that every pair of every track is scored in one vectorised step.
+    for length in np.unique(lengths[lengths >= 2]):
+        first = starts[lengths == length]
+        track = views[first[:, None] + np.arange(length)]  # N,L view ids
+        X = scene.points[pts[first]]  # N,3
+        a, b = np.triu_indices(length, 1)
+        va, vb = track[:, a], track[:, b]  # N,L(L-1)/2
+        ra = centres[va] - X[:, None]
+        rb = centres[vb] - X[:, None]
+        cos = np.sum(ra * rb, -1) / (np.linalg.norm(ra, axis=-1) * np.linalg.norm(rb, axis=-1))
+        theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        sigma = np.where(theta <= cfg.theta0, cfg.sigma1, cfg.sigma2)
+        np.add.at(
+            scores, (va.ravel(), vb.ravel()), np.exp(-((theta - cfg.theta0) ** 2) / (2 * sigma**2)).ravel()
+        )
+    scores = scores + scores.T
+    np.fill_diagonal(scores, 0.0)
+    return scores
+
+
+def select_sources(
+    scores: np.ndarray, num_sources: int
+) -> tuple[list[tuple[int, list[int]]], list[list[float]]]:
+    """Per reference, the ``num_sources`` views of highest positive score, best first (ties: lower id)."""
+    pairs, pair_scores = [], []
+    for ref in range(len(scores)):
+        order = [int(j) for j in np.argsort(-scores[ref], kind="stable") if j != ref and scores[ref, j] > 0]
+        order = order[:num_sources]
+        pairs.append((ref, order))
+        pair_scores.append([float(scores[ref, j]) for j in order])
+    return pairs, pair_scores
+
+
+def undistort_model(
+    model_dir: str | os.PathLike,
+    image_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    max_image_size: int | None = None,
+) -> tuple[Path, Path]:
+    """Undistort a model and its images with pycolmap (COLMAP workspace under ``out_dir``).
+
+    Returns:
+        (undistorted model folder, undistorted image folder).
+    """
+    pycolmap = import_pycolmap()
+    out_dir = Path(out_dir)
+    options = pycolmap.UndistortCameraOptions()
+    if max_image_size:
+        options.max_image_size = int(max_image_size)
+    try:
+        pycolmap.undistort_images(out_dir, find_model_dir(model_dir), image_dir, undistort_options=options)
+    except Exception as exc:
+        raise ColmapError(
+            f"undistortion of {model_dir} with the images in {image_dir} failed: {exc}"
+        ) from exc
+    return out_dir / "sparse", out_dir / "images"
+
+
+def _copy_image(src: Path, dst_stem: Path, size: tuple[int, int]) -> str:
+    """Copy (JPEG/PNG) or convert (anything else, to PNG) one image; check its size against its camera."""
+    if not src.is_file():
+        raise ColmapError(f"image {src} (named in the model) not found")
+    pixels = cv2.imread(str(src), cv2.IMREAD_COLOR)
+    if pixels is None:
+        raise ColmapError(f"image {src} could not be decoded (corrupt or unsupported format)")
+    if (pixels.shape[1], pixels.shape[0]) != tuple(size):
+        raise ColmapError(
+            f"image {src} is {pixels.shape[1]}x{pixels.shape[0]} but its camera is {size[0]}x{size[1]}: "
+            "are these the images of this model (the undistorted ones for an undistorted model)?"
+        )
+    suffix = src.suffix.lower()
+    if suffix in COPY_SUFFIXES:
+        dst = dst_stem.with_suffix(suffix)
+        shutil.copyfile(src, dst)
+    else:
+        dst = dst_stem.with_suffix(".png")
+        cv2.imwrite(str(dst), pixels)
+    return dst.name
+
+
+def write_scene(scene: SparseScene, out_dir: Path, cfg: ConvertConfig, image_dir: Path | None) -> dict:
+    """Write cams/, pair.txt, image_names.txt and (with ``image_dir``) images/ of a converted scene."""
+    ranges = depth_ranges(scene, cfg)
+    pairs, pair_scores = select_sources(view_selection_scores(scene, cfg), cfg.num_sources)
+    (out_dir / "cams").mkdir(parents=True, exist_ok=True)
+    for v in range(len(scene.names)):
+        d_min, d_max = ranges[v]
+        write_cam_file(
+            out_dir / "cams" / f"{v:08d}_cam.txt",
+            scene.extrinsics[v],
+            scene.intrinsics[v],
+            d_min,
+            (d_max - d_min) / (cfg.num_depth - 1),
+            cfg.num_depth,
+            d_max,
+        )
+    write_pair_file(out_dir / "pair.txt", pairs, pair_scores)
+    (out_dir / "image_names.txt").write_text("".join(f"{v} {n}\n" for v, n in enumerate(scene.names)))
+    if image_dir is not None:
+        (out_dir / "images").mkdir(exist_ok=True)
+        for v, name in enumerate(scene.names):
+            _copy_image(image_dir / name, out_dir / "images" / f"{v:08d}", scene.sizes[v])
+    no_src = [v for v, srcs in pairs if not srcs]
+    if no_src:
+        logger.warning("views %s share no sparse point with any other view: they get no source views", no_src)
+    return {
+        "num_views": len(scene.names),
+        "num_points": len(scene.points),
+        "depth_ranges": ranges.tolist(),
+        "pairs": pairs,
+        "images": image_dir is not None,
+    }
+
+
+def convert_model(
+    model_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    image_dir: str | os.PathLike | None = None,
+    cfg: ConvertConfig | None = None,
+    max_image_size: int | None = None,
+) -> dict:
+    """Convert a COLMAP sparse model (and its images) to a generic MVSNet scene folder.
+
+    Args:
+        model_dir: sparse model folder or COLMAP workspace (see :func:`find_model_dir`).
+        out_dir: scene folder to write (images/, cams/, pair.txt, image_names.txt).
+        image_dir: the images the model's names refer to; None: ``<workspace>/images`` when ``model_dir``
+            is a workspace that has one, else no images/ is written (cams and pairs only).
+        cfg: conversion parameters.
+        max_image_size: longest side of undistorted images (only used when the model is undistorted here).
+
+    Returns:
+        Summary dict: num_views, num_points, depth_ranges [V][2], pairs, images (bool), undistorted (bool).
+
+    Raises:
+        ColmapError: with what to do (missing/broken model, distorted model without images, fewer than 2
+            registered images, images that do not match the model).
+    """
+    cfg = cfg or ConvertConfig()
+    given = Path(model_dir)
+    model_dir = find_model_dir(given)
+    if image_dir is None and model_dir != given and (given / "images").is_dir():
+        image_dir = given / "images"
+        logger.info("using the workspace images in %s", image_dir)
+    image_dir = None if image_dir is None else Path(image_dir)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rec = read_reconstruction(model_dir)
+    bad = distorted_cameras(rec)
+    if not bad or image_dir is None:
+        summary = write_scene(sparse_scene(rec), out_dir, cfg, image_dir)
+        return {**summary, "undistorted": False}
+    logger.info("undistorting (cameras %s) with pycolmap", ", ".join(f"{c}: {m}" for c, m in bad.items()))
+    with tempfile.TemporaryDirectory(dir=out_dir, prefix=".undistort-") as tmp:
+        und_model, und_images = undistort_model(model_dir, image_dir, tmp, max_image_size)
+        summary = write_scene(sparse_scene(read_reconstruction(und_model)), out_dir, cfg, und_images)
+    return {**summary, "undistorted": True}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console script ``monomvsnet-colmap2mvs``; returns the exit status (1 with a message on ColmapError)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("model", type=Path, help="COLMAP sparse model folder (.bin or .txt) or workspace")
+    parser.add_argument("out", type=Path, help="output MVSNet scene folder")
+    parser.add_argument(
+        "--images", type=Path, help="the model's image folder (needed for images/ and undistortion)"
+    )
+    parser.add_argument("--num-sources", type=int, default=ConvertConfig.num_sources)
+    parser.add_argument("--num-depth", type=int, default=ConvertConfig.num_depth)
+    parser.add_argument("--near-margin", type=float, default=ConvertConfig.near_margin)
+    parser.add_argument("--far-margin", type=float, default=ConvertConfig.far_margin)
+    parser.add_argument(
+        "--max-image-size", type=int, help="longest side of undistorted images (default: keep)"
+    )
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    cfg = ConvertConfig(
+        num_depth=args.num_depth,
+        near_margin=args.near_margin,
+        far_margin=args.far_margin,
+        num_sources=args.num_sources,
+    )
+    try:
+        s = convert_model(args.model, args.out, args.images, cfg, args.max_image_size)
+    except ColmapError as exc:
+        logger.error("%s", exc)
+        return 1
+    d = np.array(s["depth_ranges"])
+    logger.info(
+        "wrote %d views (%s), %d sparse points, depth %.4g..%.4g, to %s",
+        s["num_views"],
+        "with images" if s["images"] else "cams and pairs only, no images/",
+        s["num_points"],
+        d[:, 0].min(),
+        d[:, 1].max(),
+        args.out,
+    )
+    return 0

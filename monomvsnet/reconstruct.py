@@ -1,0 +1,423 @@
+"""A folder of photos -> point cloud: pycolmap SfM, conversion to an MVSNet scene, MonoMVSNet, fusion.
+
+``monomvsnet-reconstruct IMAGES_DIR OUT_DIR --checkpoint CKPT [--mono-weights PTH --edge-weights PTH]``
+or :func:`reconstruct`. The steps, each logged with its time:
+
+1. check the images (JPEG, PNG, TIFF, BMP, WebP; every one must decode, else a list of the bad files);
+2. SIFT feature extraction (pycolmap; on the CPU with the CPU wheel);
+3. matching: exhaustive (any photo set) or sequential (video frames, photos in capture order);
+4. incremental mapping; the largest model is kept, images it did not register are listed;
+5. undistortion to PINHOLE cameras (``pycolmap.undistort_images``);
+6. conversion to a generic MVSNet scene (:mod:`monomvsnet.colmap`: view ids by name, half-pixel shift,
+   percentile depth ranges, MVSNet view selection);
+7. MonoMVSNet depth maps (:func:`monomvsnet.inference.run_inference` with the generic-scene preset
+   ``configs/generic_test.yaml``; ``--inference-config`` and ``--infer KEY=VALUE`` change it);
+8. depth-map fusion to a PLY (:func:`monomvsnet.fusion.fuse_scan` with ``configs/fusion_tnt.yaml``,
+   whose base setting is the one meant for scenes outside its table; ``--fusion-config`` and
+   ``--fuse KEY=VALUE`` change it).
+
+``--until sfm|scene|depth`` stops after step 4, 6 or 7 (no weights are needed before step 7).
+``--random-weights`` runs the untrained network (a smoke test of the pipeline: its depth is meaningless).
+
+Outputs under OUT_DIR::
+
+    sfm/database.db, sfm/sparse/<k>/   COLMAP database and models (binary)
+    dense/                             COLMAP undistorted workspace (images/, sparse/)
+    scene/                             MVSNet scene: images/, cams/, pair.txt, image_names.txt
+    depth/                             inference output (depth/scene/{depth_est,confidence,cams,images})
+    points.ply                         the fused point cloud
+    summary.json                       what was registered, counts and timings
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+
+from .colmap import ColmapError, ConvertConfig, convert_model, import_pycolmap, undistort_model
+from .config_io import ConfigError
+from .data.io import MVSFormatError
+
+logger = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
+MATCHERS = ("exhaustive", "sequential")
+STOPS = ("sfm", "scene", "depth", "ply")
+NUM_STEPS = 8
+_STAGE_DIRS = ("sfm", "dense", "scene", "depth")
+_STAGE_FILES = ("points.ply", "summary.json")
+SCENE = "scene"  # the scene folder name, which inference and fusion use as the scan name
+
+
+class ReconstructError(RuntimeError):
+    """A step cannot run or failed; the message says why and what to try."""
+
+
+@dataclass
+class ReconstructConfig:
+    """Options of :func:`reconstruct`.
+
+    Attributes:
+        camera_model: COLMAP model estimated by SfM; SIMPLE_RADIAL (COLMAP's default) suits most photos,
+            PINHOLE/SIMPLE_PINHOLE images that are already undistorted.
+        single_camera: one camera shared by all images (one device, fixed zoom); else COLMAP's AUTO mode.
+        matcher: "exhaustive" or "sequential".
+        max_num_features: SIFT features per image.
+        max_image_size: longest side of the undistorted (MVS) images (COLMAP's undistorter rescales
+            larger ones); None or 0 keeps the full size. 1600 keeps CPU inference practical (a 1600x1200
+            view takes about 25 times as long as the 320x256 synthetic one).
+        seed: pycolmap random seed (RANSAC, mapping), for repeatable runs.
+        until: last output to produce: "sfm", "scene", "depth" or "ply".
+        overwrite: replace this command's earlier outputs in OUT_DIR (else they are an error).
+        convert: conversion parameters.
+        checkpoint, mono_weights, edge_weights: MonoMVSNet checkpoint and backbone weights (as test.py).
+        random_weights: run the untrained network instead of a checkpoint (smoke tests only).
+        inference_config: YAML preset of the inference run; None: the repository's
+            ``configs/generic_test.yaml`` (the defaults of InferenceConfig where it is not there).
+        inference_overrides: dotted KEY=VALUE overrides of that run (e.g. ``dataset.max_w=1152``).
+        fusion_config, fusion_overrides: the same for fusion (None: ``configs/fusion_tnt.yaml``, the
+            Tanks and Temples dynamic fusion, whose base setting is meant for your own scenes).
+    """
+
+    camera_model: str = "SIMPLE_RADIAL"
+    single_camera: bool = False
+    matcher: str = "exhaustive"
+    max_num_features: int = 8192
+    max_image_size: int | None = 1600
+    seed: int = 0
+    until: str = "ply"
+    overwrite: bool = False
+    convert: ConvertConfig = field(default_factory=ConvertConfig)
+    checkpoint: str | None = None
+    mono_weights: str | None = None
+    edge_weights: str | None = None
+    random_weights: bool = False
+    inference_config: str | None = None
+    inference_overrides: list[str] = field(default_factory=list)
+    fusion_config: str | None = None
+    fusion_overrides: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
+        if self.until not in STOPS:
+            raise ValueError(f"until must be one of {STOPS}, got {self.until!r}")
+
+
+def list_images(image_dir: str | os.PathLike) -> list[str]:
+    """Names of the images in ``image_dir`` (top level, sorted), each checked to decode.
+
+    Raises:
+        ReconstructError: missing or empty folder, no file with an image suffix, fewer than 2 images, or
+            files that do not decode (all of them listed).
+    """
+    folder = Path(image_dir)
+    if not folder.is_dir():
+        raise ReconstructError(f"image folder {folder} does not exist")
+    files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+    if not files:
+        raise ReconstructError(f"image folder {folder} is empty: put the photos (JPEG or PNG) there")
+    images = [p for p in files if p.suffix.lower() in IMAGE_SUFFIXES]
+    others = sorted({p.suffix.lower() or p.name for p in files if p not in images})
+    if not images:
+        raise ReconstructError(
+            f"no images in {folder}: found {len(files)} file(s) of type {', '.join(others)}; "
+            f"supported are {', '.join(IMAGE_SUFFIXES)} (convert e.g. HEIC or RAW photos to JPEG first)"
+        )
+    if others:
+        logger.warning(
+            "ignoring %d file(s) of type %s in %s", len(files) - len(images), ", ".join(others), folder
+        )
+    bad = [p.name for p in images if cv2.imread(str(p), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None]
+    if bad:
+        raise ReconstructError(
+            f"{len(bad)} of {len(images)} image(s) in {folder} cannot be decoded (corrupt or not the format "
+            f"their suffix says): {', '.join(bad[:10])}{' ...' if len(bad) > 10 else ''}; "
+            "remove or re-export them"
+        )
+    if len(images) < 2:
+        raise ReconstructError(
+            f"only {len(images)} image in {folder}: MVS needs at least 2 overlapping photos"
+        )
+    return [p.name for p in images]
+
+
+class _Step:
+    """Context manager logging '[k/N] what' at the start and its time at the end."""
+
+    def __init__(self, k: int, what: str) -> None:
+        self.k, self.what, self.seconds = k, what, 0.0
+
+    def __enter__(self) -> _Step:
+        logger.info("[%d/%d] %s ...", self.k, NUM_STEPS, self.what)
+        self._t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, exc_type, *_) -> None:
+        self.seconds = round(time.perf_counter() - self._t0, 2)
+        if exc_type is None:
+            logger.info("[%d/%d] done in %.1f s", self.k, NUM_STEPS, self.seconds)
+
+
+def run_sfm(image_dir: Path, names: list[str], sfm_dir: Path, cfg: ReconstructConfig) -> tuple[Path, dict]:
+    """Steps 2-4: features, matches and incremental mapping into ``sfm_dir``.
+
+    Returns:
+        (folder of the largest model, summary with per-step seconds and registered / unregistered names).
+
+    Raises:
+        ReconstructError: SfM produced no model.
+    """
+    pycolmap = import_pycolmap()
+    models = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
+    if cfg.camera_model not in models:
+        raise ReconstructError(f"unknown camera model {cfg.camera_model!r}; COLMAP's are {', '.join(models)}")
+    pycolmap.set_random_seed(cfg.seed)
+    sfm_dir.mkdir(parents=True, exist_ok=True)
+    database = sfm_dir / "database.db"
+    times = {}
+
+    with _Step(2, f"feature extraction ({len(names)} images, {cfg.camera_model})") as t:
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.sift.max_num_features = cfg.max_num_features
+        pycolmap.extract_features(
+            database,
+            image_dir,
+            image_names=names,
+            camera_mode=pycolmap.CameraMode.SINGLE if cfg.single_camera else pycolmap.CameraMode.AUTO,
+            reader_options=pycolmap.ImageReaderOptions(camera_model=cfg.camera_model),
+            extraction_options=extraction,
+        )
+    times["features_s"] = t.seconds
+    with _Step(3, f"{cfg.matcher} matching") as t:
+        if cfg.matcher == "exhaustive":
+            pycolmap.match_exhaustive(database)
+        else:
+            pycolmap.match_sequential(database)
+    times["matching_s"] = t.seconds
+
+    with _Step(4, "incremental mapping") as t:
+        options = pycolmap.IncrementalPipelineOptions()
+        options.random_seed = cfg.seed
+        (sfm_dir / "sparse").mkdir(exist_ok=True)
+        models = pycolmap.incremental_mapping(database, image_dir, sfm_dir / "sparse", options)
+    times["mapping_s"] = t.seconds
+    if not models:
+        raise ReconstructError(
+            f"SfM could not build a model from the {len(names)} images (no image pair with enough matches to "
+            "start): the photos need more overlap (60-80 % between neighbours), more texture, or less blur"
+        )
+    best = max(models, key=lambda k: models[k].num_reg_images())
+    rec = models[best]
+    registered = sorted(rec.images[i].name for i in rec.reg_image_ids())
+    missing = sorted(set(names) - set(registered))
+    if len(models) > 1:
+        logger.warning(
+            "SfM split the images into %d models (registered: %s); keeping model %d",
+            len(models),
+            ", ".join(str(m.num_reg_images()) for m in models.values()),
+            best,
+        )
+    if missing:
+        logger.warning("%d image(s) not registered: %s", len(missing), ", ".join(missing))
+    return sfm_dir / "sparse" / str(best), {
+        **times,
+        "num_models": len(models),
+        "registered": registered,
+        "not_registered": missing,
+        "num_sparse_points": rec.num_points3D(),
+        "mean_reprojection_error_px": rec.compute_mean_reprojection_error(),
+    }
+
+
+def _prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
+    existing = [n for n in _STAGE_DIRS + _STAGE_FILES if (out_dir / n).exists()]
+    if existing and not overwrite:
+        raise ReconstructError(
+            f"{out_dir} already holds outputs of an earlier run ({', '.join(existing)}): "
+            "choose another folder or pass --overwrite"
+        )
+    for name in existing:
+        path = out_dir / name
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+
+def _yaml_string(value: str | os.PathLike) -> str:
+    # A JSON string is a YAML double-quoted scalar: paths with spaces, colons or '#' stay one string.
+    return json.dumps(os.fspath(value))
+
+
+def run_depth(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig) -> dict:
+    """Step 7: MonoMVSNet depth maps of every view of ``scene_dir`` into ``depth_dir/<scene name>/``.
+
+    Returns:
+        The inference timing summary.
+    """
+    from .inference import REPO_ROOT, load_inference_config, run_inference
+
+    preset = cfg.inference_config
+    if preset is None and (REPO_ROOT / "configs" / "generic_test.yaml").is_file():
+        preset = str(REPO_ROOT / "configs" / "generic_test.yaml")
+    weights = [f"random_weights={'true' if cfg.random_weights else 'false'}"]
+    for key in ("checkpoint", "mono_weights", "edge_weights"):
+        if getattr(cfg, key):
+            weights.append(f"{key}={_yaml_string(getattr(cfg, key))}")
+    overrides = [
+        *cfg.inference_overrides,
+        *weights,
+        "dataset.name=generic",
+        f"dataset.root={_yaml_string(scene_dir)}",
+        "dataset.scans=null",
+        f"output_dir={_yaml_string(depth_dir)}",
+    ]
+    icfg, model_keys = load_inference_config(preset, overrides)
+    return run_inference(icfg, model_keys)
+
+
+def run_fusion_step(depth_dir: Path, out_dir: Path, scan: str, cfg: ReconstructConfig):
+    """Step 8: fuse ``depth_dir/<scan>`` into ``out_dir/points.ply``; returns fusion's ScanResult."""
+    from .fusion import FusionError, fuse_scan, load_fusion_config
+    from .inference import REPO_ROOT
+
+    preset = cfg.fusion_config
+    if preset is None and (REPO_ROOT / "configs" / "fusion_tnt.yaml").is_file():
+        preset = str(REPO_ROOT / "configs" / "fusion_tnt.yaml")
+    overrides = [*cfg.fusion_overrides, f"output={_yaml_string(out_dir)}", "ply_name=points.ply"]
+    fcfg = load_fusion_config(preset, overrides, input_dir=_yaml_string(depth_dir))
+    try:
+        return fuse_scan(fcfg, scan)
+    except FusionError as exc:
+        raise ReconstructError(f"fusion failed: {exc}") from exc
+
+
+def reconstruct(image_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: ReconstructConfig) -> dict:
+    """Run the steps of the module docstring up to ``cfg.until``.
+
+    Returns:
+        The summary also written to ``OUT_DIR/summary.json``: images, registered / not_registered names,
+        num_sparse_points, num_views, depth_ranges, ply and num_points (with until="ply"), step seconds.
+
+    Raises:
+        ReconstructError, ColmapError: with what went wrong and what to try.
+    """
+    image_dir, out_dir = Path(image_dir), Path(out_dir)
+    if cfg.until in ("depth", "ply") and not (cfg.checkpoint or cfg.random_weights):
+        raise ReconstructError(
+            "MonoMVSNet needs weights: pass --checkpoint (or stop earlier with --until sfm or --until scene)"
+        )
+    with _Step(1, f"checking the images in {image_dir}"):
+        names = list_images(image_dir)
+    _prepare_out_dir(out_dir, cfg.overwrite)
+    summary: dict = {"images": len(names), "config": asdict(cfg)}
+
+    model_dir, sfm = run_sfm(image_dir, names, out_dir / "sfm", cfg)
+    summary.update(sfm)
+    logger.info(
+        "SfM registered %d of %d images, %d sparse points, mean reprojection error %.2f px",
+        len(sfm["registered"]),
+        len(names),
+        sfm["num_sparse_points"],
+        sfm["mean_reprojection_error_px"],
+    )
+    if cfg.until != "sfm":
+        with _Step(5, "undistortion") as t:
+            dense_model, dense_images = undistort_model(
+                model_dir, image_dir, out_dir / "dense", cfg.max_image_size
+            )
+        summary["undistortion_s"] = t.seconds
+        with _Step(6, "conversion to an MVSNet scene") as t:
+            scene = convert_model(dense_model, out_dir / SCENE, dense_images, cfg.convert)
+        summary.update(
+            conversion_s=t.seconds, num_views=scene["num_views"], depth_ranges=scene["depth_ranges"]
+        )
+    if cfg.until in ("depth", "ply"):
+        with _Step(7, f"MonoMVSNet depth maps ({summary['num_views']} views)") as t:
+            timing = run_depth(out_dir / SCENE, out_dir / "depth", cfg)
+        summary.update(inference_s=t.seconds, seconds_per_view=timing.get("seconds_per_view"))
+    if cfg.until == "ply":
+        with _Step(8, "fusion") as t:
+            fused = run_fusion_step(out_dir / "depth", out_dir, SCENE, cfg)
+        summary.update(fusion_s=t.seconds, num_points=int(fused.num_points))
+        summary["ply"] = str(fused.ply) if fused.ply is not None else None
+        if fused.ply is None:
+            logger.warning("no point passed the fusion's consistency checks: no PLY written")
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console script ``monomvsnet-reconstruct``; returns the exit status (1 with a message on failure)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("images", type=Path, help="folder of photos (JPEG, PNG, ...)")
+    parser.add_argument("out", type=Path, help="output folder")
+    parser.add_argument("--checkpoint", help="MonoMVSNet checkpoint (needed from step 7 on)")
+    parser.add_argument("--mono-weights", help="Depth Anything V2 ViT-S weights (depth_anything_v2_vits.pth)")
+    parser.add_argument("--edge-weights", help="TEED weights (TEED_model.pth)")
+    parser.add_argument("--random-weights", action="store_true", help="untrained network (smoke test only)")
+    parser.add_argument(
+        "--inference-config", help="inference YAML preset (default configs/generic_test.yaml)"
+    )
+    parser.add_argument(
+        "--infer", action="append", default=[], metavar="KEY=VALUE", help="inference override"
+    )
+    parser.add_argument("--fusion-config", help="fusion YAML (default configs/fusion_tnt.yaml)")
+    parser.add_argument("--fuse", action="append", default=[], metavar="KEY=VALUE", help="fusion override")
+    parser.add_argument("--until", choices=STOPS, default="ply", help="last output to produce")
+    parser.add_argument("--matcher", choices=MATCHERS, default="exhaustive")
+    parser.add_argument("--camera-model", default=ReconstructConfig.camera_model, help="COLMAP camera model")
+    parser.add_argument("--single-camera", action="store_true", help="all photos from one camera and zoom")
+    parser.add_argument(
+        "--max-image-size",
+        type=int,
+        default=ReconstructConfig.max_image_size,
+        help="longest side of the MVS images (0: keep the full size)",
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--overwrite", action="store_true", help="replace earlier outputs in OUT")
+    parser.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    cfg = ReconstructConfig(
+        camera_model=args.camera_model,
+        single_camera=args.single_camera,
+        matcher=args.matcher,
+        max_image_size=args.max_image_size,
+        seed=args.seed,
+        until=args.until,
+        overwrite=args.overwrite,
+        checkpoint=args.checkpoint,
+        mono_weights=args.mono_weights,
+        edge_weights=args.edge_weights,
+        random_weights=args.random_weights,
+        inference_config=args.inference_config,
+        inference_overrides=args.infer,
+        fusion_config=args.fusion_config,
+        fusion_overrides=args.fuse,
+    )
+    try:
+        if not args.verbose:
+            import_pycolmap().logging.minloglevel = 2  # errors only: COLMAP logs every image and match
+        s = reconstruct(args.images, args.out, cfg)
+    except (ReconstructError, ColmapError, ConfigError, MVSFormatError, FileNotFoundError) as exc:
+        logger.error("%s", exc)
+        return 1
+    lines = [
+        f"registered {len(s['registered'])} of {s['images']} images, {s['num_sparse_points']} sparse points",
+    ]
+    if s["not_registered"]:
+        lines.append(f"not registered: {', '.join(s['not_registered'])}")
+    if "num_views" in s:
+        lines.append(f"MVS scene: {args.out / 'scene'} ({s['num_views']} views)")
+    if "num_points" in s:
+        lines.append(f"point cloud: {s['ply'] or 'none written'} ({s['num_points']} points)")
+    logger.info("summary:\n  %s", "\n  ".join(lines))
+    return 0
