@@ -1,13 +1,19 @@
-"""Built-in demo: render the synthetic scene and run MonoMVSNet end to end on it.
+"""Built-in demo, end to end on the synthetic scene, CPU, no downloads.
 
 ``python -m monomvsnet.demo --out demo_out``
 
-The scene is rendered at 320x256 (the network needs multiples of 64) with only the ``generic`` and
-``dtu_eval`` layouts: about 12 MB and a few seconds on two cores.
+1. render the synthetic scene (exact ground truth),
+2. train MonoMVSNet briefly on it, with **random frozen backbones** (Depth Anything V2 and TEED
+   weights cannot be downloaded here, so the monocular prior is untrained noise),
+3. infer depth and confidence for every view (``test.py``'s code),
+4. fuse them into a point cloud (``fusion.py``'s dynamic fusion),
+5. score the cloud with the DTU protocol against the scene's ground truth, next to a naive
+   baseline: every view's pixels back-projected onto a fronto-parallel plane at that view's median
+   GT depth.
 
-Until trained weights can be had (training lands with its own issue), the network runs with
-**random weights**: the demo proves that the pipeline runs on real multi-view data and writes its
-outputs, not that the depth is good. The summary says so and compares against a naive baseline.
+Everything lands in one folder: ``points.ply``, ``depth/`` (PFM + PNG maps), ``train/`` (checkpoints,
+TensorBoard), ``metrics.json``. It shows the whole pipeline working and learning on one small scene;
+it is not a measure of the method's accuracy on real data.
 """
 
 from __future__ import annotations
@@ -15,140 +21,198 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
-import torch
 
-from . import ModelConfig, MonoMVSNet
-from .data.io import read_cam_file, read_image, read_pair_file, read_pfm, write_pfm
+from .data.io import read_pfm, write_pfm
 from .data.synthetic import render_scene
+from .eval.dtu import DTUProtocol, evaluate_scan
+from .fusion import fuse_scan, load_fusion_config
+from .inference import REPO_ROOT, load_inference_config, run_inference
 
 logger = logging.getLogger("monomvsnet.demo")
 
-# The network needs W and H divisible by 64; 320x256 is the smallest size with DTU's 5:4 shape (the
-# renderer's own default, 160x128, is not). Only the layouts the demo reads (plus the GT cloud) are written.
-SCENE_SIZE = (320, 256)
-SCENE_LAYOUTS = ("generic", "dtu_eval")
+SCENE_SIZE = (320, 256)  # W, H: multiples of 64, a few seconds per training step on 2 cores
+SCENE_VIEWS = 16
+GT_SCAN = 1  # the renderer writes the DTU-evaluation files as scan 1
+# The DTU dynamic fusion (configs/fusion_dtu.yaml) for both clouds, network and baseline.
+FUSION_OVERRIDES: tuple[str, ...] = ()
+LR = 2e-3  # a single small scene: a higher rate than DTU's 1e-3 overfits it within the time budget
 
 
-def load_view_set(scene_dir: Path, ref: int, num_views: int) -> dict[str, torch.Tensor]:
-    """Reference ``ref`` and its first ``num_views - 1`` sources of a generic MVSNet scene folder."""
-    pairs = dict(read_pair_file(scene_dir / "pair.txt"))
-    views = [ref] + pairs[ref][: num_views - 1]
-    images, Ks, Es = [], [], []
-    for vid in views:
-        images.append(read_image(scene_dir / "images" / f"{vid:08d}.png"))
-        cam = read_cam_file(scene_dir / "cams" / f"{vid:08d}_cam.txt")
-        Ks.append(cam.intrinsic)
-        Es.append(cam.extrinsic)
-    ref_cam = read_cam_file(scene_dir / "cams" / f"{ref:08d}_cam.txt")
-    return {
-        "images": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float().div(255).unsqueeze(0),
-        "intrinsics": torch.from_numpy(np.stack(Ks)).float().unsqueeze(0),
-        "extrinsics": torch.from_numpy(np.stack(Es)).float().unsqueeze(0),
-        "depth_range": torch.tensor([[ref_cam.depth_min, ref_cam.depth_max]], dtype=torch.float32),
-        "views": views,
-    }
+def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
+    """Train on the scene's generic layout (train mode, DTU-style colour jitter); return the last checkpoint.
+
+    No validation pass (it would cost as much as the training on this scene): the last step is used.
+    """
+    from .trainer import list_checkpoints
+    from .trainer import main as train_main
+
+    fields = f"{{root: '{scene}', num_views: 3, mode: train, augment: dtu}}"
+    train_main(
+        [
+            "--config", str(REPO_ROOT / "configs" / "synthetic.yaml"),
+            "data.train.name=generic", f"data.train.fields={fields}", "data.val=null", "data.num_workers=0",
+            f"train.max_steps={steps}", "train.epochs=1000", "train.milestones=[1000]", f"train.lr={LR}",
+            f"train.seed={seed}", f"log.run_dir='{run_dir}'",
+        ]
+    )  # fmt: skip
+    return list_checkpoints(run_dir)[-1]
 
 
-def depth_metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
-    """MAE (mm) and the fractions of valid pixels with error above 2, 4 and 8 mm."""
-    valid = gt > 0
-    err = np.abs(pred[valid] - gt[valid])
-    return {"mae_mm": float(err.mean()), **{f"err>{t}mm": float((err > t).mean()) for t in (2, 4, 8)}}
+def write_plane_baseline(scene: Path, depth_dir: Path, out_dir: Path) -> None:
+    """Depth maps of the naive baseline, in the inference output layout, ready for the same fusion.
+
+    Each view's depth is a fronto-parallel plane at its median GT depth, with confidence 1; cams,
+    images and pair.txt are those the network's run wrote.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in ("cams", "images"):
+        shutil.copytree(depth_dir / name, out_dir / name, dirs_exist_ok=True)
+    shutil.copy(depth_dir / "pair.txt", out_dir / "pair.txt")
+    (out_dir / "depth_est").mkdir(exist_ok=True)
+    (out_dir / "confidence").mkdir(exist_ok=True)
+    for pfm in sorted((depth_dir / "depth_est").glob("*.pfm")):
+        gt = read_pfm(scene / "depths" / pfm.name)
+        shape = read_pfm(pfm).shape
+        plane = np.full(shape, np.median(gt[gt > 0]), dtype=np.float32)
+        write_pfm(out_dir / "depth_est" / pfm.name, plane)
+        write_pfm(out_dir / "confidence" / pfm.name, np.ones(shape, dtype=np.float32))
 
 
-def colorize(x: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
-    """Min-max colour map (viridis, BGR for cv2.imwrite) over the valid pixels."""
-    valid = np.isfinite(x) if valid is None else valid
-    lo, hi = (float(x[valid].min()), float(x[valid].max())) if valid.any() else (0.0, 1.0)
-    scaled = np.clip((x - lo) / (hi - lo + 1e-8), 0, 1)
-    return cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+def depth_errors(depth_dir: Path, scene: Path) -> dict[str, float]:
+    """Mean over views of the depth MAE (mm) and of the share of GT pixels off by more than 4 mm."""
+    mae, bad = [], []
+    for pfm in sorted(depth_dir.glob("*.pfm")):
+        pred, gt = read_pfm(pfm), read_pfm(scene / "depths" / pfm.name)
+        valid = gt > 0
+        err = np.abs(pred[valid] - gt[valid])
+        mae.append(float(err.mean()))
+        bad.append(float((err > 4).mean()))
+    return {"depth_mae_mm": float(np.mean(mae)), "depth_err>4mm": float(np.mean(bad))}
 
 
-def run_demo(out: Path, seed: int = 0, num_views: int = 5, scene_views: int = 16) -> dict:
+def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
+    start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    logger.info(
-        "[1/3] rendering the synthetic scene (seed %d, %d views, %dx%d, layouts %s) into %s",
-        seed,
-        scene_views,
-        *SCENE_SIZE,
-        "+".join(SCENE_LAYOUTS),
-        out / "scene",
-    )
-    info = render_scene(
+    timings = {}
+
+    logger.info("[1/5] rendering the synthetic scene into %s", out / "scene")
+    t = time.perf_counter()
+    render_scene(
         out / "scene",
         seed=seed,
-        num_views=scene_views,
+        num_views=SCENE_VIEWS,
         width=SCENE_SIZE[0],
         height=SCENE_SIZE[1],
-        layouts=SCENE_LAYOUTS,
+        layouts=("generic", "dtu_eval"),
     )
-    t_render = time.perf_counter() - t0
-    scene_bytes = sum((out / "scene" / rel).stat().st_size for rel in info["files"])
-    scene = out / "scene" / "generic"
-    batch = load_view_set(scene, ref=0, num_views=num_views)
+    scene, gt_dir = out / "scene" / "generic", out / "scene" / "dtu_eval"
+    timings["render"] = time.perf_counter() - t
 
     logger.warning(
-        "[2/3] MonoMVSNet with RANDOM weights (no trained weights are available here): "
-        "the depth it predicts is not meaningful, this run shows the pipeline end to end"
+        "[2/5] training %d steps with RANDOM frozen backbones (Depth Anything V2 and TEED weights "
+        "are not available here): the monocular prior is untrained",
+        steps,
     )
-    torch.manual_seed(seed)
-    model = MonoMVSNet(ModelConfig()).eval()
-    t1 = time.perf_counter()
-    with torch.inference_mode():
-        pred = model(batch["images"], batch["intrinsics"], batch["extrinsics"], batch["depth_range"])
-    t_model = time.perf_counter() - t1
+    t = time.perf_counter()
+    checkpoint = train_on_scene(scene, out / "train", steps, seed)
+    timings["train"] = time.perf_counter() - t
 
-    logger.info("[3/3] writing depth/confidence maps and metrics")
-    depth = pred["depth"][0].numpy()
-    conf = pred["confidence"][0].numpy()
-    gt = read_pfm(scene / "depths" / f"{batch['views'][0]:08d}.pfm")
-    for name, arr in (("depth_est", depth), ("confidence", conf)):
-        (out / name).mkdir(exist_ok=True)
-        write_pfm(out / name / "00000000.pfm", arr)
-        cv2.imwrite(str(out / name / "00000000.png"), colorize(arr))
-    cv2.imwrite(str(out / "mono_depth.png"), colorize(pred["mono_depth"][0].numpy()))
-    valid = gt > 0
-    baseline = np.full_like(gt, np.median(gt[valid]))
+    logger.info("[3/5] inferring depth for all %d views", SCENE_VIEWS)
+    t = time.perf_counter()
+    cfg, explicit = load_inference_config(
+        REPO_ROOT / "configs" / "generic_test.yaml",
+        [
+            f"dataset.root='{scene}'",
+            f"checkpoint='{checkpoint}'",
+            f"output_dir='{out / 'depth'}'",
+            "dataset.num_views=5",
+        ],
+    )
+    run_inference(cfg, explicit)
+    timings["inference"] = time.perf_counter() - t
+
+    logger.info("[4/5] fusing the depth maps")
+    t = time.perf_counter()
+    fusion_cfg = load_fusion_config(
+        REPO_ROOT / "configs" / "fusion_dtu.yaml",
+        [f"output='{out}'", "ply_name=points.ply", *FUSION_OVERRIDES],
+        input_dir=str(out / "depth"),
+    )
+    fused = fuse_scan(fusion_cfg, scene.name)
+    timings["fusion"] = time.perf_counter() - t
+
+    logger.info("[5/5] DTU-protocol evaluation against the rendered ground truth")
+    t = time.perf_counter()
+    write_plane_baseline(scene, out / "depth" / scene.name, out / "baseline" / scene.name)
+    baseline_cfg = load_fusion_config(
+        REPO_ROOT / "configs" / "fusion_dtu.yaml",
+        [f"output='{out}'", "ply_name=baseline_median_plane.ply", *FUSION_OVERRIDES],
+        input_dir=str(out / "baseline"),
+    )
+    baseline_ply = fuse_scan(baseline_cfg, scene.name).ply
+    results = {}
+    for name, ply in (("monomvsnet", fused.ply), ("baseline_median_plane", baseline_ply)):
+        if ply is None:  # no point survived fusion: nothing is accurate, every GT point is at the cap
+            cap = DTUProtocol().max_dist
+            results[name] = {"acc": cap, "comp": cap, "overall": cap, "points": 0}
+            continue
+        r = evaluate_scan(ply, gt_dir, GT_SCAN, seed=seed)
+        results[name] = {"acc": r.acc, "comp": r.comp, "overall": r.overall, "points": r.num_points}
+    timings["evaluation"] = time.perf_counter() - t
+    results["monomvsnet"].update(depth_errors(out / "depth" / scene.name / "depth_est", scene))
+
     metrics = {
-        "weights": "random (untrained)",
-        "views": batch["views"],
-        "image_size": list(depth.shape),
-        "render_seconds": round(t_render, 2),
-        "scene_megabytes": round(scene_bytes / 1e6, 2),
-        "forward_seconds": round(t_model, 2),
-        "network": depth_metrics(depth, gt),
-        "baseline_median_plane": depth_metrics(baseline, gt),
+        "weights": f"trained {steps} steps on this scene, random frozen Depth Anything V2 / TEED",
+        "scene": {"size": list(SCENE_SIZE), "views": SCENE_VIEWS, "seed": seed},
+        "point_cloud_mm": results,
+        "seconds": {k: round(v, 1) for k, v in timings.items()}
+        | {"total": round(time.perf_counter() - start, 1)},
+        "outputs": {
+            "ply": str(fused.ply),
+            "depth": str(out / "depth" / scene.name),
+            "train": str(out / "train"),
+        },
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
+
+
+def summary(m: dict) -> str:
+    net, base = m["point_cloud_mm"]["monomvsnet"], m["point_cloud_mm"]["baseline_median_plane"]
+
+    def row(name: str, r: dict) -> str:
+        return f"    {name:<28}{r['acc']:8.2f} {r['comp']:8.2f} {r['overall']:8.2f}  {r['points']}"
+
+    size = m["scene"]["size"]
+    return "\n".join(
+        [
+            "",
+            f"MonoMVSNet demo: synthetic scene {size[0]}x{size[1]}, {m['scene']['views']} views",
+            f"  weights: {m['weights']}",
+            "  point cloud (DTU protocol, mm)   acc      comp     overall  points",
+            row("MonoMVSNet", net),
+            row("median-depth planes", base),
+            f"  depth maps: MAE {net['depth_mae_mm']:.2f} mm, "
+            f"{100 * net['depth_err>4mm']:.1f}% of pixels off by > 4 mm",
+            f"  time (s): {m['seconds']}",
+            f"  outputs: {m['outputs']['ply']}, {m['outputs']['depth']}, metrics.json",
+        ]
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--views", type=int, default=5, help="views per sample (reference + sources)")
+    parser.add_argument("--steps", type=int, default=200, help="training steps (about 2 s each on 2 cores)")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    m = run_demo(args.out, args.seed, args.views)
-    n, b = m["network"], m["baseline_median_plane"]
-    summary = (
-        f"\nMonoMVSNet demo ({m['weights']} weights), "
-        f"{m['image_size'][1]}x{m['image_size'][0]}, views {m['views']}\n"
-        f"  render {m['render_seconds']} s ({m['scene_megabytes']} MB), "
-        f"network forward {m['forward_seconds']} s (CPU)\n"
-        f"  depth MAE {n['mae_mm']:.1f} mm vs {b['mae_mm']:.1f} mm for a fronto-parallel plane "
-        "at the median depth\n"
-        f"  (untrained weights: no accuracy is expected yet)\n"
-        f"  outputs: {args.out}/depth_est, {args.out}/confidence, {args.out}/metrics.json"
-    )
-    logger.info(summary)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    print(summary(run_demo(args.out.resolve(), args.seed, args.steps)))  # noqa: T201
 
 
 if __name__ == "__main__":

@@ -57,9 +57,9 @@ from .config_io import save_yaml as save_config_yaml
 from .data.common import MVSDataset
 from .data.io import write_cam_file, write_image, write_pfm
 from .data.registry import DATASETS, build_dataset
-from .demo import colorize
 from .models.monomvsnet import MonoMVSNet
 from .models.weights import check_and_load_state_dict
+from .visualize import colorize
 
 logger = logging.getLogger(__name__)
 
