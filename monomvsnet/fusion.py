@@ -244,6 +244,8 @@ def reproject_sources(
     # plane_sweep_grid's result is a channel-last view of a channel-first tensor: this is free.
     uv_src = uv.permute(0, 4, 1, 2, 3).reshape(S, 2, H * W)
     grid = pixel_grid(H, W, ref_depth.device, ref_depth.dtype)[:2]  # 2,HW
+    if pixels is not None and len(pixels) == H * W:
+        pixels = None  # every pixel is checked: the selection would only copy
     if pixels is not None:
         # A 2-D index_select is about 3x faster than one along the last dim of a 3-D tensor.
         uv_src = uv_src.reshape(S * 2, H * W).index_select(1, pixels).view(S, 2, -1)
