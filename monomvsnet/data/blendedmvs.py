@@ -32,7 +32,7 @@ from .common import (
     MVSDataset,
     check_same_size,
     check_size_multiple,
-    choose_sources,
+    choose_views,
     depth_range_of,
     fit_sources,
     make_sample,
@@ -95,12 +95,7 @@ class BlendedMVSDataset(MVSDataset):
     def load(self, meta, rng: np.random.Generator | None) -> dict:
         cfg = self.config
         scan, ref, srcs = meta
-        if rng is None:
-            srcs, scale = srcs[: cfg.num_views - 1], 1.0
-        else:
-            srcs = choose_sources(srcs, cfg.num_views - 1, rng)
-            scale = float(rng.uniform(*cfg.scale_range))
-        views = [ref, *srcs]
+        views, scale = choose_views(ref, srcs, cfg.num_views, cfg.scale_range, rng)
         factor = self.scale_factors[scan] * scale
 
         folder = self.root / scan

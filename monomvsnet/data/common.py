@@ -174,6 +174,21 @@ def choose_sources(srcs: Sequence[int], count: int, rng: np.random.Generator | N
     return [int(srcs[i]) for i in picks]
 
 
+def choose_views(
+    ref: int,
+    srcs: Sequence[int],
+    num_views: int,
+    scale_range: Sequence[float],
+    rng: np.random.Generator | None,
+) -> tuple[list[int], float]:
+    """Views of a sample and its scene scale: the reference and its first ``num_views - 1`` sources
+    with scale 1 (``rng`` None: val/test), else a random subset of the sources and ``s ~ U(scale_range)``."""
+    if rng is None:
+        return [ref, *srcs[: num_views - 1]], 1.0
+    picked = choose_sources(srcs, num_views - 1, rng)
+    return [ref, *picked], float(rng.uniform(*scale_range))
+
+
 def check_same_size(images: Sequence[np.ndarray], paths: Sequence[PathLike], note: str = "") -> None:
     """Raise ValueError naming the first image whose size differs from the reference's (view 0);
     ``note`` says what was done to the images before (e.g. " after cropping")."""

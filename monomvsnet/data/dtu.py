@@ -33,7 +33,7 @@ from .common import (
     PathLike,
     check_same_size,
     check_size_multiple,
-    choose_sources,
+    choose_views,
     depth_range_of,
     fit_sources,
     floor_to_multiple,
@@ -131,14 +131,8 @@ class DTUTrainDataset(MVSDataset):
     def load(self, meta, rng: np.random.Generator | None) -> dict:
         cfg = self.config
         scan, light, ref, srcs = meta
-        jitter = None
-        if rng is None:
-            srcs, scale = srcs[: cfg.num_views - 1], 1.0
-        else:
-            srcs = choose_sources(srcs, cfg.num_views - 1, rng)
-            scale = float(rng.uniform(*cfg.scale_range))
-            jitter = sample_color_jitter(cfg.jitter, rng)
-        views = [ref, *srcs]
+        views, scale = choose_views(ref, srcs, cfg.num_views, cfg.scale_range, rng)
+        jitter = None if rng is None else sample_color_jitter(cfg.jitter, rng)
 
         paths = [self.image_path(scan, vid, light) for vid in views]
         raw = [read_image(p) for p in paths]

@@ -40,7 +40,7 @@ from .augment import (
 from .common import (
     MVSDataConfig,
     MVSDataset,
-    choose_sources,
+    choose_views,
     depth_range_of,
     fit_size,
     fit_sources,
@@ -153,12 +153,7 @@ class GenericDataset(MVSDataset):
     def load(self, meta, rng: np.random.Generator | None) -> dict:
         cfg = self.config
         scan, ref, srcs = meta
-        if rng is None:
-            srcs, scale = srcs[: cfg.num_views - 1], 1.0
-        else:
-            srcs = choose_sources(srcs, cfg.num_views - 1, rng)
-            scale = float(rng.uniform(*cfg.scale_range))
-        views = [ref, *srcs]
+        views, scale = choose_views(ref, srcs, cfg.num_views, cfg.scale_range, rng)
         folder = self.folders[scan]
 
         images, Ks, Es = [], [], []
