@@ -57,6 +57,7 @@ from .config_io import save_yaml as save_config_yaml
 from .data.common import MVSDataset
 from .data.io import write_cam_file, write_image, write_pfm
 from .data.registry import DATASETS, build_dataset
+from .distributed import DistInfo, init_distributed
 from .models.monomvsnet import MonoMVSNet
 from .models.weights import check_and_load_state_dict
 from .visualize import colorize
@@ -393,25 +394,6 @@ def to_uint8_image(x: torch.Tensor) -> np.ndarray:
 # ------------------------------------------------------------------------------------------ running
 
 
-@dataclass
-class _Ranks:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-
-def _init_distributed(want_cuda: bool) -> _Ranks:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world == 1:
-        return _Ranks()
-    ranks = _Ranks(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
-    if want_cuda:
-        torch.cuda.set_device(ranks.local_rank)
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if want_cuda else "gloo")
-    return ranks
-
-
 def _peak_memory_gb(device: torch.device) -> float:
     if device.type == "cuda":
         return torch.cuda.max_memory_allocated(device) / 2**30
@@ -427,11 +409,10 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
     cfg.validate()
     out_root = Path(cfg.output_dir)
     check_output_dir(out_root)
-    want_cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("device=cuda but CUDA is not available")
-    ranks = _init_distributed(want_cuda)
-    device = torch.device(f"cuda:{ranks.local_rank}" if want_cuda else "cpu")
+    ranks = init_distributed(cfg.device)
+    device = ranks.device
     threads = torch.get_num_threads()
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
@@ -445,7 +426,7 @@ def _run(
     cfg: InferenceConfig,
     explicit_model_keys: set[str] | None,
     out_root: Path,
-    ranks: _Ranks,
+    ranks: DistInfo,
     device: torch.device,
 ) -> dict:
     dtype = AUTOCAST_DTYPES[cfg.autocast]
@@ -466,7 +447,8 @@ def _run(
 
     batches: list[tuple[int, str, int, float]] = []  # (rank, scan, views, forward seconds)
     for scan in scans:
-        indices = [i for i, m in enumerate(dataset.metas) if m[0] == scan and i % ranks.world == ranks.rank]
+        assigned = range(ranks.rank, len(dataset.metas), ranks.world_size)  # every world_size-th sample
+        indices = [i for i in assigned if dataset.metas[i][0] == scan]
         folder = out_root / scan
         for sub in ("depth_est", "confidence", "cams", "images"):
             (folder / sub).mkdir(parents=True, exist_ok=True)
@@ -488,13 +470,13 @@ def _run(
             logger.info("%s: %d views, %.3f s per view (this process)", scan, views, seconds / views)
 
     peaks = [_peak_memory_gb(device)]
-    if ranks.world > 1:
-        gathered: list[Any] = [None] * ranks.world
+    if ranks.world_size > 1:
+        gathered: list[Any] = [None] * ranks.world_size
         dist.all_gather_object(gathered, (batches, peaks[0]))
         batches, peaks = [b for rows, _ in gathered for b in rows], [p for _, p in gathered]
         dist.barrier()
         dist.destroy_process_group()
-    summary = timing_summary(cfg, device, ranks.world, batches, peaks)
+    summary = timing_summary(cfg, device, ranks.world_size, batches, peaks)
     if ranks.rank == 0:
         (out_root / "timing.json").write_text(json.dumps(summary, indent=2))
         logger.info(
