@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .io import CamFile, MVSFormatError, depth_range_from_cam, read_pair_file, read_pfm
+from .io import CamFile, MVSFormatError, depth_range_from_cam, imread_checked, read_pair_file, read_pfm
 
 logger = logging.getLogger(__name__)
 
@@ -283,12 +283,7 @@ def read_mask_png(path: PathLike, threshold: float) -> np.ndarray:
         FileNotFoundError: no such file.
         MVSFormatError: OpenCV cannot decode it.
     """
-    name = os.fspath(path)
-    if not os.path.isfile(name):
-        raise FileNotFoundError(errno.ENOENT, "mask file not found", name)
-    grey = cv2.imread(name, cv2.IMREAD_GRAYSCALE)
-    if grey is None:
-        raise MVSFormatError(path, "OpenCV could not decode the mask image")
+    grey = imread_checked(path, cv2.IMREAD_GRAYSCALE, "mask", "the mask image")
     return (grey > threshold).astype(np.float32)
 
 

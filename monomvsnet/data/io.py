@@ -600,13 +600,20 @@ def read_image(path: PathLike) -> np.ndarray:
         FileNotFoundError: the file does not exist.
         MVSFormatError: OpenCV cannot decode it.
     """
+    bgr = imread_checked(path, cv2.IMREAD_COLOR, "image", "the image (corrupt or unsupported format)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def imread_checked(path: PathLike, flags: int, kind: str, what: str) -> np.ndarray:
+    """``cv2.imread`` that names the file: FileNotFoundError ("{kind} file not found") if it does not
+    exist, MVSFormatError ("OpenCV could not decode {what}") if OpenCV cannot decode it."""
     name = os.fspath(path)
     if not os.path.isfile(name):
-        raise FileNotFoundError(errno.ENOENT, "image file not found", name)
-    bgr = cv2.imread(name, cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise MVSFormatError(path, "OpenCV could not decode the image (corrupt or unsupported format)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        raise FileNotFoundError(errno.ENOENT, f"{kind} file not found", name)
+    image = cv2.imread(name, flags)
+    if image is None:
+        raise MVSFormatError(path, f"OpenCV could not decode {what}")
+    return image
 
 
 def write_image(path: PathLike, rgb: np.ndarray) -> None:
