@@ -16,7 +16,7 @@ warning naming it and no PLY (a stale one from an earlier run is removed).
 
 Per reference view and source (reference facts 5.2): back-project each reference pixel with its depth,
 project into the source (:func:`geometry.plane_sweep_grid`), sample the source depth there
-(:func:`geometry.sample_at_pixels`: bilinear, zeros outside), lift that sample and project it back
+(bilinear, zeros outside, as :func:`geometry.sample_at_pixels`), lift that sample and project it back
 into the reference: reprojected depth ``d'`` = its z, ``dist`` = pixel distance to the start pixel,
 ``rel = |d' - D_ref| / D_ref``. A :class:`ConsistencyRule` holds strict thresholds per level l; a source
 passes level l if ``dist < dist_l`` and ``rel < rel_l``; the pixel is geometrically consistent if for
@@ -32,7 +32,11 @@ Implementation: all depth maps and cameras of a scan are read once; for each ref
 (``source_chunk`` at a time) go through one batched torch pass, on the GPU when there is one.
 Camera matrices are combined in float64, per-pixel work runs in the depth maps' float32. Only pixels
 with depth > 0 that pass the photometric test are checked (all pixels with depth > 0 when masks are
-saved), which gives the same points.
+saved), which gives the same points. Per source and pixel the kernel keeps one number, the first level
+it passes (:class:`LevelIndex`: arithmetic or a table lookup instead of L comparisons); per pixel, packed
+integer fields count the sources at or below every level and test all the ``min_count`` at once
+(:class:`LevelCounter`). 1152x832 with 10 sources: about 0.2 s per reference view on 2 CPU cores
+(``scripts/benchmark_fusion.py``; the reference's NumPy fusion: 2.4 s).
 
 Known, intended deviations from the reference (NumPy + cv2.remap):
 * cv2.remap (OpenCV 4.x) rounds the sub-pixel position to 1/32 pixel before the bilinear weights;
@@ -62,6 +66,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 from .config_io import ConfigError, check_required, load_config, merge
@@ -73,7 +78,6 @@ from .geometry import (
     plane_sweep_grid,
     projection_matrix,
     relative_projection,
-    sample_at_pixels,
 )
 
 logger = logging.getLogger(__name__)
@@ -238,23 +242,33 @@ def reproject_sources(
         ``dist`` [S, K]: pixel distance between the reprojected and the start pixel (inf or NaN where
         d' = 0; both fail every threshold downstream).
     """
-    S = src_depths.shape[0]
+    S, Hs, Ws = src_depths.shape
     H, W = ref_depth.shape
-    uv = plane_sweep_grid(src_P_ref, ref_depth.expand(S, 1, H, W))  # S,1,H,W,2
+    # grid_sample's coordinates n = 2 u / (Ws - 1) - 1 are an affine map N of the pixel (u, v): folded
+    # into the projection (N @ src_P_ref gives n directly) and undone on the way back (ref_P_src @ N^-1).
+    norm = torch.eye(4, dtype=torch.float64, device=src_P_ref.device)
+    norm[0, 0], norm[1, 1], norm[0, 2], norm[1, 2] = 2 / (Ws - 1), 2 / (Hs - 1), -1.0, -1.0
+    to_src = (norm @ src_P_ref.double()).to(src_P_ref.dtype)
+    to_ref = (ref_P_src.double() @ torch.inverse(norm)).to(ref_P_src.dtype)
+    nuv = plane_sweep_grid(to_src, ref_depth.expand(S, 1, H, W))  # S,1,H,W,2
     # plane_sweep_grid's result is a channel-last view of a channel-first tensor: this is free.
-    uv_src = uv.permute(0, 4, 1, 2, 3).reshape(S, 2, H * W)
+    nuv = nuv.permute(0, 4, 1, 2, 3).reshape(S, 2, H * W)
     grid = pixel_grid(H, W, ref_depth.device, ref_depth.dtype)[:2]  # 2,HW
     if pixels is not None and len(pixels) == H * W:
         pixels = None  # every pixel is checked: the selection would only copy
     if pixels is not None:
         # A 2-D index_select is about 3x faster than one along the last dim of a 3-D tensor.
-        uv_src = uv_src.reshape(S * 2, H * W).index_select(1, pixels).view(S, 2, -1)
+        nuv = nuv.reshape(S * 2, H * W).index_select(1, pixels).view(S, 2, -1)
         grid = grid.index_select(1, pixels)
-    K = uv_src.shape[2]
-    sampled = sample_at_pixels(src_depths.unsqueeze(1), uv_src.transpose(1, 2)[:, None, None])  # S,1,1,1,K
-    R, t = ref_P_src[:, :3, :3], ref_P_src[:, :3, 3:]
-    # (u d, v d, d) of each source sample, mapped into the reference: R (u, v, 1) d + t.
-    pts = torch.baddbmm(R[:, :, 2:], R[:, :, :2], uv_src)  # S,3,K
+    K = nuv.shape[2]
+    # Bilinear, zeros outside, pixel centres at the integer coordinates (geometry.sample_at_pixels). The
+    # channel-first grid passed as a transposed view is read in place, faster than a channel-last copy.
+    sampled = F.grid_sample(
+        src_depths.unsqueeze(1), nuv.transpose(1, 2)[:, None], "bilinear", "zeros", align_corners=True
+    )  # S,1,1,K
+    R, t = to_ref[:, :3, :3], to_ref[:, :3, 3:]
+    # (n_u d, n_v d, d) of each source sample, mapped into the reference: R (n_u, n_v, 1) d + t.
+    pts = torch.bmm(R[:, :, :2], nuv).add_(R[:, :, 2:])  # S,3,K (baddbmm would first copy the bias)
     pts = torch.addcmul(t.expand_as(pts), pts, sampled.view(S, 1, K), out=pts)
     z = pts[:, 2]
     # Per coordinate: [S, K] rows with a contiguous inner dim stay on the vectorised path.
@@ -265,10 +279,12 @@ def reproject_sources(
 class LevelIndex:
     """For nondecreasing thresholds t_0..t_{L-1}: the first level l with ``v < t_l`` (L if none; NaN -> L).
 
-    Equal to ``searchsorted(t, v, right=True)`` for v >= 0, without its branchy binary search: with a
-    power-of-two bin width w, ``floor(v / w)`` is exact and a table gives the number of thresholds <= the
-    bin start; when every threshold is a multiple of w that is the answer, otherwise w is below the
-    smallest gap, at most one threshold lies in the bin and one comparison corrects the table value.
+    Equal to ``searchsorted(t, v, right=True)`` for v >= 0, without its branchy binary search, as a float
+    tensor of small integers. With a power-of-two bin width w, ``q = floor(v / w)`` is exact. When the
+    thresholds are consecutive multiples ``(k0 + l) w`` (the distance law) the level is ``q - k0 + 1``
+    clamped to [0, L]: plain arithmetic. When they are multiples of w in any other way, a table gives the
+    number of thresholds <= the bin start. Otherwise w is below the smallest gap, at most one threshold
+    lies in a bin, and a comparison with it (a second table) adds one.
     """
 
     def __init__(self, thresholds: tuple[float, ...], device: torch.device, dtype: torch.dtype) -> None:
@@ -276,31 +292,96 @@ class LevelIndex:
         levels = thr.tolist()
         gaps = [b - a for a, b in zip([0.0] + levels, levels) if b > a]
         self.searchsorted = len(set(levels)) != len(levels) or not gaps or levels[0] < 0
-        self.thr = thr.to(device, dtype)
+        self.thr, self.levels = thr.to(device, dtype), len(levels)
         if self.searchsorted:
             return
-        exact = [2.0**e for e in range(6, -40, -1) if all((x / 2.0**e).is_integer() for x in levels)]
-        self.exact = bool(exact) and levels[-1] / exact[0] < 4096
-        width = exact[0] if self.exact else 2.0 ** math.floor(math.log2(min(gaps)) - 1)
+        powers = [2.0**e for e in range(6, -40, -1) if all((x / 2.0**e).is_integer() for x in levels)]
+        exact = bool(powers) and levels[-1] / powers[0] < 4096
+        width = powers[0] if exact else 2.0 ** math.floor(math.log2(min(gaps)) - 1)
+        self.inv_width = 1.0 / width
+        k0 = levels[0] / width
+        consecutive = exact and levels == [(k0 + i) * width for i in range(len(levels))]
+        self.offset = k0 - 1.0 if consecutive else None
         bins = int(levels[-1] / width) + 2
+        if consecutive:
+            return
         if bins > 1 << 16:
             self.searchsorted = True
             return
         starts = torch.arange(bins, dtype=torch.float64) * width
-        self.table = torch.searchsorted(thr, starts, right=True).to(device, torch.int32)
-        self.inv_width, self.cap = 1.0 / width, float(bins - 1)
-        self.thr_ext = torch.cat([self.thr, self.thr.new_tensor([float("nan")])])  # v >= NaN is False
+        base = torch.searchsorted(thr, starts, right=True)  # thresholds <= the bin start
+        self.table = base.to(device, dtype)
+        self.cap = float(bins - 1)
+        self.in_bin = None
+        if not exact:  # the threshold inside each bin (NaN: none; v >= NaN is False)
+            self.in_bin = torch.cat([thr, thr.new_tensor([float("nan")])])[base].to(device, dtype)
 
     def __call__(self, v: torch.Tensor) -> torch.Tensor:
-        """[...] float -> [...] int32 (values below 0 count as 0)."""
+        """[...] float -> [...] float of v's dtype holding the levels (values below 0 count as 0)."""
         if self.searchsorted:
-            return torch.searchsorted(self.thr, v.nan_to_num(float("inf")), right=True, out_int32=True)
-        q = torch.mul(v, self.inv_width)  # exact: a power-of-two scale
-        q.clamp_(0.0, self.cap).nan_to_num_(self.cap)  # NaN and inf -> the last bin
-        level = self.table.index_select(0, q.int().view(-1)).view(v.shape)
-        if not self.exact:
-            level += v >= self.thr_ext.index_select(0, level.view(-1)).view(v.shape)
+            level = torch.searchsorted(self.thr, v.nan_to_num(float("inf")), right=True, out_int32=True)
+            return level.to(v.dtype)
+        q = torch.mul(v, self.inv_width).floor_()  # exact: a power-of-two scale
+        if self.offset is not None:
+            return q.sub_(self.offset).clamp_(0.0, self.levels).nan_to_num_(self.levels)
+        q = q.clamp_(0.0, self.cap).nan_to_num_(self.cap).int().view(-1)  # NaN and inf -> the last bin
+        level = self.table.index_select(0, q).view(v.shape)
+        if self.in_bin is not None:
+            level += self.in_bin.index_select(0, q).view(v.shape).le_(v)  # float 1.0 where v >= it
         return level
+
+
+class LevelCounter:
+    """Counts, per pixel, the sources whose first passing level is <= l, for every level l, and tests the
+    rule's ``count_l >= min_count_l`` for all l at once.
+
+    Each source adds ``sum_{l >= first} 2^(b l)`` (a table lookup): the fields of b bits of the per-pixel
+    sum are the counts. With ``2^(b-1) > S`` (S = all sources), adding ``2^(b-1) - min_count_l`` to
+    field l sets its top bit exactly when ``count_l >= min_count_l`` and never carries into the next
+    field. Levels are split over as many int64 words as needed (63 // b levels each).
+    """
+
+    def __init__(self, min_count: tuple[int, ...], num_sources: int, num_pixels: int, device) -> None:
+        L = len(min_count)
+        self.bits = max(num_sources, 1).bit_length() + 1
+        self.per_word = 63 // self.bits
+        half = 1 << (self.bits - 1)
+        words = range(0, L, self.per_word)
+        tables, adders, tops = [], [], []
+        for w0 in words:
+            lv = range(w0, min(w0 + self.per_word, L))
+            tables.append(
+                [sum(1 << (self.bits * (l - w0)) for l in lv if l >= first) for first in range(L + 1)]
+            )
+            # A level needing more sources than there are never passes: its field gets no adder.
+            adders.append(
+                sum(
+                    (half - max(min_count[l], 0) if min_count[l] <= num_sources else 0)
+                    << (self.bits * (l - w0))
+                    for l in lv
+                )
+            )
+            tops.append(sum(half << (self.bits * (l - w0)) for l in lv))
+        self.tables = torch.tensor(tables, dtype=torch.int64, device=device)  # words, L+1
+        self.adders, self.tops = adders, tops
+        self.sums = torch.zeros(len(tables), num_pixels, dtype=torch.int64, device=device)
+        self.last_shift = self.bits * ((L - 1) - (len(tables) - 1) * self.per_word)
+
+    def add(self, first: torch.Tensor) -> None:
+        """first: [S, K] int32 first passing level of each source (L = none)."""
+        for word, table in enumerate(self.tables):
+            self.sums[word] += table.index_select(0, first.view(-1)).view(first.shape).sum(0)
+
+    def consistent(self) -> torch.Tensor:
+        """[K] bool: some level l has count_l >= min_count_l."""
+        out = torch.zeros(self.sums.shape[1], dtype=torch.bool, device=self.sums.device)
+        for word, (adder, top) in enumerate(zip(self.adders, self.tops)):
+            out |= torch.add(self.sums[word], adder).bitwise_and_(top) != 0
+        return out
+
+    def last_count(self) -> torch.Tensor:
+        """[K] int64: sources passing the last level."""
+        return (self.sums[-1] >> self.last_shift) & ((1 << self.bits) - 1)
 
 
 def fuse_view(
@@ -339,9 +420,10 @@ def fuse_view(
     pixels = checked.view(-1).nonzero().squeeze(1)  # K
     ref = ref_depth.reshape(-1)[pixels]
     dist_level, rel_level = LevelIndex(rule.dist, device, dtype), LevelIndex(rule.rel, device, dtype)
-    hist = torch.zeros(L + 1, len(pixels), dtype=torch.int32, device=device)  # sources by first level passed
+    S = src_depths.shape[0] if len(pixels) else 0
+    counter = LevelCounter(rule.min_count, S, len(pixels), device)
     depth_sum = torch.zeros(len(pixels), dtype=dtype, device=device)
-    for start in range(0, src_depths.shape[0] if len(pixels) else 0, source_chunk):
+    for start in range(0, S, source_chunk):
         P = src_P[start : start + source_chunk].to(device)
         depth, dist = reproject_sources(
             ref_depth,
@@ -352,22 +434,14 @@ def fuse_view(
         )
         rel = torch.sub(depth, ref).abs_().div_(ref)
         # Both bounds are nondecreasing, so a source passes level l iff l >= its first passing level.
-        first = torch.maximum(dist_level(dist), rel_level(rel))  # S,K
-        ones = torch.ones(1, 1, dtype=torch.int32, device=device).expand_as(first)
-        try:
-            hist.scatter_add_(0, first, ones)
-        except RuntimeError:  # torch versions whose scatter takes int64 indices only
-            hist.scatter_add_(0, first.long(), ones)
-        depth_sum += torch.where(first < L, depth, 0.0).sum(0)
-    count = hist[0].clone()  # sources passing level l (running sum over the histogram)
-    consistent = count >= rule.min_count[0]
-    for level in range(1, L):
-        count += hist[level]
-        consistent |= count >= rule.min_count[level]
+        first = torch.maximum(dist_level(dist), rel_level(rel))  # S,K float levels 0..L
+        counter.add(first.int())
+        # first - L clamped at -1 is -1 where the last level passes (first < L), else 0; d' is finite there.
+        depth_sum -= depth.nan_to_num_(0.0, 0.0, 0.0).mul_(first.sub_(L).clamp_(min=-1.0)).sum(0)
     geo = torch.zeros(H * W, dtype=torch.bool, device=device)
-    geo[pixels] = consistent
+    geo[pixels] = counter.consistent()
     fused = ref_depth.reshape(-1).to(torch.float64, copy=True)
-    fused[pixels] = (depth_sum.double() + ref.double()) / (count.double() + 1.0)
+    fused[pixels] = (depth_sum.double() + ref.double()) / (counter.last_count().double() + 1.0)
     fused = fused.view(H, W)
     if rule.conf_override is not None:
         fused = torch.where(ref_conf > rule.conf_override, ref_depth.double(), fused)

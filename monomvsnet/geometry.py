@@ -105,10 +105,10 @@ def plane_sweep_grid(src_P_ref: torch.Tensor, depth: torch.Tensor) -> torch.Tens
     B, D, H, W = depth.shape
     rot, trans = src_P_ref[:, :3, :3], src_P_ref[:, :3, 3:4]
     xyz = rot @ pixel_grid(H, W, depth.device, depth.dtype)  # B,3,HW
-    pts = xyz.unsqueeze(2) * depth.reshape(B, 1, D, H * W) + trans.unsqueeze(2)  # B,3,D,HW
+    pts = torch.addcmul(trans.unsqueeze(2), xyz.unsqueeze(2), depth.reshape(B, 1, D, H * W))  # B,3,D,HW
     z = pts[:, 2:3]
-    z = torch.where(z == 0, torch.full_like(z, _Z_EPS), z)
-    uv = pts[:, :2] / z  # B,2,D,HW
+    z = z.masked_fill(z == 0, _Z_EPS)
+    uv = pts[:, :2].div_(z)  # B,2,D,HW
     return uv.permute(0, 2, 3, 1).reshape(B, D, H, W, 2)
 
 

@@ -24,6 +24,7 @@ from monomvsnet.fusion import (
     DynamicFusionConfig,
     FusionConfig,
     FusionError,
+    LevelCounter,
     LevelIndex,
     dynamic_rule,
     fuse_view,
@@ -215,19 +216,22 @@ def test_plane_known_answers(method, eps, conf, geo_expected, depth_expected):
 
 
 @pytest.mark.parametrize(
-    "overrides",
+    ("overrides", "num_sources"),
     [
-        [],
-        ["method=normal"],
-        ["dynamic.threshold_law=linear", "dynamic.conf_override=null", "dynamic.level_start=2"],
+        ([], 6),
+        (["method=normal"], 6),
+        (["dynamic.threshold_law=linear", "dynamic.conf_override=null", "dynamic.level_start=2"], 6),
+        # TnT advanced: 15 levels and 20 sources need two packed counter words.
+        (["dynamic.threshold_law=linear", "dynamic.fusion_view=16", "dynamic.dist_base=0.25"], 20),
     ],
-    ids=["dtu_dynamic", "dtu_normal", "tnt_linear"],
+    ids=["dtu_dynamic", "dtu_normal", "tnt_linear", "tnt_advanced_15_levels"],
 )
-def test_batched_kernel_equals_explicit_levels(overrides):
-    """In float64, the batched kernel (histogram of first passing levels, source chunks, checking only the
-    photometrically valid pixels) equals the per-source, per-level strict comparisons of the facts."""
+def test_batched_kernel_equals_explicit_levels(overrides, num_sources):
+    """In float64, the batched kernel (packed per-level counts of first passing levels, source chunks,
+    checking only the photometrically valid pixels) equals the per-source, per-level strict comparisons of
+    the facts."""
     rule = rule_for_scan(load_fusion_config(None, overrides, "unused"), "")
-    views = random_views()
+    views = random_views(num_sources)
     expected = naive_fuse(*views, rule)
     assert expected["final"].sum() > 50 and (~expected["final"]).sum() > 50  # a mixed case
     for chunk, all_pixels in ((6, True), (4, False), (1, False)):
@@ -237,6 +241,29 @@ def test_batched_kernel_equals_explicit_levels(overrides):
             assert torch.equal(out["geo"], expected["geo"])
         m = out["final"]
         assert torch.allclose(out["depth"][m], expected["depth"][m], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("num_levels", "num_sources"), [(1, 1), (10, 10), (10, 15), (15, 16), (12, 31), (20, 40)]
+)
+def test_level_counter_equals_explicit_counts(num_levels, num_sources):
+    """LevelCounter's packed fields give, per pixel, the number of sources with first level <= l and the
+    rule test count_l >= min_count_l for every l (min counts of 0, of all sources and above), also when the
+    sources arrive in several chunks and the levels span several int64 words."""
+    g = torch.Generator().manual_seed(num_levels * 100 + num_sources)
+    K = 3000
+    first = torch.randint(0, num_levels + 1, (num_sources, K), generator=g, dtype=torch.int32)
+    counts = torch.stack([(first <= level).sum(0) for level in range(num_levels)])  # L,K
+    # Up to S + 1 (never passes); a 0 anywhere makes every pixel consistent.
+    high = torch.randint(1, num_sources + 2, (num_levels,), generator=g)
+    for min_count in (high, high.clone().index_fill_(0, torch.tensor([num_levels // 2]), 0)):
+        counter = LevelCounter(tuple(min_count.tolist()), num_sources, K, first.device)
+        for chunk in first.split(7):
+            counter.add(chunk)
+        expected = (counts >= min_count[:, None]).any(0)
+        assert torch.equal(counter.consistent(), expected)
+        assert torch.equal(counter.last_count(), counts[-1])
+    assert expected.all()
 
 
 def test_no_sources_and_float32_close_to_float64():
