@@ -52,7 +52,6 @@ Known, intended deviations from the reference (NumPy + cv2.remap):
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import math
 import os
@@ -79,6 +78,7 @@ from .geometry import (
     projection_matrix,
     relative_projection,
 )
+from .malloc import keep_freed_memory
 
 logger = logging.getLogger(__name__)
 
@@ -617,22 +617,6 @@ def fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) 
     write_ply(ply_path, xyz, rgb)
     logger.info("scan %s: %d points -> %s (%.1f s)", scan, len(xyz), ply_path, seconds)
     return ScanResult(scan, len(xyz), ply_path, seconds, len(pairs))
-
-
-def keep_freed_memory() -> None:
-    """Make glibc keep freed large blocks for reuse instead of unmapping them.
-
-    glibc serves blocks above 32 MB with mmap and unmaps them on free, so every per-view temporary of
-    the fusion is page-faulted and zeroed again: on CPU that doubles the fusion time. Raising the mmap
-    and trim thresholds (process-wide, for the rest of the process) keeps them in the heap. No effect
-    on other C libraries or platforms.
-    """
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-3, 1 << 30)  # M_MMAP_THRESHOLD
-        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
-    except (OSError, AttributeError):
-        pass
 
 
 def run_fusion(cfg: FusionConfig) -> list[ScanResult]:

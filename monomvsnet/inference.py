@@ -58,6 +58,7 @@ from .data.common import MVSDataset
 from .data.io import write_cam_file, write_image, write_pfm
 from .data.registry import DATASETS, build_dataset
 from .distributed import DistInfo, init_distributed
+from .malloc import fixed_mmap_threshold
 from .models.monomvsnet import MonoMVSNet
 from .models.weights import check_and_load_state_dict
 from .visualize import colorize
@@ -407,6 +408,7 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
         the timing summary that is also written to ``timing.json``.
     """
     cfg.validate()
+    fixed_mmap_threshold()  # a stable peak RSS over many views (monomvsnet.malloc)
     out_root = Path(cfg.output_dir)
     check_output_dir(out_root)
     if cfg.device == "cuda" and not torch.cuda.is_available():

@@ -1,11 +1,17 @@
-"""Measure MonoMVSNet inference (and a training step): time per reference view, peak memory, per-module split.
+"""Measure MonoMVSNet inference (and a training step, and fusion): time per reference view, peak memory,
+per-module split.
 
     python scripts/benchmark.py --height 832 --width 1152 --views 5 --runs 3 --breakdown --json out.json
     python scripts/benchmark.py --device cuda --dtype bf16 ...
+    python scripts/benchmark.py ... --fusion        # also time dynamic fusion per reference view
 
-Random weights and random images with DTU-like cameras (the cost is independent of the weights).
-Peak memory is the CUDA allocator peak on GPU and the process's peak RSS on CPU (which includes
-the model itself, as a user's process would).
+Random weights (the cost is independent of the weights). Inputs: by default a view set of the
+built-in synthetic scene rendered at the requested size (``--scene synthetic``, a few seconds);
+``--scene random`` uses random images with DTU-like cameras instead. Peak memory is the CUDA
+allocator peak on GPU and the process's peak RSS on CPU (which includes the model itself, as a
+user's process would). Like test.py, the script fixes glibc's mmap threshold (monomvsnet.malloc).
+``--fusion`` runs scripts/benchmark_fusion.py's measurement afterwards (1152x832-sized depth maps of
+its own surface with ``--fusion-sources`` sources), in the same process and printed table.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import platform
 import resource
 import statistics
 import sys
+import tempfile
 import time
 from contextlib import nullcontext
 from pathlib import Path
@@ -24,6 +31,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
+from monomvsnet.malloc import fixed_mmap_threshold  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -42,6 +50,19 @@ def dtu_like_inputs(B: int, V: int, H: int, W: int, device: torch.device, seed: 
         E[:, v, :3, 3] = torch.tensor([0.0, 0.0, 650.0])
     depth_range = torch.tensor([[425.0, 933.8]]).expand(B, 2).clone()
     return [t.to(device) for t in (images, K, E, depth_range)]
+
+
+def synthetic_inputs(V: int, H: int, W: int, device: torch.device, seed: int = 0):
+    """View 0 of the synthetic scene (generic layout, rendered at W x H) and its V - 1 best sources."""
+    from monomvsnet.data.registry import build_dataset
+    from monomvsnet.data.synthetic import render_scene
+
+    with tempfile.TemporaryDirectory(prefix="monomvsnet_bench_") as tmp:
+        render_scene(tmp, seed=seed, num_views=max(V, 5), width=W, height=H, layouts=("generic",))
+        dataset = build_dataset("generic", root=str(Path(tmp) / "generic"), num_views=V)
+        sample = dataset[0]
+    keys = ("images", "intrinsics", "extrinsics", "depth_range")
+    return [torch.as_tensor(sample[k])[None].to(device) for k in keys]
 
 
 def sync(device: torch.device) -> None:
@@ -105,10 +126,15 @@ def main(argv=None) -> dict:
     p.add_argument("--train-step", action="store_true", help="also time forward+backward at batch 2")
     p.add_argument("--ndepths", default="8,8,4,4")
     p.add_argument("--fpn-decode-chunk", type=int, default=0, help="ModelConfig.fpn_decode_chunk")
+    p.add_argument("--scene", choices=("synthetic", "random"), default="synthetic", help="input images")
+    p.add_argument("--fusion", action="store_true", help="also time dynamic fusion per reference view")
+    p.add_argument("--fusion-sources", type=int, default=10)
+    p.add_argument("--photo-fraction", type=float, default=1.0, help="fusion: share of checked pixels")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    fixed_mmap_threshold()  # as test.py does
     device = torch.device(args.device)
     cfg = ModelConfig(
         ndepths=tuple(int(d) for d in args.ndepths.split(",")), fpn_decode_chunk=args.fpn_decode_chunk
@@ -116,7 +142,10 @@ def main(argv=None) -> dict:
     torch.manual_seed(0)
     model = MonoMVSNet(cfg).to(device).eval()
     timer = ModuleTimer(model, device) if args.breakdown else None
-    inputs = dtu_like_inputs(1, args.views, args.height, args.width, device)
+    if args.scene == "synthetic":
+        inputs = synthetic_inputs(args.views, args.height, args.width, device)
+    else:
+        inputs = dtu_like_inputs(1, args.views, args.height, args.width, device)
     dtype = DTYPES[args.dtype]
     autocast = torch.autocast(device.type, dtype=dtype) if dtype is not None else nullcontext()
     if device.type == "cuda":
@@ -140,6 +169,7 @@ def main(argv=None) -> dict:
         "torch": torch.__version__,
         "size": f"{args.width}x{args.height}",
         "views": args.views,
+        "scene": args.scene,
         "dtype": args.dtype,
         "ndepths": args.ndepths,
         "fpn_decode_chunk": args.fpn_decode_chunk,
@@ -166,6 +196,20 @@ def main(argv=None) -> dict:
             sync(device)
             step_times.append(time.perf_counter() - t)
         result["train_iterations_per_second_batch2"] = 1.0 / min(step_times)
+    if args.fusion:
+        from benchmark_fusion import benchmark_fusion  # this folder; sets its own malloc policy
+
+        fusion = benchmark_fusion(
+            args.height,
+            args.width,
+            args.fusion_sources,
+            max(args.runs, 3),
+            args.device,
+            photo_fraction=args.photo_fraction,
+        )
+        result["fusion_seconds_per_view"] = fusion["seconds_per_view"]
+        result["fusion_setting"] = f"dynamic, {args.fusion_sources} sources, {fusion['device']}"
+        result["fusion_photo_fraction"] = args.photo_fraction
     print(f"{'metric':<36}value")
     for k, v in result.items():
         print(f"{k:<36}{v:.3f}" if isinstance(v, float) else f"{k:<36}{v}")

@@ -26,8 +26,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as fusion.py does (before
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from monomvsnet.fusion import FusionConfig, fuse_view, keep_freed_memory, resolve_device, rule_for_scan  # noqa: E402
+from monomvsnet.fusion import FusionConfig, fuse_view, resolve_device, rule_for_scan  # noqa: E402
 from monomvsnet.geometry import backproject, pixel_grid, projection_matrix  # noqa: E402
+from monomvsnet.malloc import keep_freed_memory  # noqa: E402
 
 
 def synthetic_views(height: int, width: int, num_views: int, seed: int = 0):

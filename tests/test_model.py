@@ -249,3 +249,19 @@ def test_batch_elements_are_independent(model):
         one = model(images[1:], K[1:], E[1:], rng[1:])
     assert torch.allclose(both["depth"][1], one["depth"][0], rtol=1e-4)
     assert torch.allclose(both["confidence"][1], one["confidence"][0], atol=1e-4)
+
+
+def test_lean_inference_path_equals_autograd_path(model):
+    """Without autograd the forward frees and reuses memory (reference-slice copies, in-place skip sums in
+    the regulariser and the CVPE pathway, per-stage release); its outputs equal, bit for bit, the plain
+    out-of-place computation that runs when gradients are enabled."""
+    images, K, E, rng = make_inputs(1, 4, 128, 128, seed=5)
+    with torch.inference_mode():
+        lean = model(images, K, E, rng)
+    with torch.enable_grad():
+        plain = model(images.requires_grad_(), K, E, rng)
+    assert plain["stages"][0]["prob_volume"].requires_grad  # the autograd path really ran
+    for key in ("depth", "confidence", "depth_expectation", "mono_depth", "edge"):
+        assert torch.equal(lean[key], plain[key]), key
+    for s, (a, b) in enumerate(zip(lean["stages"], plain["stages"])):
+        assert torch.equal(a["prob_volume"], b["prob_volume"]), s

@@ -234,7 +234,7 @@ class SourceEnhancer(nn.Module):
             fine = finer.reshape(B * S, *finer.shape[2:])
             reduced = getattr(self, f"dim_reduction_{k}")(out[-1])
             up = F.interpolate(reduced, size=fine.shape[-2:], mode="bilinear", align_corners=False)
-            out.append(getattr(self, f"smooth_{k}")(up + fine))
+            out.append(getattr(self, f"smooth_{k}")(up.add_(fine)))  # in place: no extra full-size map
         return [o.reshape(B, S, *o.shape[1:]) for o in out]
 
     def _cvpe(

@@ -98,6 +98,7 @@ class MonoMVSNet(nn.Module):
             mono_depth = mono_depth.view(B, -1, 1, H, W)[:, 0]  # B,1,H,W of the reference
 
         enc = self.feature.encode(x.flatten(0, 1))
+        del x
         if self.vit_down is not None:
             mono_feat = self.vit_down(tokens)
             coarse = enc[3].view(B, V, *enc[3].shape[1:])
@@ -106,8 +107,11 @@ class MonoMVSNet(nn.Module):
             else:
                 coarse = torch.cat([coarse[:, :1] + mono_feat.unsqueeze(1), coarse[:, 1:]], dim=1)
             enc[3] = coarse.flatten(0, 1)
+            del mono_feat, coarse, tokens
         decoded = self.feature.decode(enc, cfg.fpn_decode_chunk)
+        del enc  # the encoder maps are as large as the decoded ones (inference frees them here)
         feats = [f.view(B, V, *f.shape[1:]) for f in decoded]  # per stage B,V,C,h,w
+        del decoded
         ref_feats = [f[:, 0] for f in feats]
         src_feats = [f[:, 1:] for f in feats]
 
@@ -120,6 +124,11 @@ class MonoMVSNet(nn.Module):
         stage_K = [scale_intrinsics(intrinsics, 0.5 ** (3 - s)) for s in range(cfg.num_stages)]
         if self.transformer is not None:
             src_feats = self.transformer(ref_feats[0], src_feats, stage_K[0], extrinsics, depth_range)
+            if not torch.is_grad_enabled():
+                # Without autograd nothing else holds the FPN maps of the sources: a copy of the reference
+                # slices lets them go (4/5 of the feature memory with 5 views; same values).
+                ref_feats = [f.clone() for f in ref_feats]
+        del feats
 
         mono_guide = mono_depth if cfg.mono_sampling else None
         stages: list[dict] = []
@@ -156,6 +165,7 @@ class MonoMVSNet(nn.Module):
             )
             inv_near, inv_far = next_inverse_range(out["depth"], hyp, cfg.depth_interval_ratio[s])
             stages.append(out)
+            ref_feats[s] = src_feats[s] = None  # done with this stage's features
 
         last = stages[-1]
         return {

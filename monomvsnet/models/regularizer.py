@@ -30,6 +30,11 @@ def _up(cin: int, cout: int) -> nn.Sequential:
     )
 
 
+def _skip(skip: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
+    """``skip + up``; without autograd in place into ``up`` (no third full-size map at stage 4)."""
+    return up + skip if torch.is_grad_enabled() else up.add_(skip)
+
+
 class CostRegularizer(nn.Module):
     """``[B, G, D, H, W]`` correlation volume -> ``[B, D, H, W]`` cost (logits over depth).
 
@@ -56,9 +61,9 @@ class CostRegularizer(nn.Module):
         c0 = self.conv0(x)
         c2 = self.conv2(self.conv1(c0))
         c4 = self.conv4(self.conv3(c2))
-        x = c4 + self.conv7(self.conv6(self.conv5(c4)))
-        x = c2 + self.conv9(x)
-        x = c0 + self.conv11(x)
+        x = _skip(c4, self.conv7(self.conv6(self.conv5(c4))))
+        x = _skip(c2, self.conv9(x))
+        x = _skip(c0, self.conv11(x))
         # prob_conv is a 1x1x1 conv to one channel: a weighted channel sum, which tensordot computes
         # without the slow CPU conv3d path (same maths; the module stays for the checkpoint).
         return torch.tensordot(self.prob_conv.weight.flatten().to(x.dtype), x, dims=([0], [1]))
