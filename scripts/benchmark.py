@@ -10,6 +10,10 @@ built-in synthetic scene rendered at the requested size (``--scene synthetic``, 
 ``--scene random`` uses random images with DTU-like cameras instead. Peak memory is the CUDA
 allocator peak on GPU and the process's peak RSS on CPU (which includes the model itself, as a
 user's process would). Like test.py, the script fixes glibc's mmap threshold (monomvsnet.malloc).
+With ``--dtype bf16|fp16`` a float32 run on the same inputs follows the timed ones and the JSON
+reports the largest probability difference per stage and the final depth difference. With random
+weights the probabilities are near uniform, so the WTA depth flips on tiny differences and only the
+probability difference means much; pass ``--checkpoint`` for a meaningful depth difference.
 ``--fusion`` runs scripts/benchmark_fusion.py's measurement afterwards (1152x832-sized depth maps of
 its own surface with ``--fusion-sources`` sources), in the same process and printed table.
 """
@@ -21,6 +25,7 @@ import json
 import platform
 import resource
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -29,7 +34,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
 from monomvsnet.malloc import fixed_mmap_threshold  # noqa: E402
 
@@ -53,14 +59,17 @@ def dtu_like_inputs(B: int, V: int, H: int, W: int, device: torch.device, seed: 
 
 
 def synthetic_inputs(V: int, H: int, W: int, device: torch.device, seed: int = 0):
-    """View 0 of the synthetic scene (generic layout, rendered at W x H) and its V - 1 best sources."""
+    """View 0 of the synthetic scene (generic layout, rendered at W x H) and its V - 1 best sources.
+
+    The renderer (Open3D) runs in a child process, so that its memory is not in this process's peak RSS.
+    """
     from monomvsnet.data.registry import build_dataset
-    from monomvsnet.data.synthetic import render_scene
 
     with tempfile.TemporaryDirectory(prefix="monomvsnet_bench_") as tmp:
-        render_scene(tmp, seed=seed, num_views=max(V, 5), width=W, height=H, layouts=("generic",))
-        dataset = build_dataset("generic", root=str(Path(tmp) / "generic"), num_views=V)
-        sample = dataset[0]
+        render = [sys.executable, "-m", "monomvsnet.data.synthetic", "--out", tmp, "--seed", str(seed)]
+        render += ["--views", str(max(V, 5)), "--size", f"{W}x{H}", "--layouts", "generic"]
+        subprocess.run(render, check=True, stdout=subprocess.DEVNULL, cwd=REPO)
+        sample = build_dataset("generic", root=str(Path(tmp) / "generic"), num_views=V)[0]
     keys = ("images", "intrinsics", "extrinsics", "depth_range")
     return [torch.as_tensor(sample[k])[None].to(device) for k in keys]
 
@@ -126,6 +135,7 @@ def main(argv=None) -> dict:
     p.add_argument("--train-step", action="store_true", help="also time forward+backward at batch 2")
     p.add_argument("--ndepths", default="8,8,4,4")
     p.add_argument("--fpn-decode-chunk", type=int, default=0, help="ModelConfig.fpn_decode_chunk")
+    p.add_argument("--checkpoint", help="trained weights (ours or the authors'); default: random weights")
     p.add_argument("--scene", choices=("synthetic", "random"), default="synthetic", help="input images")
     p.add_argument("--fusion", action="store_true", help="also time dynamic fusion per reference view")
     p.add_argument("--fusion-sources", type=int, default=10)
@@ -140,7 +150,10 @@ def main(argv=None) -> dict:
         ndepths=tuple(int(d) for d in args.ndepths.split(",")), fpn_decode_chunk=args.fpn_decode_chunk
     )
     torch.manual_seed(0)
-    model = MonoMVSNet(cfg).to(device).eval()
+    if args.checkpoint:
+        model = MonoMVSNet.from_checkpoint(args.checkpoint, map_location="cpu").to(device).eval()
+    else:
+        model = MonoMVSNet(cfg).to(device).eval()
     timer = ModuleTimer(model, device) if args.breakdown else None
     if args.scene == "synthetic":
         inputs = synthetic_inputs(args.views, args.height, args.width, device)
@@ -157,10 +170,21 @@ def main(argv=None) -> dict:
                 timer.times.clear()
             sync(device)
             t = time.perf_counter()
-            model(*inputs)
+            out = model(*inputs)
             sync(device)
             if i >= args.warmup:
                 times.append(time.perf_counter() - t)
+    peak = peak_memory_gb(device)  # before the float32 comparison run
+    if dtype is not None:
+        # What autocast costs in accuracy: the final depth against a float32 run on the same inputs.
+        with torch.inference_mode():
+            reference = model(*inputs)
+        diff = (out["depth"].float() - reference["depth"]).abs()
+        span = float(inputs[3][0, 1] - inputs[3][0, 0])
+        prob_diff = [
+            float((a["prob_volume"].float() - b["prob_volume"]).abs().max())
+            for a, b in zip(out["stages"], reference["stages"])
+        ]
     result = {
         "device": torch.cuda.get_device_name(device)
         if device.type == "cuda"
@@ -171,15 +195,20 @@ def main(argv=None) -> dict:
         "views": args.views,
         "scene": args.scene,
         "dtype": args.dtype,
-        "ndepths": args.ndepths,
-        "fpn_decode_chunk": args.fpn_decode_chunk,
+        "ndepths": ",".join(map(str, model.config.ndepths)),  # a checkpoint's own config wins
+        "fpn_decode_chunk": model.config.fpn_decode_chunk,
         "seconds_per_view_median": statistics.median(times),
         "seconds_per_view_min": min(times),
         "seconds_per_view_max": max(times),
         "runs": len(times),
-        "peak_memory_gb": round(peak_memory_gb(device), 3),
+        "peak_memory_gb": round(peak, 3),
         "peak_memory_kind": "cuda_max_allocated" if device.type == "cuda" else "process_peak_rss",
     }
+    if dtype is not None:
+        result["prob_diff_vs_fp32_max_per_stage"] = [round(d, 6) for d in prob_diff]
+        result["depth_diff_vs_fp32_median"] = float(diff.median())
+        result["depth_diff_vs_fp32_p99"] = float(diff.flatten().quantile(0.99))
+        result["depth_diff_vs_fp32_over_1pct_of_range"] = float((diff > 0.01 * span).float().mean())
     if timer:
         result["breakdown_seconds_last_run"] = {k: round(v, 3) for k, v in timer.times.items()}
     if args.train_step:
@@ -210,9 +239,9 @@ def main(argv=None) -> dict:
         result["fusion_seconds_per_view"] = fusion["seconds_per_view"]
         result["fusion_setting"] = f"dynamic, {args.fusion_sources} sources, {fusion['device']}"
         result["fusion_photo_fraction"] = args.photo_fraction
-    print(f"{'metric':<36}value")
+    print(f"{'metric':<42}value")
     for k, v in result.items():
-        print(f"{k:<36}{v:.3f}" if isinstance(v, float) else f"{k:<36}{v}")
+        print(f"{k:<42}{v:.3f}" if isinstance(v, float) else f"{k:<42}{v}")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return result

@@ -1,0 +1,41 @@
+"""scripts/benchmark.py end to end at a tiny size: synthetic-scene inputs, the measured fields, the JSON."""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture()
+def bench_script(monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "scripts"))
+    import benchmark
+
+    return benchmark
+
+
+def test_synthetic_inputs_are_a_rendered_view_set(bench_script):
+    """The default inputs are the synthetic scene's images in [0, 1] with its cameras and depth range."""
+    images, K, E, depth_range = bench_script.synthetic_inputs(3, 128, 192, torch.device("cpu"))
+    assert images.shape == (1, 3, 3, 128, 192) and K.shape == (1, 3, 3, 3) and E.shape == (1, 3, 4, 4)
+    assert 0.0 <= float(images.min()) and float(images.max()) <= 1.0 and float(images.std()) > 0.05
+    assert not torch.equal(E[0, 0], E[0, 1])  # distinct cameras
+    assert 0 < float(depth_range[0, 0]) < float(depth_range[0, 1])
+
+
+def test_benchmark_reports_time_memory_breakdown_and_fusion(bench_script, tmp_path):
+    """One run at 128x128 with 3 views: positive times, a peak RSS above the model's own size, the
+    per-module split and the fusion time, all in the JSON."""
+    out = tmp_path / "bench.json"
+    argv = "--height 128 --width 128 --views 3 --runs 1 --warmup 0 --breakdown".split()
+    result = bench_script.main([*argv, "--fusion", "--fusion-sources", "2", "--json", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    assert result["scene"] == "synthetic" and result["seconds_per_view_median"] > 0
+    assert result["peak_memory_kind"] == "process_peak_rss" and result["peak_memory_gb"] > 0.1
+    assert {"depth_anything", "fpn_encoder", "cvpe_attention", "regularizer_stage4"} <= set(
+        result["breakdown_seconds_last_run"]
+    )
+    assert result["fusion_seconds_per_view"] > 0
