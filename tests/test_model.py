@@ -49,7 +49,7 @@ def test_backbones_map_onto_official_checkpoint_listings(model):
     """`mono.*` is depth_anything_v2_vits.pth and `edge.*` is TEED_model.pth, key for key."""
     for prefix, tsv in (("mono.", "depth_anything_v2_vits_state_dict.tsv"), ("edge.", "teed_state_dict.tsv")):
         ref = read_tsv(tsv)
-        sub = {k[len(prefix):]: list(v.shape) for k, v in model.state_dict().items() if k.startswith(prefix)}
+        sub = {k[len(prefix) :]: list(v.shape) for k, v in model.state_dict().items() if k.startswith(prefix)}
         assert sub == ref
 
 
@@ -204,8 +204,13 @@ def test_input_validation_names_the_problem(model):
         dict(mono_feature_views="all"),
         dict(cvpe_camera="legacy"),
         dict(input_norm="none", edge_input="bgr_mean"),
-        dict(use_mono_feature=False, mono_sampling=False, return_mono_depth=False, use_attention=False,
-             use_cvpe=False),
+        dict(
+            use_mono_feature=False,
+            mono_sampling=False,
+            return_mono_depth=False,
+            use_attention=False,
+            use_cvpe=False,
+        ),
     ],
 )
 def test_ablation_switches_build_and_run(overrides):
