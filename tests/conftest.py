@@ -1,7 +1,10 @@
+import math
 from pathlib import Path
 
 import pytest
 import torch
+
+from monomvsnet.geometry import projection_matrix
 
 REPO = Path(__file__).resolve().parents[1]
 # Key names and shapes of the authors' checkpoint and the two backbone checkpoints (interfaces).
@@ -23,3 +26,31 @@ def read_tsv(name: str) -> dict[str, list[int]]:
 @pytest.fixture(autouse=True)
 def _torch_seed():
     torch.manual_seed(0)
+
+
+def random_views(num_sources: int = 6, width: int = 48, height: int = 40, seed: int = 0):
+    """Float64 views of a slanted plane with 0.5 mm noise, cameras on an arc 600 mm away."""
+    g = torch.Generator().manual_seed(seed)
+    f = 50.0
+    K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], dtype=torch.float64)
+    E = torch.eye(4, dtype=torch.float64).repeat(num_sources + 1, 1, 1)
+    for i in range(num_sources + 1):
+        a = 0.04 * (i - num_sources / 2)
+        E[i, :3, :3] = torch.tensor(
+            [[math.cos(a), 0, -math.sin(a)], [0, 1, 0], [math.sin(a), 0, math.cos(a)]], dtype=torch.float64
+        )
+        E[i, :3, 3] = torch.tensor([0.0, 0.0, 600.0], dtype=torch.float64)
+    # Plane z_world = 0.2 x; depth along the pixel rays (camera z of each ray is 1).
+    v, u = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    rays = torch.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, torch.ones_like(u, dtype=torch.float64)], 0)
+    depths = []
+    for i in range(num_sources + 1):
+        R, t = E[i, :3, :3], E[i, :3, 3]
+        c, d = -R.T @ t, torch.einsum("ij,jhw->ihw", R.T, rays)
+        depth = (0.2 * c[0] - c[2]) / (d[2] - 0.2 * d[0])
+        depths.append(depth + 0.5 * torch.randn(depth.shape, generator=g, dtype=torch.float64))
+    depths = torch.stack(depths)
+    depths[0, :3, :5] = 0.0  # a few invalid reference pixels
+    P = projection_matrix(K.expand(num_sources + 1, 3, 3), E)
+    conf = torch.rand(height, width, generator=g, dtype=torch.float64)
+    return depths[0], conf, P[0], depths[1:], P[1:]

@@ -3,7 +3,7 @@ computes, and the autocast paths run and stay close to float32."""
 
 import pytest
 import torch
-from test_fusion import random_views
+from conftest import random_views
 from test_model import make_inputs
 
 from monomvsnet import MonoMVSNet
