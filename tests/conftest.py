@@ -54,3 +54,19 @@ def random_views(num_sources: int = 6, width: int = 48, height: int = 40, seed: 
     P = projection_matrix(K.expand(num_sources + 1, 3, 3), E)
     conf = torch.rand(height, width, generator=g, dtype=torch.float64)
     return depths[0], conf, P[0], depths[1:], P[1:]
+
+
+def cpu_run_overrides(scene, run_dir, *extra: str) -> list[str]:
+    """A CPU-sized run: 3 views, lights [0] (4 samples), random backbones, no workers or progress bar."""
+    return [
+        "data.train.name=dtu_train",
+        f"data.train.fields={{root: '{scene}', scans: [scan1], num_views: 3, lights: [0], mode: train}}",
+        "data.val={fields: {mode: val}}",
+        "data.num_workers=0",
+        f"log.run_dir='{run_dir}'",
+        "log.progress=false",
+        "train.random_backbones=true",
+        "train.batch_size=1",
+        "train.warmup_iters=2",
+        *extra,
+    ]

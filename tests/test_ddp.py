@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import cpu_run_overrides
 from torch.optim.lr_scheduler import LambdaLR
 from torch.utils.data import Dataset, default_collate
 
@@ -30,22 +31,8 @@ STEPS = 3  # 4 samples / 2 ranks / batch 1 = 2 steps per epoch: steps 1-2, valid
 
 
 def ddp_argv(scene: Path, run_dir: Path) -> list[str]:
-    return [
-        "data.train.name=dtu_train",
-        f"data.train.fields={{root: '{scene}', scans: [scan1], num_views: 3, lights: [0], mode: train}}",
-        "data.val={fields: {mode: val}}",
-        "data.num_workers=0",
-        f"log.run_dir='{run_dir}'",
-        "log.progress=false",
-        "log.summary_every=1",
-        "log.image_every=0",
-        "train.random_backbones=true",
-        "train.device=cpu",
-        "train.batch_size=1",
-        "train.warmup_iters=2",
-        "train.epochs=2",
-        f"train.max_steps={STEPS}",
-    ]
+    extra = ("log.summary_every=1", "log.image_every=0", "train.device=cpu", "train.epochs=2")
+    return cpu_run_overrides(scene, run_dir, *extra, f"train.max_steps={STEPS}")
 
 
 class Recorder(Dataset):

@@ -9,6 +9,7 @@ import math
 
 import pytest
 import torch
+from conftest import cpu_run_overrides as overrides
 from torch.utils.data import ConcatDataset, Subset, default_collate
 
 from monomvsnet.config_io import ConfigError
@@ -46,22 +47,6 @@ def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("scene")
     render_scene(root, seed=0, num_views=4, width=SIZE, height=SIZE, layouts=("dtu_training",), lights=1)
     return root / "dtu_training"
-
-
-def overrides(scene, run_dir, *extra: str) -> list[str]:
-    """A CPU-sized run: 3 views, lights [0] (4 samples), random backbones, no workers or progress bar."""
-    return [
-        "data.train.name=dtu_train",
-        f"data.train.fields={{root: '{scene}', scans: [scan1], num_views: 3, lights: [0], mode: train}}",
-        "data.val={fields: {mode: val}}",
-        "data.num_workers=0",
-        f"log.run_dir='{run_dir}'",
-        "log.progress=false",
-        "train.random_backbones=true",
-        "train.batch_size=1",
-        "train.warmup_iters=2",
-        *extra,
-    ]
 
 
 # ---------------------------------------------------------------------------- configs
