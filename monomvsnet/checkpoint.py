@@ -10,6 +10,7 @@ from typing import Any
 import torch
 
 from .config import ModelConfig
+from .errors import CheckpointError
 from .models.weights import load_torch_file, state_dict_from
 
 
@@ -33,7 +34,7 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], ModelCon
         try:
             cfg = ModelConfig.from_dict(model_cfg)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"{path}: stored model config is invalid: {exc}") from exc
+            raise CheckpointError(f"{path}: stored model config is invalid: {exc}") from exc
     return state, cfg
 
 

@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 
 from .data.io import write_cam_file, write_pair_file
+from .errors import UserError
 
 logger = logging.getLogger(__name__)
 
@@ -61,7 +62,7 @@ INSTALL_HINT = "pip install 'pycolmap>=4' (or: pip install 'monomvsnet[colmap]')
 MIN_PYCOLMAP = (4, 0)
 
 
-class ColmapError(RuntimeError):
+class ColmapError(UserError, RuntimeError):
     """A COLMAP model or image folder that cannot be converted; the message says what to do."""
 
 

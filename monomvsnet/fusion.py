@@ -70,6 +70,7 @@ from tqdm import tqdm
 
 from .config_io import ConfigError, check_required, load_config, merge
 from .data.io import read_cam_file, read_image, read_pair_file, read_pfm
+from .errors import UserError
 from .eval.pointcloud import write_ply
 from .geometry import (
     backproject,
@@ -83,7 +84,7 @@ from .malloc import keep_freed_memory
 logger = logging.getLogger(__name__)
 
 
-class FusionError(RuntimeError):
+class FusionError(UserError, RuntimeError):
     """A fusion input or output problem; the message names the scan and the file."""
 
 

@@ -45,6 +45,7 @@ import cv2
 from .colmap import ColmapError, ConvertConfig, convert_model, import_pycolmap, undistort_model
 from .config_io import ConfigError
 from .data.io import MVSFormatError
+from .errors import UserError
 
 logger = logging.getLogger(__name__)
 
@@ -57,7 +58,7 @@ _STAGE_FILES = ("points.ply", "summary.json")
 SCENE = "scene"  # the scene folder name, which inference and fusion use as the scan name
 
 
-class ReconstructError(RuntimeError):
+class ReconstructError(UserError, RuntimeError):
     """A step cannot run or failed; the message says why and what to try."""
 
 

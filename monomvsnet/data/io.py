@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..errors import UserError
+
 logger = logging.getLogger(__name__)
 
 PathLike = str | os.PathLike
@@ -29,7 +31,7 @@ PathLike = str | os.PathLike
 _PFM_CHANNELS = {"Pf": 1, "PF": 3}
 
 
-class MVSFormatError(ValueError):
+class MVSFormatError(UserError, ValueError):
     """A file does not follow the format it is read as.
 
     Attributes:
@@ -38,7 +40,12 @@ class MVSFormatError(ValueError):
         line: 1-based line number for text formats, else None.
     """
 
-    def __init__(self, path: PathLike, problem: str, line: int | None = None) -> None:
+    def __init__(self, path: PathLike, problem: str | None = None, line: int | None = None) -> None:
+        if problem is None:
+            # One-argument form: a whole message (how torch re-raises a DataLoader worker's error).
+            self.path, self.problem, self.line = "", os.fspath(path), None
+            super().__init__(self.problem)
+            return
         self.path = os.fspath(path)
         self.problem = problem
         self.line = line

@@ -51,6 +51,7 @@ import numpy as np
 import open3d as o3d
 
 from ..data.common import read_scan_list
+from ..errors import UserError
 
 logger = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ PLOT_STRETCH = 5  # cumulative histograms run to 5 tau in steps of tau / 100
 ICP_CRITERIA = ("toolbox", "converged")
 
 
-class SubmissionError(FileNotFoundError):
+class SubmissionError(UserError, FileNotFoundError):
     """Files missing or unusable for a submission; the message lists every problem."""
 
 

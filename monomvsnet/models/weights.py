@@ -12,6 +12,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from ..errors import CheckpointError
+
 logger = logging.getLogger(__name__)
 
 # Long key lists are cut to this many entries in error messages.
@@ -62,7 +64,8 @@ def load_torch_file(path: str | Path) -> object:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch.load raises many types (UnpicklingError, RuntimeError, EOFError, ...)
-        raise ValueError(f"{path}: not a readable PyTorch checkpoint ({type(exc).__name__}: {exc})") from exc
+        reason = f"{type(exc).__name__}: {exc}".splitlines()[0]
+        raise CheckpointError(f"{path}: not a readable PyTorch checkpoint ({reason})") from exc
 
 
 def state_dict_from(
@@ -79,7 +82,7 @@ def state_dict_from(
             found = f"dict with keys {sorted(map(str, obj))[:10]}"
         else:
             found = type(obj).__name__
-        raise ValueError(
+        raise CheckpointError(
             f"{source}: expected a state dict (name -> tensor), optionally under one of "
             f"{list(_NESTED_KEYS)}; found {found}"
         )
@@ -119,7 +122,7 @@ def check_and_load_state_dict(module: nn.Module, state: dict[str, torch.Tensor],
         if k in state and expected[k].shape != state[k].shape
     ]
     if missing or unexpected or mismatched:
-        raise ValueError(
+        raise CheckpointError(
             f"{source}: state dict does not match {type(module).__name__}\n"
             + "\n".join(
                 [

@@ -1,0 +1,98 @@
+"""User-facing errors and the one error contract of every command-line entry point.
+
+A :class:`UserError` is a problem the user can fix: a file that is missing or malformed, a config
+value that is out of range, a checkpoint that does not fit. Its message names the file, key or value
+at fault on one line. Every CLI runs its ``main`` through :func:`run_cli`, which turns a UserError
+(and the OS errors of a path the user gave) into ``error: <message>`` on stderr and exit status 2.
+``--debug`` on the command line, or ``MONOMVSNET_DEBUG=1`` in the environment, shows the traceback
+instead. Anything else is a bug and keeps its traceback.
+
+Errors raised inside DataLoader worker processes reach the main process re-raised with the worker's
+traceback folded into the message; :func:`one_line` recovers the original one-line message, so the
+user sees the same error with ``num_workers=0`` and ``num_workers=4``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from collections.abc import Callable, Sequence
+
+DEBUG_ENV = "MONOMVSNET_DEBUG"
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+# OS errors of a path the user gave: a user error, not a bug (the message names the path).
+_PATH_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
+
+
+class UserError(Exception):
+    """A problem with the user's input (file, config, checkpoint); the message says what and where."""
+
+
+class CheckpointError(UserError, ValueError):
+    """A checkpoint or weight file that is unreadable or does not fit the model."""
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line (a DataLoader worker's re-raised error: the original one)."""
+    text = str(exc)
+    if "Original Traceback" in text:
+        # torch's ExceptionWrapper: "Caught X in DataLoader worker process N.\nOriginal Traceback ...
+        # \n<module>.<Class>: <message>". The message is whatever follows the last "Class: " line.
+        lines = [line for line in text.splitlines() if line.strip()]
+        name = re.escape(type(exc).__name__)
+        for i in range(len(lines) - 1, -1, -1):
+            match = re.match(rf"^(?:[\w.]+\.)?{name}: (.*)$", lines[i])
+            if match:
+                text = "\n".join([match.group(1), *lines[i + 1 :]])
+                break
+    if isinstance(exc, _PATH_ERRORS) and getattr(exc, "filename", None) and exc.strerror:
+        text = f"{exc.filename}: {exc.strerror}"
+    parts = [part.strip() for part in text.splitlines() if part.strip()]
+    return "; ".join(parts) or type(exc).__name__
+
+
+def debug_requested(argv: Sequence[str]) -> bool:
+    return "--debug" in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+
+def run_cli(
+    main: Callable[[list[str]], int | None], argv: Sequence[str] | None = None, prog: str = ""
+) -> int:
+    """Run ``main(argv)`` under the error contract; returns the exit status (0 on success).
+
+    Args:
+        main: the entry point; it receives ``argv`` without ``--debug`` and returns an exit status
+            (None = 0).
+        argv: the arguments (default ``sys.argv[1:]``).
+        prog: shown before ``error:`` (e.g. ``fusion.py``); empty = ``error:`` alone.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = debug_requested(argv)
+    argv = [a for a in argv if a != "--debug"]
+    prefix = f"{prog}: " if prog else ""
+    try:
+        status = main(argv)
+    except (UserError, *_PATH_ERRORS) as exc:
+        if debug:
+            raise
+        sys.stderr.write(f"{prefix}error: {one_line(exc)}\n")
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        sys.stderr.write(f"{prefix}interrupted\n")
+        return EXIT_INTERRUPTED
+    return int(status or 0)
+
+
+def cli_entry(main: Callable[[list[str]], int | None], prog: str = "") -> Callable[[], None]:
+    """A console-script function (``[project.scripts]``) that exits with :func:`run_cli`'s status."""
+
+    def entry() -> None:
+        sys.exit(run_cli(main, prog=prog))
+
+    entry.__doc__ = main.__doc__
+    return entry
