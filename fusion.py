@@ -13,9 +13,8 @@ import sys
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch; spinning: 20x slower on busy cores
 
-from monomvsnet.config_io import ConfigError  # noqa: E402
-from monomvsnet.data.io import MVSFormatError  # noqa: E402
-from monomvsnet.fusion import FusionError, load_fusion_config, run_fusion  # noqa: E402
+from monomvsnet.errors import run_cli  # noqa: E402
+from monomvsnet.fusion import load_fusion_config, run_fusion  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,11 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("overrides", nargs="*", help="KEY=VALUE config overrides")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        results = run_fusion(load_fusion_config(args.config, args.overrides, args.input))
-    except (ConfigError, FusionError, MVSFormatError, FileNotFoundError) as exc:
-        print(f"fusion.py: error: {exc}", file=sys.stderr)
-        return 2
+    results = run_fusion(load_fusion_config(args.config, args.overrides, args.input))
     for r in results:
         where = r.ply if r.ply is not None else "no PLY (no point survived)"
         print(f"{r.scan}: {r.num_points} points, {r.num_views} views, {r.seconds:.1f} s -> {where}")
@@ -37,4 +32,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_cli(main, prog="fusion.py"))

@@ -2,6 +2,8 @@
 
 Writes per-view depth, confidence, cams and images under ``output_dir`` (see monomvsnet/inference.py).
 Under ``torchrun --nproc_per_node=N test.py ...`` the views are split across the processes.
+A problem with the input ends with ``error: ...`` on one line and exit status 2 (``--debug`` shows
+the traceback).
 """
 
 import argparse
@@ -9,8 +11,7 @@ import logging
 import os
 import sys
 
-from monomvsnet.config_io import ConfigError
-from monomvsnet.data.io import MVSFormatError
+from monomvsnet.errors import run_cli
 from monomvsnet.inference import load_inference_config, run_inference
 
 
@@ -24,13 +25,9 @@ def main(argv: list[str] | None = None) -> None:
         level=logging.INFO if rank == 0 else logging.WARNING,
         format=f"%(asctime)s %(levelname)s [rank {rank}] %(name)s: %(message)s",
     )
-    try:
-        cfg, model_keys = load_inference_config(args.config, args.overrides)
-        run_inference(cfg, model_keys)
-    except (ConfigError, MVSFormatError, FileNotFoundError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    cfg, model_keys = load_inference_config(args.config, args.overrides)
+    run_inference(cfg, model_keys)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(main, prog="test.py"))

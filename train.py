@@ -2,17 +2,13 @@
 
 Multi-GPU: ``torchrun --nproc_per_node=4 train.py --config configs/dtu.yaml ...``; continue a run
 exactly: ``python train.py --resume RUN_DIR [KEY=VALUE ...]``. See the README's Training section.
+A problem with the input ends with ``error: ...`` on one line and exit status 2 (``--debug`` shows
+the traceback).
 """
 
-import logging
 import sys
 
-from monomvsnet.config_io import ConfigError
-from monomvsnet.trainer import main
+from monomvsnet.trainer import cli_main
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        main(sys.argv[1:])
-    except ConfigError as exc:
-        sys.exit(f"configuration error: {exc}")
+    sys.exit(cli_main(prog="train.py"))

@@ -16,12 +16,14 @@ data:
     name: blendedmvs
     fields:
       root: ???
-      scans: datasets/blendedmvs/train.txt
+      scans: null                                # every scan folder under root but the validation ones
+      exclude_scans: datasets/blendedmvs/val.txt
       num_views: 9
       mode: train
   val:
     fields:
       scans: datasets/blendedmvs/val.txt
+      exclude_scans: null
       mode: val
   num_workers: 1
 train:

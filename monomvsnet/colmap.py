@@ -39,6 +39,7 @@ import argparse
 import logging
 import os
 import shutil
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +48,7 @@ import cv2
 import numpy as np
 
 from .data.io import write_cam_file, write_pair_file
-from .errors import UserError
+from .errors import UserError, run_cli
 
 logger = logging.getLogger(__name__)
 
@@ -468,7 +469,11 @@ def convert_model(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console script ``monomvsnet-colmap2mvs``; returns the exit status (1 with a message on ColmapError)."""
+    """Console script ``monomvsnet-colmap2mvs``: the exit status (2 with ``error: ...`` for a user error)."""
+    return run_cli(_main, argv, prog="monomvsnet-colmap2mvs")
+
+
+def _main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("model", type=Path, help="COLMAP sparse model folder (.bin or .txt) or workspace")
     parser.add_argument("out", type=Path, help="output MVSNet scene folder")
@@ -490,11 +495,7 @@ def main(argv: list[str] | None = None) -> int:
         far_margin=args.far_margin,
         num_sources=args.num_sources,
     )
-    try:
-        s = convert_model(args.model, args.out, args.images, cfg, args.max_image_size)
-    except ColmapError as exc:
-        logger.error("%s", exc)
-        return 1
+    s = convert_model(args.model, args.out, args.images, cfg, args.max_image_size)
     d = np.array(s["depth_ranges"])
     logger.info(
         "wrote %d views (%s), %d sparse points, depth %.4g..%.4g, to %s",
@@ -506,3 +507,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out,
     )
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

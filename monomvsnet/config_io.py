@@ -4,10 +4,16 @@
 
 Rules: a YAML file holds overrides only (the dataclass defaults are the base); every key must be a
 field (unknown keys are errors naming the full dotted key and listing the valid ones); values are
-checked against the field's type (bool, int, float, str, tuples/lists of those, ``X | None``,
-nested dataclasses, ``dict`` for free-form sections); override values are parsed as YAML, so
-``true``/``false`` switch booleans both ways and ``[8,8,4,4]`` gives a list. A string value
-``"???"`` marks a required field; :func:`check_required` reports every one still unset.
+checked against the field's type (bool, int, float, str, tuples/lists of those, fixed-length
+tuples checked for their length, ``X | None``, nested dataclasses, ``dict`` for free-form sections);
+override values are parsed as YAML, so ``true``/``false`` switch booleans both ways and ``[8,8,4,4]``
+gives a list. A string value ``"???"`` marks a required field; :func:`check_required` reports every
+one still unset.
+
+Merging is per leaf: ``data.train.fields.root=X`` sets one key and keeps every other key that the
+defaults or the YAML gave ``data.train.fields``; a nested dataclass section is always merged field by
+field. A free-form ``dict`` field is replaced as a whole only by an explicit mapping value on the
+command line (``data.train.fields={root: X, scans: [scan1]}``).
 """
 
 from __future__ import annotations
@@ -28,6 +34,10 @@ MISSING = "???"
 
 class ConfigError(UserError, ValueError):
     """A configuration problem; the message names the dotted key (and the file, if any)."""
+
+
+class Replace(dict):
+    """A mapping given as one explicit value (``key={a: 1}``): it replaces a dict field instead of merging."""
 
 
 def _type_name(tp: Any) -> str:
@@ -61,13 +71,20 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{key}: expected a list, got {value!r}")
         args = typing.get_args(tp)
+        if origin is tuple and args and (len(args) != 2 or args[1] is not Ellipsis):
+            # tuple[float, float]: a fixed length, one type per position.
+            if len(value) != len(args):
+                raise ConfigError(
+                    f"{key}: expected a list of {len(args)} values, got {len(value)}: {value!r}"
+                )
+            return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
         item = args[0] if args else Any
         items = [_coerce(v, item, f"{key}[{i}]") for i, v in enumerate(value)]
         return tuple(items) if origin is tuple else items
     if origin is dict or tp is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"{key}: expected a mapping, got {value!r}")
-        return dict(value)
+        return _plain(value)
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true or false, got {value!r}")
@@ -112,12 +129,34 @@ def merge(instance: T, values: dict[str, Any], prefix: str = "") -> T:
         current = getattr(instance, name)
         if dataclasses.is_dataclass(current) and isinstance(value, dict):
             changes[name] = merge(current, value, key)
+        elif isinstance(current, dict) and isinstance(value, dict) and not isinstance(value, Replace):
+            changes[name] = _coerce(merge_dicts(current, value), hints[name], key)
         else:
             changes[name] = _coerce(value, hints[name], key)
     try:
         return dataclasses.replace(instance, **changes)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{prefix or 'config'}: {exc}") from exc
+
+
+def _plain(value: Any) -> Any:
+    """``value`` with every :class:`Replace` turned back into a plain dict (what a config stores)."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    return value
+
+
+def merge_dicts(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``update`` merged in, key by key and recursively; a :class:`Replace` replaces."""
+    out = dict(base)
+    for k, v in update.items():
+        if isinstance(v, dict) and not isinstance(v, Replace) and isinstance(out.get(k), dict):
+            out[k] = merge_dicts(out[k], v)
+        else:
+            out[k] = _plain(v)
+    return out
 
 
 def parse_overrides(overrides: list[str]) -> dict[str, Any]:
@@ -131,12 +170,17 @@ def parse_overrides(overrides: list[str]) -> dict[str, Any]:
             value = yaml.safe_load(raw) if raw.strip() else ""
         except yaml.YAMLError as exc:
             raise ConfigError(f"override {item!r}: cannot parse the value ({exc})") from exc
-        node = nested
+        if isinstance(value, dict):
+            value = Replace(value)
         parts = key.strip().split(".")
+        if not all(parts):
+            raise ConfigError(f"override {item!r}: empty name in the dotted key {key!r}")
+        node = nested
         for part in parts[:-1]:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"override {item!r}: {part} is set as a value and as a section")
+        # a.b={x: 1} after a.b.y=2 replaces it; a.b.y=2 after a.b={x: 1} adds y to that mapping.
         node[parts[-1]] = value
     return nested
 

@@ -22,6 +22,7 @@ import argparse
 import json
 import logging
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -29,6 +30,7 @@ import numpy as np
 
 from .data.io import read_pfm, write_pfm
 from .data.synthetic import render_scene
+from .errors import run_cli
 from .eval.dtu import DTUProtocol, evaluate_scan
 from .fusion import fuse_scan, load_fusion_config
 from .inference import REPO_ROOT, load_inference_config, run_inference
@@ -205,7 +207,12 @@ def summary(m: dict) -> str:
     )
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
+    """``python -m monomvsnet.demo``: the exit status (2 with ``error: ...`` for a user error)."""
+    return run_cli(_main, argv, prog="monomvsnet.demo")
+
+
+def _main(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder")
     parser.add_argument("--seed", type=int, default=0)
@@ -216,4 +223,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -36,16 +36,16 @@ import json
 import logging
 import os
 import shutil
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
 
-from .colmap import ColmapError, ConvertConfig, convert_model, import_pycolmap, undistort_model
+from .colmap import ConvertConfig, convert_model, import_pycolmap, undistort_model
 from .config_io import ConfigError
-from .data.io import MVSFormatError
-from .errors import UserError
+from .errors import UserError, run_cli
 
 logger = logging.getLogger(__name__)
 
@@ -257,17 +257,22 @@ def _yaml_string(value: str | os.PathLike) -> str:
     return json.dumps(os.fspath(value))
 
 
-def run_depth(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig) -> dict:
-    """Step 7: MonoMVSNet depth maps of every view of ``scene_dir`` into ``depth_dir/<scene name>/``.
+def _preset(given: str | None, name: str, flag: str) -> str:
+    """The YAML preset to use: ``given``, else the shipped ``configs/NAME`` (an error if it is missing)."""
+    from .inference import REPO_ROOT
 
-    Returns:
-        The inference timing summary.
-    """
-    from .inference import REPO_ROOT, load_inference_config, run_inference
+    path = Path(given) if given is not None else REPO_ROOT / "configs" / name
+    if not path.is_file():
+        hint = "" if given is not None else f" (the shipped preset; pass {flag} to use another file)"
+        raise ReconstructError(f"preset {path} not found{hint}")
+    return str(path)
 
-    preset = cfg.inference_config
-    if preset is None and (REPO_ROOT / "configs" / "generic_test.yaml").is_file():
-        preset = str(REPO_ROOT / "configs" / "generic_test.yaml")
+
+def inference_config(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig):
+    """Step 7's inference config and its explicit model keys (every override checked, nothing run)."""
+    from .inference import load_inference_config
+
+    preset = _preset(cfg.inference_config, "generic_test.yaml", "--inference-config")
     weights = [f"random_weights={'true' if cfg.random_weights else 'false'}"]
     for key in ("checkpoint", "mono_weights", "edge_weights"):
         if getattr(cfg, key):
@@ -280,20 +285,40 @@ def run_depth(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig) -> dict:
         "dataset.scans=null",
         f"output_dir={_yaml_string(depth_dir)}",
     ]
-    icfg, model_keys = load_inference_config(preset, overrides)
-    return run_inference(icfg, model_keys)
+    try:
+        return load_inference_config(preset, overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"--infer / --inference-config: {exc}") from exc
+
+
+def fusion_config(depth_dir: Path, out_dir: Path, cfg: ReconstructConfig):
+    """Step 8's fusion config (every override checked, nothing run)."""
+    from .fusion import load_fusion_config
+
+    preset = _preset(cfg.fusion_config, "fusion_tnt.yaml", "--fusion-config")
+    overrides = [*cfg.fusion_overrides, f"output={_yaml_string(out_dir)}", "ply_name=points.ply"]
+    try:
+        return load_fusion_config(preset, overrides, input_dir=_yaml_string(depth_dir))
+    except ConfigError as exc:
+        raise ConfigError(f"--fuse / --fusion-config: {exc}") from exc
+
+
+def run_depth(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig) -> dict:
+    """Step 7: MonoMVSNet depth maps of every view of ``scene_dir`` into ``depth_dir/<scene name>/``.
+
+    Returns:
+        The inference timing summary.
+    """
+    from .inference import run_inference
+
+    return run_inference(*inference_config(scene_dir, depth_dir, cfg))
 
 
 def run_fusion_step(depth_dir: Path, out_dir: Path, scan: str, cfg: ReconstructConfig):
     """Step 8: fuse ``depth_dir/<scan>`` into ``out_dir/points.ply``; returns fusion's ScanResult."""
-    from .fusion import FusionError, fuse_scan, load_fusion_config
-    from .inference import REPO_ROOT
+    from .fusion import FusionError, fuse_scan
 
-    preset = cfg.fusion_config
-    if preset is None and (REPO_ROOT / "configs" / "fusion_tnt.yaml").is_file():
-        preset = str(REPO_ROOT / "configs" / "fusion_tnt.yaml")
-    overrides = [*cfg.fusion_overrides, f"output={_yaml_string(out_dir)}", "ply_name=points.ply"]
-    fcfg = load_fusion_config(preset, overrides, input_dir=_yaml_string(depth_dir))
+    fcfg = fusion_config(depth_dir, out_dir, cfg)
     try:
         return fuse_scan(fcfg, scan)
     except FusionError as exc:
@@ -315,6 +340,15 @@ def reconstruct(image_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: R
         raise ReconstructError(
             "MonoMVSNet needs weights: pass --checkpoint (or stop earlier with --until sfm or --until scene)"
         )
+    # Every weight file, --infer / --fuse override and preset is checked before SfM, which takes minutes.
+    for flag, path in (("--checkpoint", cfg.checkpoint), ("--mono-weights", cfg.mono_weights),
+                       ("--edge-weights", cfg.edge_weights)):  # fmt: skip
+        if path and cfg.until in ("depth", "ply") and not Path(path).is_file():
+            raise ReconstructError(f"{flag} {path}: file not found")
+    if cfg.until in ("depth", "ply"):
+        inference_config(out_dir / SCENE, out_dir / "depth", cfg)
+    if cfg.until == "ply":
+        fusion_config(out_dir / "depth", out_dir, cfg)
     with _Step(1, f"checking the images in {image_dir}"):
         names = list_images(image_dir)
     _prepare_out_dir(out_dir, cfg.overwrite)
@@ -356,7 +390,11 @@ def reconstruct(image_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: R
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console script ``monomvsnet-reconstruct``; returns the exit status (1 with a message on failure)."""
+    """Console script ``monomvsnet-reconstruct``: the exit status (2 with ``error: ...`` for a user error)."""
+    return run_cli(_main, argv, prog="monomvsnet-reconstruct")
+
+
+def _main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("images", type=Path, help="folder of photos (JPEG, PNG, ...)")
     parser.add_argument("out", type=Path, help="output folder")
@@ -404,13 +442,9 @@ def main(argv: list[str] | None = None) -> int:
         fusion_config=args.fusion_config,
         fusion_overrides=args.fuse,
     )
-    try:
-        if not args.verbose:
-            import_pycolmap().logging.minloglevel = 2  # errors only: COLMAP logs every image and match
-        s = reconstruct(args.images, args.out, cfg)
-    except (ReconstructError, ColmapError, ConfigError, MVSFormatError, FileNotFoundError) as exc:
-        logger.error("%s", exc)
-        return 1
+    if not args.verbose:
+        import_pycolmap().logging.minloglevel = 2  # errors only: COLMAP logs every image and match
+    s = reconstruct(args.images, args.out, cfg)
     lines = [
         f"registered {len(s['registered'])} of {s['images']} images, {s['num_sparse_points']} sparse points",
     ]
@@ -422,3 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(f"point cloud: {s['ply'] or 'none written'} ({s['num_points']} points)")
     logger.info("summary:\n  %s", "\n  ".join(lines))
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

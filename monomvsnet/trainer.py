@@ -60,6 +60,7 @@ from .distributed import (
     restore_rng_state,
     seed_process,
 )
+from .errors import run_cli
 from .losses import MonoMVSLoss
 from .metrics import mvs_metrics, mvs_visuals
 from .models.monomvsnet import MonoMVSNet
@@ -549,8 +550,19 @@ def prepare(argv: Sequence[str] | None = None) -> tuple[RunConfig, Path | None]:
     return cfg, checkpoint
 
 
+def cli_main(argv: Sequence[str] | None = None, prog: str = "monomvsnet-train") -> int:
+    """``train.py`` under the CLI error contract (:func:`monomvsnet.errors.run_cli`): the exit status."""
+
+    def run(args: list[str]) -> int:
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+        main(args)
+        return 0
+
+    return run_cli(run, argv, prog=prog)
+
+
 def main(argv: Sequence[str] | None = None) -> Trainer:
-    """``train.py``: check the configuration, build everything, train."""
+    """``train.py``: check the configuration, build everything, train (errors are raised)."""
     cfg, checkpoint = prepare(argv)
     trainer = build_trainer(cfg, checkpoint)
     try:

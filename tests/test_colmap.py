@@ -261,11 +261,11 @@ def test_binary_model_and_workspace_layout(gt_dir, tmp_path):
 
 def test_distorted_model_refused_without_images(gt_dir, tmp_path):
     """A SIMPLE_RADIAL model (k != 0) without images is refused, naming the camera model and how to
-    undistort; the CLI returns exit status 1."""
+    undistort; the CLI returns exit status 2."""
     _write_text_model(gt_dir, tmp_path / "sparse", views=range(4), model="SIMPLE_RADIAL", k=0.05)
     with pytest.raises(ColmapError, match=r"distorted cameras \(camera \d+: SIMPLE_RADIAL.*[Uu]ndistort"):
         convert_model(tmp_path / "sparse", tmp_path / "out")
-    assert colmap.main([str(tmp_path / "sparse"), str(tmp_path / "out2")]) == 1
+    assert colmap.main([str(tmp_path / "sparse"), str(tmp_path / "out2")]) == 2
 
 
 def test_zero_distortion_model_is_a_pinhole(gt_dir, tmp_path):
@@ -423,15 +423,17 @@ def test_reconstruct_end_to_end_writes_ply(gt_dir, tmp_path):
     assert (tmp_path / "out" / "summary.json").is_file()
 
 
-def test_reconstruct_cli_messages(gt_dir, tmp_path, caplog):
-    """The CLI exits with status 1 and one clear message for: an empty folder, a single image, no weights
+def test_reconstruct_cli_messages(gt_dir, tmp_path, capsys):
+    """The CLI exits with status 2 and one `error:` line for: an empty folder, a single image, no weights
     for the MVS steps, an output folder of an earlier run, an unknown camera model, and photos SfM cannot
     register (noise)."""
 
     def run(*args) -> str:
-        caplog.clear()
-        assert main([str(a) for a in args]) == 1
-        return caplog.text
+        capsys.readouterr()
+        assert main([str(a) for a in args]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("monomvsnet-reconstruct: error: ") and err.count("\n") == 1, err
+        return err
 
     empty = tmp_path / "empty"
     empty.mkdir()

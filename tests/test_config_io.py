@@ -90,3 +90,43 @@ def test_to_dict_round_trips_through_merge():
     cfg = load_config(_Run, None, ["train.lr=0.5", "data.name=dtu_train", "model.ndepths=[16,8,4,4]"])
     again = merge(_Run(), to_dict(cfg))
     assert again == cfg and again.data == {"name": "dtu_train"}
+
+
+@dataclass
+class _Pair:
+    betas: tuple[float, float] = (0.9, 0.999)
+
+
+def test_dotted_override_of_a_dict_field_keeps_the_other_yaml_keys(tmp_path):
+    """`data.root=X` sets one key of a free-form dict and keeps every other key the YAML gave it."""
+    path = tmp_path / "c.yaml"
+    path.write_text("data:\n  root: ???\n  scans: [scan1]\n  num_views: 3\n  opts: {a: 1, b: 2}\n")
+    cfg = load_config(_Run, path, ["data.root=/somewhere", "data.opts.b=5"])
+    assert cfg.data == {"root": "/somewhere", "scans": ["scan1"], "num_views": 3, "opts": {"a": 1, "b": 5}}
+
+
+def test_explicit_mapping_value_replaces_a_dict_field(tmp_path):
+    """`data={...}` replaces the YAML's dict as a whole; later dotted keys then add to that mapping."""
+    path = tmp_path / "c.yaml"
+    path.write_text("data:\n  root: r\n  scans: [scan1]\n  num_views: 3\n")
+    cfg = load_config(_Run, path, ["data={root: x}"])
+    assert cfg.data == {"root": "x"} and type(cfg.data) is dict
+    cfg = load_config(_Run, path, ["data={root: x}", "data.num_views=4"])
+    assert cfg.data == {"root": "x", "num_views": 4}
+    cfg = load_config(_Run, path, ["data.num_views=4", "data={root: x}"])
+    assert cfg.data == {"root": "x"}
+
+
+def test_fixed_length_tuples_are_checked_for_their_length():
+    """A `tuple[float, float]` field takes exactly two numbers; `tuple[int, ...]` any number."""
+    assert merge(_Pair(), {"betas": [0.5, 0.6]}).betas == (0.5, 0.6)
+    for bad in ([1, 2, 3], [1]):
+        with pytest.raises(ConfigError, match=r"betas: expected a list of 2 values"):
+            merge(_Pair(), {"betas": bad})
+    assert load_config(_Run, None, ["train.milestones=[1,2,3,4]"]).train.milestones == (1, 2, 3, 4)
+
+
+def test_empty_part_of_a_dotted_key_is_an_error():
+    """`train..lr=1` names the malformed key instead of creating a section called ''."""
+    with pytest.raises(ConfigError, match="empty name"):
+        parse_overrides(["train..lr=1"])

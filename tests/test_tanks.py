@@ -53,8 +53,12 @@ RESIDUAL = similarity(1.0, rotation([0.3, 1, 0.2], 0.5), [0.01, -0.005, 0.005])
 @pytest.fixture(scope="module")
 def gt_scene(tmp_path_factory):
     """GT = 100k points sampled on a sphere on a ground slab (metres), with the toolbox's side files."""
-    root = tmp_path_factory.mktemp("tnt") / SCENE
-    root.mkdir()
+    return make_gt_scene(tmp_path_factory.mktemp("tnt") / SCENE)
+
+
+def make_gt_scene(root: Path):
+    """The GT files of training scene SCENE under ``root`` (created); returns (root, gt_points, poses)."""
+    root.mkdir(parents=True)
     sphere = o3d.geometry.TriangleMesh.create_sphere(0.2, 40).translate([0.05, -0.05, 0.2])
     ground = o3d.geometry.TriangleMesh.create_box(1.0, 1.0, 0.02).translate([-0.5, -0.5, -0.02])
     o3d.utility.random.seed(0)

@@ -21,6 +21,7 @@ skipped (the reference's rule).
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,6 +46,8 @@ from .common import (
 )
 from .io import MVSFormatError, read_cam_file, read_image
 
+logger = logging.getLogger(__name__)
+
 
 @dataclass
 class BlendedMVSConfig(MVSDataConfig):
@@ -56,6 +59,10 @@ class BlendedMVSConfig(MVSDataConfig):
         depth_norm: per-scan normalisation target for d_min of view 0.
         brightness, contrast: train-mode per-view jitter strengths (factors U[1 - b, 1 + b]).
         max_blur_kernel: train-mode motion blur kernel size is drawn from the odd sizes 1..this.
+        scans: scan ids or a list file; None = every scan folder under ``root`` (a folder holding
+            ``cams/pair.txt``) except those of ``exclude_scans``: the 106 training scans of the low-res
+            release when ``exclude_scans`` is its 7 validation scans.
+        exclude_scans: scan ids or a list file left out when ``scans`` is None.
     """
 
     num_views: int = 9
@@ -64,6 +71,7 @@ class BlendedMVSConfig(MVSDataConfig):
     brightness: float = 0.5
     contrast: float = 0.5
     max_blur_kernel: int = 3
+    exclude_scans: list[str] | str | None = None
 
 
 class BlendedMVSDataset(MVSDataset):
@@ -75,7 +83,7 @@ class BlendedMVSDataset(MVSDataset):
         super().__init__(config)
         self.root = Path(config.root)
         self.scale_factors: dict[str, float] = {}
-        for scan in read_scan_list(config.scans):
+        for scan in self._scan_names():
             cams = self.root / scan / "cams"
             if not cams.is_dir():
                 raise FileNotFoundError(f"BlendedMVS scan {scan}: folder {cams} not found")
@@ -91,6 +99,25 @@ class BlendedMVSDataset(MVSDataset):
             pairs = fit_sources(pairs, config.num_views, "skip", scan, pair_path)
             self.metas += [(scan, ref, srcs) for ref, srcs in pairs]
         self._check_not_empty(f"the scans under {self.root} with >= {config.num_views - 1} sources")
+
+    def _scan_names(self) -> list[str]:
+        cfg = self.config
+        if cfg.scans is not None:
+            return read_scan_list(cfg.scans)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"BlendedMVS root {self.root} not found")
+        excluded = set(read_scan_list(cfg.exclude_scans)) if cfg.exclude_scans is not None else set()
+        found = sorted(p.name for p in self.root.iterdir() if (p / "cams" / "pair.txt").is_file())
+        scans = [s for s in found if s not in excluded]
+        if not scans:
+            raise MVSFormatError(
+                self.root, f"no scan folder with cams/pair.txt ({len(found)} found, {len(excluded)} excluded)"
+            )
+        logger.info(
+            "BlendedMVS: %d scans under %s (%d excluded by exclude_scans)", len(scans), self.root,
+            len(found) - len(scans),
+        )  # fmt: skip
+        return scans
 
     def load(self, meta, rng: np.random.Generator | None) -> dict:
         cfg = self.config

@@ -97,6 +97,7 @@ import io
 import json
 import logging
 import os
+import sys
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -111,6 +112,7 @@ import scipy.io
 from scipy import ndimage
 
 from monomvsnet.data.io import write_cam_file, write_image, write_pair_file, write_pfm
+from monomvsnet.errors import run_cli
 
 logger = logging.getLogger(__name__)
 
@@ -758,8 +760,12 @@ def _parse_size(text: str) -> tuple[int, int]:
     return width, height
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Command line, see the module docstring."""
+def main(argv: list[str] | None = None) -> int:
+    """Command line, see the module docstring: the exit status (2 with ``error: ...`` for a user error)."""
+    return run_cli(_main, argv, prog="monomvsnet.data.synthetic")
+
+
+def _main(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--seed", type=int, default=0)
@@ -800,4 +806,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

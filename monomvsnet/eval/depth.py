@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from ..data.io import read_pfm
+from ..errors import run_cli
 
 logger = logging.getLogger(__name__)
 
@@ -85,6 +86,11 @@ def evaluate_folder(
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m monomvsnet.eval.depth``: the exit status (2 with ``error: ...`` for a user error)."""
+    return run_cli(_main, argv, prog="monomvsnet.eval.depth")
+
+
+def _main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pred", required=True, help="folder of predicted {vid:08d}.pfm depth maps")
     parser.add_argument("--gt", required=True, help="folder of GT depth maps (PFM, 0 = unknown)")
@@ -92,11 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resize", action="store_true", help="nearest-resize predictions to the GT size")
     parser.add_argument("--json", help="write the per-image and mean metrics here")
     args = parser.parse_args(argv)
-    try:
-        result = evaluate_folder(Path(args.pred), Path(args.gt), args.gt_name, args.resize)
-    except (FileNotFoundError, ValueError) as exc:
-        sys.stderr.write(f"monomvsnet.eval.depth: error: {exc}\n")
-        return 2
+    result = evaluate_folder(Path(args.pred), Path(args.gt), args.gt_name, args.resize)
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     mean = result["mean"]

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
+from ..errors import run_cli
 from .pointcloud import capped_nn_distance, error_colours, read_ply_points, reduce_points, write_ply
 
 logger = logging.getLogger(__name__)
@@ -244,6 +245,11 @@ def write_reports(out_dir: Path, results: list[DTUScanResult], mean: dict, setti
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m monomvsnet.eval.dtu``: the exit status (2 with ``error: ...`` for a user error)."""
+    return run_cli(_main, argv, prog="monomvsnet.eval.dtu")
+
+
+def _main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pred", required=True, help="folder with the fused clouds")
     parser.add_argument("--gt", required=True, help='DTU "SampleSet/MVS Data" (Points/stl, ObsMask)')
@@ -258,22 +264,16 @@ def main(argv: list[str] | None = None) -> int:
     scans = args.scans if args.scans else find_scans(pred_dir, args.pattern)
     if not scans:
         parser.error(f"no file named like {args.pattern!r} in {pred_dir}")
-    try:
-        results = []
-        for scan in scans:
-            ply = pred_dir / args.pattern.format(scan=scan)
-            if not ply.is_file():
-                raise FileNotFoundError(f"scan {scan}: point cloud not found: {ply}")
-            results.append(
-                evaluate_scan(ply, args.gt, scan, args.seed, out_dir / "vis" if args.vis else None)
-            )
-            r = results[-1]
-            logger.info(
-                "scan %d: acc %.4f comp %.4f overall %.4f (%.1f s)", scan, r.acc, r.comp, r.overall, r.seconds
-            )
-    except (FileNotFoundError, ValueError) as exc:
-        sys.stderr.write(f"monomvsnet.eval.dtu: error: {exc}\n")
-        return 2
+    results = []
+    for scan in scans:
+        ply = pred_dir / args.pattern.format(scan=scan)
+        if not ply.is_file():
+            raise FileNotFoundError(f"scan {scan}: point cloud not found: {ply}")
+        results.append(evaluate_scan(ply, args.gt, scan, args.seed, out_dir / "vis" if args.vis else None))
+        r = results[-1]
+        logger.info(
+            "scan %d: acc %.4f comp %.4f overall %.4f (%.1f s)", scan, r.acc, r.comp, r.overall, r.seconds
+        )
     mean = mean_result(results)
     settings = {"pred": str(pred_dir), "gt": args.gt, "seed": args.seed, "pattern": args.pattern}
     settings.update(asdict(DTUProtocol()))

@@ -51,7 +51,7 @@ import numpy as np
 import open3d as o3d
 
 from ..data.common import read_scan_list
-from ..errors import UserError
+from ..errors import UserError, run_cli
 
 logger = logging.getLogger(__name__)
 
@@ -442,6 +442,11 @@ def package_submission(
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m monomvsnet.eval.tanks``: the exit status (2 with ``error: ...`` for a user error)."""
+    return run_cli(_main, argv, prog="monomvsnet.eval.tanks")
+
+
+def _main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m monomvsnet.eval.tanks", description=__doc__.splitlines()[0]
     )
@@ -461,23 +466,19 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--icp", default="toolbox", choices=ICP_CRITERIA, help="ICP stopping rule (see the docs)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    try:
-        if args.command == "package":
-            for path in package_submission(args.input, args.split, args.out, args.logs):
-                logger.info("  %s", path)
-        else:
-            r = evaluate_scene(args.ply, args.gt_dir, args.scene, args.log, args.tau, args.out_dir, args.icp)
-            logger.info(
-                "%s (tau %.4g): precision %.2f %%, recall %.2f %%, F-score %.2f %%",
-                r["scene"],
-                r["tau"],
-                100 * r["precision"],
-                100 * r["recall"],
-                100 * r["fscore"],
-            )
-    except (FileNotFoundError, ValueError) as exc:
-        logger.error("%s", exc)
-        return 2
+    if args.command == "package":
+        for path in package_submission(args.input, args.split, args.out, args.logs):
+            logger.info("  %s", path)
+    else:
+        r = evaluate_scene(args.ply, args.gt_dir, args.scene, args.log, args.tau, args.out_dir, args.icp)
+        logger.info(
+            "%s (tau %.4g): precision %.2f %%, recall %.2f %%, F-score %.2f %%",
+            r["scene"],
+            r["tau"],
+            100 * r["precision"],
+            100 * r["recall"],
+            100 * r["fscore"],
+        )
     return 0
 
 

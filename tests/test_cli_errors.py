@@ -1,0 +1,234 @@
+"""The error contract of every command-line entry point.
+
+A user error (a missing file, a corrupt checkpoint, an unknown config key, a file that does not
+parse) ends with exactly one line on stderr, ``<prog>: error: <message>`` naming the fault, and exit
+status 2, never a traceback; ``--debug`` (or MONOMVSNET_DEBUG=1) shows the traceback instead.
+Errors raised in DataLoader worker processes reach the user as the same one line.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from monomvsnet.data.io import MVSFormatError
+from monomvsnet.data.synthetic import render_scene
+from monomvsnet.errors import UserError, one_line, run_cli
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A small scene in the generic and DTU-training layouts, a garbage checkpoint and a copy of the
+    generic scene with one image that does not decode."""
+    root = tmp_path_factory.mktemp("cli")
+    render_scene(
+        root / "scene", seed=0, num_views=4, width=64, height=64, layouts=("generic", "dtu_training")
+    )
+    garbage = root / "garbage.ckpt"
+    garbage.write_bytes(b"this is not a checkpoint\n" * 10)
+    broken = root / "broken"
+    shutil.copytree(root / "scene" / "generic", broken)
+    (broken / "images" / "00000002.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
+    return {
+        "root": root,
+        "generic": root / "scene" / "generic",
+        "dtu": root / "scene" / "dtu_training",
+        "garbage": garbage,
+        "broken": broken,
+    }
+
+
+def run(args: list[str], cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
+    full_env = {k: v for k, v in os.environ.items() if k != "MONOMVSNET_DEBUG"}
+    full_env.update({"OMP_NUM_THREADS": "1", **(env or {})})
+    full_env["PYTHONPATH"] = f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"
+    return subprocess.run(
+        [sys.executable, *args], cwd=cwd, env=full_env, capture_output=True, text=True, timeout=300
+    )
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
+    """Exit 2, and the last stderr line is the only one that is not a log line: `...error: ...`."""
+    assert proc.returncode == 2, f"exit {proc.returncode}\n{proc.stderr[-3000:]}"
+    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    errors = [line for line in lines if "error:" in line]
+    assert len(errors) == 1 and errors[0] == lines[-1], proc.stderr[-3000:]
+    for needle in needles:
+        assert needle in errors[0], f"{needle!r} not in {errors[0]!r}"
+    return errors[0]
+
+
+def cases(f) -> list[tuple[str, list[str], tuple[str, ...]]]:
+    """(name, argv, substrings the error line must contain) for every CLI."""
+    generic, dtu, garbage = str(f["generic"]), str(f["dtu"]), str(f["garbage"])
+    out = str(f["root"] / "out")
+    train = [
+        "train.py",
+        "--config",
+        "configs/synthetic.yaml",
+        f"data.train.fields.root={dtu}",
+        f"log.run_dir={f['root'] / 'run'}",
+        "data.num_workers=0",
+        "log.progress=false",
+    ]
+    infer = [
+        "test.py",
+        "--config",
+        "configs/generic_test.yaml",
+        f"dataset.root={generic}",
+        f"output_dir={out}",
+    ]
+    return [
+        ("train unknown key", [*train, "train.learning_rate=1"], ("train.learning_rate",)),
+        ("train missing config", ["train.py", "--config", "nope.yaml"], ("nope.yaml",)),
+        (
+            "train bad checkpoint",
+            [*train, f"train.init_from={garbage}", "train.random_backbones=false"],
+            (garbage, "not a readable PyTorch checkpoint"),
+        ),
+        ("train bad tuple", [*train, "train.betas=[1,2,3]"], ("train.betas",)),
+        ("train resume missing", ["train.py", "--resume", str(f["root"] / "no_run")], ("no_run",)),
+        ("test unknown key", [*infer, "random_weights=true", "dataset.nope=1"], ("dataset.nope",)),
+        ("test missing checkpoint", [*infer, "checkpoint=/no/such/model.ckpt"], ("/no/such/model.ckpt",)),
+        ("test bad checkpoint", [*infer, f"checkpoint={garbage}"], (garbage,)),
+        (
+            "fusion unknown key",
+            ["fusion.py", "--config", "configs/fusion_dtu.yaml", "--input", out, "nope=1"],
+            ("nope",),
+        ),
+        (
+            "fusion missing input",
+            ["fusion.py", "--config", "configs/fusion_dtu.yaml", "--input", "/no/such/dir"],
+            ("/no/such/dir",),
+        ),
+        ("colmap missing model", ["-m", "monomvsnet.colmap", "/no/such/model", out], ("/no/such/model",)),
+        (
+            "reconstruct missing photos",
+            ["-m", "monomvsnet.reconstruct", "/no/such/photos", out, "--until", "sfm"],
+            ("/no/such/photos",),
+        ),
+        (
+            "reconstruct unknown --infer key",
+            [
+                "-m",
+                "monomvsnet.reconstruct",
+                generic + "/images",
+                out,
+                "--random-weights",
+                "--infer",
+                "foo=1",
+            ],
+            ("--infer", "foo"),
+        ),
+        (
+            "reconstruct bad checkpoint",
+            ["-m", "monomvsnet.reconstruct", generic + "/images", out, "--checkpoint", "/no/such.ckpt"],
+            ("/no/such.ckpt",),
+        ),
+        (
+            "eval.depth missing pred",
+            ["-m", "monomvsnet.eval.depth", "--pred", "/no/pred", "--gt", generic],
+            ("/no/pred",),
+        ),
+        (
+            "eval.dtu missing gt",
+            ["-m", "monomvsnet.eval.dtu", "--pred", generic, "--gt", "/no/gt", "--scans", "1"],
+            ("mvsnet001_l3.ply",),
+        ),
+        (
+            "eval.tanks missing ply",
+            [
+                "-m",
+                "monomvsnet.eval.tanks",
+                "evaluate",
+                "--ply",
+                "/no/x.ply",
+                "--gt-dir",
+                generic,
+                "--scene",
+                "Barn",
+            ],
+            ("Barn",),
+        ),
+    ]
+
+
+CASE_NAMES = [c[0] for c in cases({k: Path("/") for k in ("root", "generic", "dtu", "garbage", "broken")})]
+
+
+@pytest.mark.parametrize("name", CASE_NAMES)
+def test_cli_user_errors_are_one_line_and_exit_2(files, name):
+    """Each CLI answers a missing file, an unreadable checkpoint or an unknown key with one line."""
+    _, argv, needles = next(c for c in cases(files) if c[0] == name)
+    assert_one_line_error(run(argv, REPO), *needles)
+
+
+def test_debug_flag_and_environment_show_the_traceback(files):
+    """--debug, or MONOMVSNET_DEBUG=1, turns the one-line error back into the traceback."""
+    argv = ["-m", "monomvsnet.eval.depth", "--pred", "/no/pred", "--gt", str(files["generic"])]
+    for extra, env in (([], {"MONOMVSNET_DEBUG": "1"}), (["--debug"], None)):
+        proc = run(argv + extra, REPO, env)
+        assert proc.returncode != 0 and "Traceback" in proc.stderr and "/no/pred" in proc.stderr
+
+
+def test_python_m_of_cli_modules_parses_arguments():
+    """`python -m monomvsnet.colmap` / `.reconstruct` without arguments print usage and exit 2 (they used
+    to exit 0 having done nothing)."""
+    for module in ("monomvsnet.colmap", "monomvsnet.reconstruct"):
+        proc = run(["-m", module], REPO)
+        assert proc.returncode == 2 and "usage:" in proc.stderr, (module, proc.stderr)
+
+
+def test_worker_errors_are_the_same_one_line_as_in_the_main_process(files, tmp_path):
+    """test.py on a scene with an image that does not decode: with DataLoader workers (the default) and
+    without, the user sees the same single line naming the file."""
+    base = [
+        "test.py",
+        "--config",
+        "configs/generic_test.yaml",
+        f"dataset.root={files['broken']}",
+        "random_weights=true",
+        "model.ndepths=[4,4,2,2]",
+    ]
+    lines = []
+    for workers in (2, 0):
+        proc = run([*base, f"output_dir={tmp_path / f'w{workers}'}", f"num_workers={workers}"], REPO)
+        lines.append(assert_one_line_error(proc, "00000002.png"))
+    assert lines[0] == lines[1]
+
+
+def test_one_line_recovers_the_message_of_a_reraised_worker_error():
+    """torch re-raises a worker's exception as type(exc)(text with the traceback); one_line gives back the
+    original message, for our multi-argument MVSFormatError too."""
+    wrapped = MVSFormatError(
+        "Caught MVSFormatError in DataLoader worker process 0.\nOriginal Traceback (most recent call last):\n"
+        '  File "x.py", line 1, in f\n    raise X\n'
+        "monomvsnet.data.io.MVSFormatError: /data/cams/00000003_cam.txt line 2: expected 4 numbers\n"
+    )
+    assert isinstance(wrapped, UserError)
+    assert one_line(wrapped) == "/data/cams/00000003_cam.txt line 2: expected 4 numbers"
+    assert one_line(MVSFormatError("/a.pfm", "truncated", 3)) == "/a.pfm line 3: truncated"
+
+
+def test_run_cli_contract_in_process(capsys):
+    """run_cli: a UserError -> 'prog: error: msg' and 2; a bug (any other exception) keeps its traceback."""
+
+    def user_error(argv):
+        raise MVSFormatError("/x.txt", "bad\nsecond line")
+
+    def bug(argv):
+        raise KeyError("bug")
+
+    assert run_cli(user_error, [], prog="tool") == 2
+    assert capsys.readouterr().err == "tool: error: /x.txt: bad; second line\n"
+    with pytest.raises(KeyError):
+        run_cli(bug, [], prog="tool")
+    assert run_cli(lambda argv: None, []) == 0
