@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +45,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .data.io import write_cam_file, write_pair_file
+from .atomic import atomic_copy, atomic_write_text
+from .data.io import imwrite_atomic, write_cam_file, write_pair_file
 from .errors import UserError
 
 logger = logging.getLogger(__name__)
@@ -381,10 +381,10 @@ def _copy_image(src: Path, dst_stem: Path, size: tuple[int, int]) -> str:
     suffix = src.suffix.lower()
     if suffix in COPY_SUFFIXES:
         dst = dst_stem.with_suffix(suffix)
-        shutil.copyfile(src, dst)
+        atomic_copy(src, dst)
     else:
         dst = dst_stem.with_suffix(".png")
-        cv2.imwrite(str(dst), pixels)
+        imwrite_atomic(dst, pixels)
     return dst.name
 
 
@@ -405,7 +405,7 @@ def write_scene(scene: SparseScene, out_dir: Path, cfg: ConvertConfig, image_dir
             d_max,
         )
     write_pair_file(out_dir / "pair.txt", pairs, pair_scores)
-    (out_dir / "image_names.txt").write_text("".join(f"{v} {n}\n" for v, n in enumerate(scene.names)))
+    atomic_write_text(out_dir / "image_names.txt", "".join(f"{v} {n}\n" for v, n in enumerate(scene.names)))
     if image_dir is not None:
         (out_dir / "images").mkdir(exist_ok=True)
         for v, name in enumerate(scene.names):

@@ -20,6 +20,7 @@ from typing import Any, TypeVar
 
 import yaml
 
+from .atomic import atomic_write_text
 from .errors import UserError
 
 T = TypeVar("T")
@@ -203,4 +204,5 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 
 
 def save_yaml(cfg: Any, path: str | Path) -> None:
-    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    """Write the resolved config as YAML, atomically (a reader never sees half a file)."""
+    atomic_write_text(path, yaml.safe_dump(to_dict(cfg), sort_keys=False))

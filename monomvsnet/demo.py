@@ -19,7 +19,6 @@ it is not a measure of the method's accuracy on real data.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import shutil
 import time
@@ -27,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_copy, atomic_write_json
 from .data.io import read_pfm, write_pfm
 from .data.synthetic import render_scene
 from .eval.dtu import DTUProtocol, evaluate_scan
@@ -71,8 +71,8 @@ def write_plane_baseline(scene: Path, depth_dir: Path, out_dir: Path) -> None:
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     for name in ("cams", "images"):
-        shutil.copytree(depth_dir / name, out_dir / name, dirs_exist_ok=True)
-    shutil.copy(depth_dir / "pair.txt", out_dir / "pair.txt")
+        shutil.copytree(depth_dir / name, out_dir / name, dirs_exist_ok=True, copy_function=atomic_copy)
+    atomic_copy(depth_dir / "pair.txt", out_dir / "pair.txt")
     (out_dir / "depth_est").mkdir(exist_ok=True)
     (out_dir / "confidence").mkdir(exist_ok=True)
     for pfm in sorted((depth_dir / "depth_est").glob("*.pfm")):
@@ -178,7 +178,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
             "train": str(out / "train"),
         },
     }
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    atomic_write_json(out / "metrics.json", metrics)
     return metrics
 
 

@@ -62,14 +62,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
 from .config_io import ConfigError, check_required, load_config, merge
-from .data.io import read_cam_file, read_image, read_pair_file, read_pfm
+from .data.io import imwrite_atomic, read_cam_file, read_image, read_pair_file, read_pfm
 from .errors import UserError
 from .eval.pointcloud import write_ply
 from .geometry import (
@@ -532,8 +531,10 @@ def _check_inputs(scan: str, pair_path: Path, pairs: list, scan_dir: Path) -> No
 
 
 def _write_mask(path: Path, mask: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), mask.astype(np.uint8) * 255):
-        raise FusionError(f"could not write {path}")
+    try:
+        imwrite_atomic(path, mask.astype(np.uint8) * 255)
+    except (OSError, ValueError) as exc:
+        raise FusionError(f"could not write {path}: {exc}") from exc
 
 
 def fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) -> ScanResult:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..atomic import atomic_write_bytes, atomic_write_text
 from ..errors import UserError
 
 logger = logging.getLogger(__name__)
@@ -161,9 +162,7 @@ def write_pfm(path: PathLike, array: np.ndarray, little_endian: bool = True) -> 
     scale = -1.0 if little_endian else 1.0
     header = f"{magic}\n{width} {height}\n{scale:f}\n".encode("ascii")
     data = np.ascontiguousarray(arr[::-1], dtype="<f4" if little_endian else ">f4")
-    with open(path, "wb") as f:
-        f.write(header)
-        f.write(data.tobytes())
+    atomic_write_bytes(path, header + data.tobytes())
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -406,8 +405,7 @@ def write_cam_file(
     out += ["intrinsic", *(" ".join(_fmt(v) for v in row) for row in intr), ""]
     if depth_fields:
         out.append(" ".join(depth_fields))
-    with open(path, "w", encoding="ascii") as f:
-        f.write("\n".join(out) + "\n")
+    atomic_write_text(path, "\n".join(out) + "\n", encoding="ascii")
 
 
 def depth_range_from_cam(
@@ -585,8 +583,7 @@ def write_pair_file(
             raise ValueError(f"write_pair_file: negative view id in pair of view {ref}")
         out.append(str(int(ref)))
         out.append(" ".join([str(len(srcs))] + [f"{int(s)} {_fmt(c)}" for s, c in zip(srcs, view_scores)]))
-    with open(path, "w", encoding="ascii") as f:
-        f.write("\n".join(out) + "\n")
+    atomic_write_text(path, "\n".join(out) + "\n", encoding="ascii")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -641,9 +638,27 @@ def write_image(path: PathLike, rgb: np.ndarray) -> None:
         raise TypeError(f"write_image({name}): expected uint8, got {arr.dtype}")
     if arr.ndim != 3 or arr.shape[2] != 3:
         raise ValueError(f"write_image({name}): expected [H, W, 3], got {arr.shape}")
+    imwrite_atomic(name, cv2.cvtColor(np.ascontiguousarray(arr), cv2.COLOR_RGB2BGR))
+
+
+def imwrite_atomic(path: PathLike, image: np.ndarray, params: Sequence[int] = ()) -> None:
+    """Atomic ``cv2.imwrite``: encode by the file extension (``cv2.imencode``), write the bytes atomically.
+
+    Args:
+        path: the file to create or overwrite; its folder must exist.
+        image: what ``cv2.imwrite`` takes (BGR or greyscale, uint8 or uint16 for PNG).
+        params: OpenCV encoder parameters, e.g. ``[cv2.IMWRITE_PNG_COMPRESSION, 9]``.
+
+    Raises:
+        ValueError: an extension OpenCV cannot encode, or an image it cannot encode.
+        OSError: the file could not be written.
+    """
+    name = os.fspath(path)
+    ext = os.path.splitext(name)[1]
     try:
-        ok = cv2.imwrite(name, cv2.cvtColor(np.ascontiguousarray(arr), cv2.COLOR_RGB2BGR))
+        ok, encoded = cv2.imencode(ext, image, list(params))
     except cv2.error as exc:
-        raise ValueError(f"write_image({name}): OpenCV cannot write this file: {exc}") from exc
+        raise ValueError(f"{name}: OpenCV cannot write this file: {exc}".splitlines()[0]) from exc
     if not ok:
-        raise OSError(f"write_image({name}): OpenCV failed to write the file (does its folder exist?)")
+        raise ValueError(f"{name}: OpenCV could not encode the image as {ext or 'a file without extension'}")
+    atomic_write_bytes(name, encoded.tobytes())

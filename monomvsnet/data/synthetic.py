@@ -94,7 +94,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import io
-import json
 import logging
 import os
 import time
@@ -110,7 +109,8 @@ import plyfile
 import scipy.io
 from scipy import ndimage
 
-from monomvsnet.data.io import write_cam_file, write_image, write_pair_file, write_pfm
+from monomvsnet.atomic import atomic_open, atomic_write_bytes, atomic_write_json
+from monomvsnet.data.io import imwrite_atomic, write_cam_file, write_image, write_pair_file, write_pfm
 
 logger = logging.getLogger(__name__)
 
@@ -506,7 +506,7 @@ def _write_mat(path: Path, fields: dict) -> None:
     data = bytearray(buf.getvalue())
     # The 116-byte header text carries a creation time; a fixed text keeps the file reproducible.
     data[:116] = b"MATLAB 5.0 MAT-file, written by monomvsnet.data.synthetic".ljust(116)
-    path.write_bytes(bytes(data))
+    atomic_write_bytes(path, bytes(data))
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
@@ -516,8 +516,7 @@ def _write_png(path: Path, image: np.ndarray) -> None:
         pixels = np.where(image, 255, 0).astype(np.uint8)
     else:
         pixels = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(str(path), pixels, _PNG_PARAMS):
-        raise OSError(f"could not write {path}")
+    imwrite_atomic(path, pixels, _PNG_PARAMS)
 
 
 def _write_ply(
@@ -530,7 +529,8 @@ def _write_ply(
         face = np.empty(len(triangles), [("vertex_indices", "<i4", (3,)), ("object", "u1")])
         face["vertex_indices"], face["object"] = triangles, labels
         elements.append(plyfile.PlyElement.describe(face, "face", len_types={"vertex_indices": "u1"}))
-    plyfile.PlyData(elements, text=False, byte_order="<").write(str(path))
+    with atomic_open(path, "wb") as f:
+        plyfile.PlyData(elements, text=False, byte_order="<").write(f)
 
 
 def _depth_range(depth: np.ndarray) -> list:
@@ -734,7 +734,7 @@ def render_scene(
             for p in sorted(set(written))
         },
     }
-    (root / "scene.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    atomic_write_json(root / "scene.json", info, indent=1, sort_keys=True)
     total = sum(p.stat().st_size for p in set(written)) + (root / "scene.json").stat().st_size
     logger.info(
         "rendered %d views %dx%d (%s) into %s in %.1f s: %d files, %.2f MB",

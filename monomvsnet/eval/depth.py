@@ -10,7 +10,6 @@ pixels with |d - d_gt| > 2 / 4 / 8 mm; the dataset numbers are means over images
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..atomic import atomic_write_json
 from ..data.io import read_pfm
 
 logger = logging.getLogger(__name__)
@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"monomvsnet.eval.depth: error: {exc}\n")
         return 2
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
+        atomic_write_json(args.json, result)  # a metric that is NaN (no valid pixel) is written as null
     mean = result["mean"]
     sys.stdout.write(
         f"images {mean['num_images']}  MAE {mean['mae']:.3f} mm  "

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import logging
 import math
 import re
@@ -41,6 +40,7 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
+from ..atomic import atomic_open, atomic_write_json
 from .pointcloud import capped_nn_distance, error_colours, read_ply_points, reduce_points, write_ply
 
 logger = logging.getLogger(__name__)
@@ -231,7 +231,7 @@ def format_table(results: list[DTUScanResult], mean: dict) -> str:
 def write_reports(out_dir: Path, results: list[DTUScanResult], mean: dict, settings: dict) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     fields = list(asdict(results[0]))
-    with open(out_dir / "dtu_eval.csv", "w", newline="") as f:
+    with atomic_open(out_dir / "dtu_eval.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         for r in results:
@@ -240,7 +240,7 @@ def write_reports(out_dir: Path, results: list[DTUScanResult], mean: dict, setti
             {"scan": "mean", "acc": mean["acc"], "comp": mean["comp"], "overall": mean["overall"]}
         )
     report = {"scans": [asdict(r) for r in results], "mean": mean, "settings": settings}
-    (out_dir / "dtu_eval.json").write_text(json.dumps(report, indent=2))
+    atomic_write_json(out_dir / "dtu_eval.json", report)  # NaN (e.g. an empty cloud) -> null
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,12 +7,13 @@ Points are ``[N, 3]`` arrays in millimetres (DTU world frame); colours ``[N, 3]`
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import plyfile
 from scipy.spatial import cKDTree
+
+from ..atomic import atomic_open
 
 PathLike = str | os.PathLike
 
@@ -20,8 +21,9 @@ PathLike = str | os.PathLike
 def write_ply(path: PathLike, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:
     """Write a binary little-endian PLY with float32 ``x, y, z`` and optional uint8 ``red, green, blue``.
 
-    The file is written next to its destination and renamed into place, so an interrupted run never
-    leaves a truncated PLY behind.
+    The file is written next to its destination and renamed into place
+    (:func:`monomvsnet.atomic.atomic_open`), so an interrupted run never leaves a truncated PLY behind
+    and an existing file is replaced only by a complete one.
 
     Args:
         path: destination file; its folder must exist.
@@ -45,14 +47,8 @@ def write_ply(path: PathLike, xyz: np.ndarray, rgb: np.ndarray | None = None) ->
             vertex[name] = rgb[:, k]
     path = Path(path)
     ply = plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")], text=False, byte_order="<")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            ply.write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path, "wb") as f:
+        ply.write(f)
 
 
 def read_ply_points(path: PathLike) -> np.ndarray:

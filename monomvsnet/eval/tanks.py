@@ -41,15 +41,14 @@ import argparse
 import base64
 import copy
 import hashlib
-import json
 import logging
-import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 
+from ..atomic import atomic_copy, atomic_open, atomic_path, atomic_write_json, atomic_write_text
 from ..data.common import read_scan_list
 from ..errors import UserError
 
@@ -109,7 +108,7 @@ def write_trajectory(
 ) -> None:
     """Write camera-to-world 4x4 poses as a ``.log`` file (metadata ``i i 0`` by default)."""
     metadata = metadata or [[i, i, 0] for i in range(len(poses))]
-    with open(path, "w") as f:
+    with atomic_open(path, "w") as f:
         for meta, pose in zip(metadata, poses):
             f.write(" ".join(str(int(m)) for m in meta) + "\n")
             f.write("\n".join(" ".join(f"{v:.12f}" for v in row) for row in np.asarray(pose)) + "\n")
@@ -176,7 +175,7 @@ def write_crop_volume(
         "version_major": 1,
         "version_minor": 0,
     }
-    Path(path).write_text(json.dumps(data, indent=1))
+    atomic_write_json(path, data, indent=1)
 
 
 def crop_and_downsample(
@@ -338,10 +337,13 @@ def _write_outputs(out: Path, scene: str, result: dict, summary: dict) -> None:
     ):
         cloud = copy.deepcopy(cloud)
         cloud.colors = o3d.utility.Vector3dVector(hot_r(d / (3 * tau)))
-        o3d.io.write_point_cloud(str(out / f"{scene}.{name}.ply"), cloud)
+        with atomic_path(out / f"{scene}.{name}.ply") as tmp:  # Open3D picks the format by the extension
+            if not o3d.io.write_point_cloud(str(tmp), cloud):
+                raise OSError(f"Open3D could not write {out / f'{scene}.{name}.ply'}")
         hist, _ = np.histogram(d, bins)
-        np.savetxt(out / f"{scene}.{name}.txt", np.cumsum(hist) / max(len(d), 1))
-    (out / f"{scene}.json").write_text(json.dumps(summary, indent=2))
+        with atomic_open(out / f"{scene}.{name}.txt", "w") as f:
+            np.savetxt(f, np.cumsum(hist) / max(len(d), 1))
+    atomic_write_json(out / f"{scene}.json", summary)
 
 
 # ------------------------------------------------------------------------------------------ submission
@@ -424,7 +426,7 @@ def package_submission(
         for src, suffix in ((ply, ".ply"), (log, ".log")):
             dst = out_dir / f"{scene}{suffix}"
             if src.resolve() != dst.resolve():
-                shutil.copyfile(src, dst)
+                atomic_copy(src, dst)
             written.append(dst)
     # As upload_t2_results.py: every scene of both groups, an empty digest for a file not present.
     lines = []
@@ -432,7 +434,7 @@ def package_submission(
         for suffix in (".ply", ".log"):
             path = out_dir / f"{scene}{suffix}"
             lines.append(f"{scene}{suffix}###{md5_base64(path) if path.is_file() else ''}")
-    (out_dir / "md5_check.txt").write_text("\n".join(lines) + "\n")
+    atomic_write_text(out_dir / "md5_check.txt", "\n".join(lines) + "\n")
     written.append(out_dir / "md5_check.txt")
     logger.info("%s submission (%d scenes) in %s", split, len(pairs), out_dir)
     return written
