@@ -27,7 +27,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
@@ -180,11 +180,19 @@ def atomic_write_json(
     atomic_write_text(path, json_text(obj, indent=indent, default=default, **kwargs))
 
 
-def remove_stale_temporaries(folder: PathLike, recursive: bool = False) -> list[Path]:
+def remove_stale_temporaries(
+    folder: PathLike, recursive: bool = False, targets: Iterable[str] | None = None
+) -> list[Path]:
     """Delete the temporaries that killed runs left in ``folder`` (and, if ``recursive``, below it).
 
     Only names matching :data:`TEMP_PATTERN` are touched. Call it at the start of a run, before any
     process of that run writes into the folder (a live writer's temporary would be deleted too).
+
+    Args:
+        folder: where to look; a missing folder has none.
+        recursive: also every folder below it.
+        targets: only the temporaries of these destination file names (e.g. ``["scan1.ply"]``), for a
+            folder that other runs may be writing other files into at the same time.
 
     Returns:
         the removed files (a missing folder: none).
@@ -193,9 +201,12 @@ def remove_stale_temporaries(folder: PathLike, recursive: bool = False) -> list[
     if not folder.is_dir():
         return []
     candidates = folder.rglob(".*") if recursive else folder.glob(".*")
+    wanted = None if targets is None else tuple(f".{name}." for name in targets)
     removed = []
     for path in candidates:
-        if is_temporary(path.name) and path.is_file() and not path.is_symlink():
+        if not is_temporary(path.name) or (wanted is not None and not path.name.startswith(wanted)):
+            continue
+        if path.is_file() and not path.is_symlink():
             try:
                 path.unlink()
             except FileNotFoundError:

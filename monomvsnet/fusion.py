@@ -12,7 +12,15 @@ configs/fusion_dtu.yaml --input OUT_DIR [KEY=VALUE ...]``). Input, per scan (wri
 Output: ``{output}/{ply_name}`` per scan (binary PLY, float32 xyz + uint8 rgb, vertices in pair-file
 order of the references and row-major within a view) and, with ``save_masks``,
 ``{output}/{scan}/mask/{id:08d}_{photo,geo,final}.png``. A scan where no point survives gets a
-warning naming it and no PLY (a stale one from an earlier run is removed).
+warning naming it and no PLY.
+
+Re-running (other thresholds) replaces the PLYs: every file is written to a temporary next to it and
+renamed into place (:mod:`monomvsnet.atomic`), so a PLY is always the complete result of one run, and a
+failing or killed run leaves the earlier PLY as it was. A scan where no point survives must not keep an
+earlier run's PLY (it would pass for this run's result): that file is deleted, with a warning naming it,
+only once the whole run has succeeded. Out-of-range settings (``dynamic.conf=5``) are rejected when the
+config is loaded, before any file is touched. Temporaries of the PLYs and masks that a killed run left
+are removed when the next run of the same scan starts.
 
 Per reference view and source (reference facts 5.2): back-project each reference pixel with its depth,
 project into the source (:func:`geometry.plane_sweep_grid`), sample the source depth there
@@ -67,6 +75,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from .atomic import remove_stale_temporaries
 from .config_io import ConfigError, check_required, load_config, merge
 from .data.io import imwrite_atomic, read_cam_file, read_image, read_pair_file, read_pfm
 from .errors import UserError
@@ -87,6 +96,17 @@ class FusionError(UserError, RuntimeError):
     """A fusion input or output problem; the message names the scan and the file."""
 
 
+def _check_unit(name: str, value: float) -> None:
+    """A confidence threshold: a number in [0, 1] (NaN is refused too)."""
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name}={value} must be in [0, 1] (confidences are probabilities)")
+
+
+def _check_positive(name: str, value: float) -> None:
+    if not value > 0.0 or not math.isfinite(value):
+        raise ValueError(f"{name}={value} must be a finite number > 0")
+
+
 @dataclass
 class DynamicFusionConfig:
     """D2HC-style dynamic consistency (reference facts 5.3; defaults = the authors' DTU values)."""
@@ -101,6 +121,18 @@ class DynamicFusionConfig:
     level_start: int = 1  # s: first level i
     fusion_view: int = 11  # e: levels i = s .. e-1
 
+    def __post_init__(self) -> None:
+        _check_unit("conf", self.conf)
+        if self.conf_override is not None:
+            _check_unit("conf_override", self.conf_override)
+        _check_positive("dist_base", self.dist_base)
+        _check_positive("rel_base", self.rel_base)
+        if not 1 <= self.level_start < self.fusion_view:
+            raise ValueError(
+                f"need 1 <= level_start < fusion_view, got level_start={self.level_start}, "
+                f"fusion_view={self.fusion_view}"
+            )
+
 
 @dataclass
 class NormalFusionConfig:
@@ -109,7 +141,14 @@ class NormalFusionConfig:
     conf: float = 0.6
     dist: float = 0.25  # pixels, strict
     rel: float = 0.001  # relative depth difference, strict
-    min_views: int = 2  # consistent sources needed
+    min_views: int = 2  # consistent sources needed (0: no geometric check)
+
+    def __post_init__(self) -> None:
+        _check_unit("conf", self.conf)
+        _check_positive("dist", self.dist)
+        _check_positive("rel", self.rel)
+        if self.min_views < 0:
+            raise ValueError(f"min_views={self.min_views} must be >= 0")
 
 
 @dataclass
@@ -132,10 +171,13 @@ class FusionConfig:
     source_chunk: int = 10  # sources per batched pass (memory: about 80 bytes x H x W per source)
 
     def __post_init__(self) -> None:
+        """Value checks; the sections check their own (a ConfigError naming the key when loaded)."""
         if self.method not in RULES:
             raise ValueError(f"method={self.method!r}; expected one of {sorted(RULES)}")
         if self.source_chunk < 1:
             raise ValueError(f"source_chunk={self.source_chunk} must be >= 1")
+        if not self.ply_name:
+            raise ValueError("ply_name must not be empty")
 
 
 @dataclass(frozen=True)
@@ -462,6 +504,9 @@ class ScanResult:
     ply: Path | None  # None when no point survived
     seconds: float
     num_views: int
+    # No point survived and an earlier run's PLY of this scan exists: it is deleted once the run has
+    # succeeded (it must not pass for this run's result); this names it.
+    stale_ply: Path | None = None
 
 
 def resolve_device(name: str) -> torch.device:
@@ -538,7 +583,31 @@ def _write_mask(path: Path, mask: np.ndarray) -> None:
 
 
 def fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) -> ScanResult:
-    """Fuse one scan of ``cfg.input`` into ``{output}/{ply_name}`` (see the module docstring)."""
+    """Fuse one scan of ``cfg.input`` into ``{output}/{ply_name}`` (see the module docstring).
+
+    The PLY is replaced atomically. If no point survives, an earlier PLY of the scan is deleted (with a
+    warning naming it) after the fusion has succeeded; a failure leaves it as it was.
+    """
+    result = _fuse_scan(cfg, scan, device)
+    remove_stale_plys([result])
+    return result
+
+
+def remove_stale_plys(results: list[ScanResult]) -> None:
+    """Delete the earlier runs' PLYs of the scans where this run found no point (warning per file)."""
+    for r in results:
+        if r.stale_ply is not None and r.stale_ply.is_file():
+            r.stale_ply.unlink()
+            logger.warning(
+                "scan %s: removed %s, the PLY of an earlier run (this run fused no point, so it must not "
+                "pass for this run's result)",
+                r.scan,
+                r.stale_ply,
+            )
+
+
+def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) -> ScanResult:
+    """Fuse one scan; an earlier PLY that this run cannot replace is reported, not deleted."""
     start = time.perf_counter()
     keep_freed_memory()
     device = device or resolve_device(cfg.device)
@@ -552,8 +621,11 @@ def fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) 
     rule = rule_for_scan(cfg, scan)
     ply_path = out_dir / ply_name_for(cfg.ply_name, scan)
     check_writable(out_dir)
+    # This scan's outputs only: a fusion of another scan may be writing into the same folder now.
+    remove_stale_temporaries(ply_path.parent, targets=[ply_path.name])
     if cfg.save_masks:
         check_writable(out_dir / scan / "mask")
+        remove_stale_temporaries(out_dir / scan / "mask")
 
     # Every depth map and camera of the scan is read once (the reference re-reads them per pair).
     views = sorted({v for r, s in pairs for v in (r, *s)})
@@ -606,23 +678,25 @@ def fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) 
     rgb = np.concatenate(rgb_parts) if rgb_parts else np.zeros((0, 3), np.uint8)
     seconds = time.perf_counter() - start
     if len(xyz) == 0:
-        stale = ply_path.is_file()
-        ply_path.unlink(missing_ok=True)
+        stale = ply_path if ply_path.is_file() else None
         logger.warning(
             "scan %s: no point survived fusion (method %s, %d views); no PLY written%s",
             scan,
             cfg.method,
             len(pairs),
-            f" and the stale {ply_path} removed" if stale else "",
+            f" (the earlier {ply_path} is removed when the run has succeeded)" if stale else "",
         )
-        return ScanResult(scan, 0, None, seconds, len(pairs))
+        return ScanResult(scan, 0, None, seconds, len(pairs), stale_ply=stale)
     write_ply(ply_path, xyz, rgb)
     logger.info("scan %s: %d points -> %s (%.1f s)", scan, len(xyz), ply_path, seconds)
     return ScanResult(scan, len(xyz), ply_path, seconds, len(pairs))
 
 
 def run_fusion(cfg: FusionConfig) -> list[ScanResult]:
-    """Fuse every scan of ``cfg.scans`` (default: all scan folders of ``cfg.input``)."""
+    """Fuse every scan of ``cfg.scans`` (default: all scan folders of ``cfg.input``).
+
+    Earlier PLYs of scans without surviving points are deleted only after every scan has succeeded.
+    """
     check_required(cfg)
     scans = list(cfg.scans) or find_scans(Path(cfg.input))
     for scan in scans:
@@ -630,4 +704,6 @@ def run_fusion(cfg: FusionConfig) -> list[ScanResult]:
             raise FusionError(f"scan folder not found: {Path(cfg.input) / scan}")
     check_writable(Path(cfg.output or cfg.input))
     device = resolve_device(cfg.device)
-    return [fuse_scan(cfg, scan, device) for scan in scans]
+    results = [_fuse_scan(cfg, scan, device) for scan in scans]
+    remove_stale_plys(results)
+    return results

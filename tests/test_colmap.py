@@ -412,7 +412,7 @@ def test_reconstruct_end_to_end_writes_ply(gt_dir, tmp_path):
             "dataset.max_h=128",
             "num_workers=0",
         ],
-        fusion_overrides=["scenes={}", "method=normal", "normal.conf=-1", "normal.min_views=0"],
+        fusion_overrides=["scenes={}", "method=normal", "normal.conf=0", "normal.min_views=0"],
     )
     summary = reconstruct(images, tmp_path / "out", cfg)
     assert len(summary["registered"]) == V // 2 and summary["num_views"] == V // 2

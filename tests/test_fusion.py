@@ -346,7 +346,7 @@ def test_zero_points_warns_and_writes_no_ply(scene, tmp_path, caplog):
     stale = tmp_path / "mvsnet007_l3.ply"
     stale.write_text("old")
     with caplog.at_level(logging.WARNING, logger="monomvsnet.fusion"):
-        (result,) = run_fusion(load_fusion_config(None, ["dynamic.conf=2.0"], str(tmp_path)))
+        (result,) = run_fusion(load_fusion_config(None, ["dynamic.conf=1.0"], str(tmp_path)))
     assert result.num_points == 0 and result.ply is None and not stale.exists()
     assert "scan7" in caplog.text and "no point survived" in caplog.text
 
