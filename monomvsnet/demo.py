@@ -57,7 +57,7 @@ def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
             "--config", str(REPO_ROOT / "configs" / "synthetic.yaml"),
             "data.train.name=generic", f"data.train.fields={fields}", "data.val=null", "data.num_workers=0",
             f"train.max_steps={steps}", "train.epochs=1000", "train.milestones=[1000]", f"train.lr={LR}",
-            f"train.seed={seed}", f"log.run_dir='{run_dir}'",
+            f"train.seed={seed}", f"log.run_dir='{run_dir}'", "log.overwrite=true",
         ]
     )  # fmt: skip
     return list_checkpoints(run_dir)[-1]
@@ -131,6 +131,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
             f"checkpoint='{checkpoint}'",
             f"output_dir='{out / 'depth'}'",
             "dataset.num_views=5",
+            "overwrite=true",  # the demo's own folder: a rerun replaces it
         ],
     )
     run_inference(cfg, explicit)

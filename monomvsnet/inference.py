@@ -21,8 +21,18 @@ Confidence: "final" = the stage-4 probability (DTU); "product" = the product c1*
 stage confidences, each bilinearly upsampled (align_corners=False) to full size (the authors' Tanks and
 Temples scripts); scenes in ``confidence_final_scenes`` use "final" (their Lighthouse exception).
 
+A run is all or nothing: it is written into the sibling folder ``.{output_dir name}.incomplete`` and
+moved to ``output_dir`` only when every view is done (config.yaml and timing.json are written last), so
+``output_dir`` always holds one complete run, never a mix. An ``output_dir`` that exists and is not empty
+(an earlier run) is refused unless ``overwrite=true``; then it is replaced as a whole after the new run
+has succeeded, and a run that fails or is killed leaves it untouched. A staging folder left by a killed
+run is deleted when the next run into the same ``output_dir`` starts. Two runs into one ``output_dir`` at
+the same time are not supported.
+
 Under ``torchrun`` rank r of W takes samples r, r + W, ... of the dataset (one GPU per process on
-CUDA, gloo on CPU) and writes its own files, so the output equals a single-process run. Floating-point
+CUDA, gloo on CPU) and writes its own files into the same staging folder (its name follows from
+``output_dir``, so every rank knows it); rank 0 prepares it before and moves it into place after a
+barrier, so the output equals a single-process run. Floating-point
 results depend, at the last bit, on the CPU thread count and on the batch composition (the kernels
 split their reductions differently); give ``num_threads`` to compare runs bit for bit.
 """
@@ -30,11 +40,9 @@ split their reductions differently); give ``num_threads`` to compare runs bit fo
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import os
 import resource
-import shutil
 import tempfile
 import time
 from contextlib import nullcontext
@@ -42,7 +50,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 import torch.distributed as dist
@@ -50,12 +57,20 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
+from .atomic import (
+    atomic_copy,
+    atomic_write_json,
+    recover_interrupted_swap,
+    remove_dir,
+    replace_dir,
+    staging_dir_for,
+)
 from .checkpoint import read_checkpoint
 from .config import ModelConfig
 from .config_io import MISSING, ConfigError, check_required, load_config, merge, parse_overrides, read_yaml
 from .config_io import save_yaml as save_config_yaml
 from .data.common import MVSDataset
-from .data.io import write_cam_file, write_image, write_pfm
+from .data.io import imwrite_atomic, write_cam_file, write_image, write_pfm
 from .data.registry import DATASETS, build_dataset
 from .distributed import DistInfo, init_distributed
 from .malloc import fixed_mmap_threshold
@@ -137,6 +152,8 @@ class InferenceConfig:
         autocast: "none", "bf16" or "fp16" (CUDA only; outputs are written as float32).
         num_threads: torch CPU threads (0 = torch's default).
         write_png: also write the colour-mapped PNGs.
+        overwrite: replace the earlier run in a non-empty ``output_dir`` (as a whole, once this run has
+            succeeded); without it such a folder is an error.
     """
 
     dataset: InferenceDataConfig = field(default_factory=InferenceDataConfig)
@@ -155,6 +172,7 @@ class InferenceConfig:
     autocast: str = "none"
     num_threads: int = 0
     write_png: bool = True
+    overwrite: bool = False
 
     def validate(self) -> None:
         """Raise ConfigError for a missing required field or an impossible value."""
@@ -320,14 +338,57 @@ def scan_order(dataset: MVSDataset) -> list[str]:
 # ------------------------------------------------------------------------------------------ outputs
 
 
-def check_output_dir(path: Path) -> None:
-    """Create ``path`` and prove it writable, before any data or weights are read."""
+def output_target(path: str | os.PathLike) -> Path:
+    """The folder a run replaces: ``output_dir``, or the folder it links to if it is a symbolic link."""
+    path = Path(path)
+    return path.resolve() if path.is_symlink() else path
+
+
+def check_earlier_run(path: Path, overwrite: bool) -> None:
+    """Refuse an ``output_dir`` that holds an earlier run (exists, not empty) unless ``overwrite``.
+
+    Reads only, so that every rank can check before any of them writes. An earlier run that an
+    interrupted swap moved aside (:func:`monomvsnet.atomic.recover_interrupted_swap`) counts too.
+    """
+    target = output_target(path)
+    aside = target.parent / f".{target.name}.replaced"
+    where = target if target.exists() else aside
+    if not where.exists():
+        return
+    if not where.is_dir():
+        raise ConfigError(f"output_dir={path}: exists and is not a folder")
+    if not overwrite and any(where.iterdir()):
+        raise ConfigError(
+            f"output_dir={path} already holds an earlier run: set overwrite=true to replace it (as a whole, "
+            "once the new run has succeeded) or choose another output_dir"
+        )
+
+
+def check_output_dir(path: Path) -> Path:
+    """Create the run's staging folder next to ``path`` and prove it writable, before any data or weights
+    are read (rank 0 only). A staging folder of a killed run is deleted first, and an earlier result
+    that a killed swap left moved aside is put back.
+
+    Returns:
+        the staging folder (:func:`monomvsnet.atomic.staging_dir_for`).
+    """
+    target = output_target(path)
+    staging = staging_dir_for(target)
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path, prefix=".write_test_"):
+        target.parent.mkdir(parents=True, exist_ok=True)
+        recover_interrupted_swap(target)
+        if staging.exists():
+            remove_dir(staging)
+            logger.warning("removed %s, the unfinished output of an interrupted run", staging)
+        staging.mkdir()
+        with tempfile.NamedTemporaryFile(dir=staging, prefix=".write_test_"):
             pass
     except OSError as exc:
-        raise ConfigError(f"output_dir={path}: not a writable folder ({exc.strerror or exc})") from None
+        raise ConfigError(
+            f"output_dir={path}: not a writable folder ({exc.strerror or exc}; the run is written to "
+            f"{staging} next to it and moved into place when it has succeeded)"
+        ) from None
+    return staging
 
 
 def confidence_mode(cfg: InferenceConfig, scan: str) -> str:
@@ -383,8 +444,8 @@ def write_view(
     )
     write_image(folder / "images" / f"{name}.jpg", image)
     if png:
-        cv2.imwrite(str(folder / "depth_est" / f"{name}.png"), colorize(depth, depth > 0))
-        cv2.imwrite(str(folder / "confidence" / f"{name}.png"), colorize(confidence))
+        imwrite_atomic(folder / "depth_est" / f"{name}.png", colorize(depth, depth > 0))
+        imwrite_atomic(folder / "confidence" / f"{name}.png", colorize(confidence))
 
 
 def to_uint8_image(x: torch.Tensor) -> np.ndarray:
@@ -404,22 +465,36 @@ def _peak_memory_gb(device: torch.device) -> float:
 def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = None) -> dict:
     """Infer every reference view of the test set and write the output layout (module docstring).
 
+    The views are written into a staging folder that replaces ``output_dir`` once the run has succeeded
+    (module docstring); a failing run leaves ``output_dir`` as it was.
+
     Returns:
         the timing summary that is also written to ``timing.json``.
+
+    Raises:
+        ConfigError: among others, a non-empty ``output_dir`` without ``overwrite=true``.
     """
     cfg.validate()
     fixed_mmap_threshold()  # a stable peak RSS over many views (monomvsnet.malloc)
     out_root = Path(cfg.output_dir)
-    check_output_dir(out_root)
+    check_earlier_run(out_root, cfg.overwrite)  # every rank, before any of them writes
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("device=cuda but CUDA is not available")
+    rank = int(os.environ.get("RANK", "0"))
+    staging = check_output_dir(out_root) if rank == 0 else staging_dir_for(output_target(out_root))
     ranks = init_distributed(cfg.device)
+    if ranks.world_size > 1:
+        dist.barrier()  # the staging folder is ready
     device = ranks.device
     threads = torch.get_num_threads()
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     try:
-        return _run(cfg, explicit_model_keys, out_root, ranks, device)
+        return _run(cfg, explicit_model_keys, staging, ranks, device, output_target(out_root))
+    except BaseException:
+        if ranks.world_size == 1:  # under torchrun other ranks may still write: the next run removes it
+            remove_dir(staging)
+        raise
     finally:
         torch.set_num_threads(threads)
 
@@ -430,7 +505,9 @@ def _run(
     out_root: Path,
     ranks: DistInfo,
     device: torch.device,
+    final_dir: Path,
 ) -> dict:
+    """Write every view into ``out_root`` (the staging folder), then move it to ``final_dir``."""
     dtype = AUTOCAST_DTYPES[cfg.autocast]
     if dtype is not None and device.type != "cuda":
         logger.warning("autocast=%s is for CUDA; running float32 on the CPU", cfg.autocast)
@@ -442,10 +519,9 @@ def _run(
     model = build_model(cfg, explicit_model_keys).to(device)
     scans = scan_order(dataset)
     if ranks.rank == 0:
-        save_config_yaml(dataclasses.replace(cfg, model=model.config), out_root / "config.yaml")
         for scan in scans:
             (out_root / scan).mkdir(exist_ok=True)
-            shutil.copyfile(PAIR_FILES[cfg.dataset.name](dataset, scan), out_root / scan / "pair.txt")
+            atomic_copy(PAIR_FILES[cfg.dataset.name](dataset, scan), out_root / scan / "pair.txt")
 
     batches: list[tuple[int, str, int, float]] = []  # (rank, scan, views, forward seconds)
     for scan in scans:
@@ -480,7 +556,13 @@ def _run(
         dist.destroy_process_group()
     summary = timing_summary(cfg, device, ranks.world_size, batches, peaks)
     if ranks.rank == 0:
-        (out_root / "timing.json").write_text(json.dumps(summary, indent=2))
+        # Last, once every rank's views are written: the config marks a complete run.
+        save_config_yaml(dataclasses.replace(cfg, model=model.config), out_root / "config.yaml")
+        atomic_write_json(out_root / "timing.json", summary)
+        replaced = final_dir.is_dir() and any(final_dir.iterdir())
+        replace_dir(out_root, final_dir)
+        if replaced:
+            logger.info("replaced the earlier run in %s (overwrite=true)", final_dir)
         logger.info(
             "%d views in %d scans: %.3f s per view (first batch excluded), peak memory %.2f GB (%s) -> %s",
             summary["views"],
@@ -488,7 +570,7 @@ def _run(
             summary["seconds_per_view"],
             summary["peak_memory_gb"],
             summary["peak_memory_kind"],
-            out_root,
+            final_dir,
         )
     return summary
 
