@@ -97,6 +97,10 @@ class LogConfig:
     best_mode: str = "min"
     progress: bool = True  # tqdm bar on rank 0
     error_vis_max: float = 20.0  # depth error drawn white in the error image (dataset units, mm)
+    # A new run (no --resume) into a run_dir that holds an earlier run (config.yaml or checkpoints) is an
+    # error unless this is true; then the earlier config.yaml, checkpoints/ and tb/ are moved to
+    # run_dir/.previous-run/ at the start and deleted once the new run has saved its first checkpoint.
+    overwrite: bool = False
 
 
 @dataclass
@@ -140,6 +144,37 @@ def dataset_config(cfg: DataConfig, split: str) -> tuple[str, MVSDataConfig]:
     ds_cfg = merge(config_class(**placeholders), fields, f"{prefix}.fields")
     check_required(ds_cfg, f"{prefix}.fields")
     return name, ds_cfg
+
+
+PREVIOUS_RUN = ".previous-run"  # where log.overwrite=true keeps the earlier run until the first checkpoint
+
+
+def earlier_run(run_dir: str | os.PathLike) -> list[str]:
+    """What in ``run_dir`` belongs to an earlier run: ``config.yaml`` and ``checkpoints/*.pt``."""
+    run_dir = Path(run_dir)
+    found = ["config.yaml"] if (run_dir / "config.yaml").is_file() else []
+    folder = run_dir / "checkpoints"
+    checkpoints = sorted(folder.glob("*.pt")) if folder.is_dir() else []
+    if checkpoints:
+        found.append(f"{len(checkpoints)} checkpoint(s) in checkpoints/")
+    return found
+
+
+def check_run_dir(log: LogConfig, resuming: bool = False) -> None:
+    """Refuse a new run into a ``log.run_dir`` that holds an earlier one, unless ``log.overwrite``.
+
+    Raises:
+        ConfigError: naming the folder, what is there, and the three ways on.
+    """
+    if resuming or log.run_dir == MISSING:
+        return
+    found = earlier_run(log.run_dir)
+    if found and not log.overwrite:
+        raise ConfigError(
+            f"log.run_dir={log.run_dir} already holds a run ({', '.join(found)}): continue it with "
+            f"--resume {log.run_dir}, choose another log.run_dir, or set log.overwrite=true to start over "
+            "(the earlier run is deleted once the new one has saved its first checkpoint)"
+        )
 
 
 def _choice(value: str, allowed: tuple[str, ...], key: str) -> None:
@@ -209,6 +244,7 @@ def check_run_config(cfg: RunConfig, resuming: bool = False) -> None:
 
         if not torch.cuda.is_available():
             raise ConfigError("train.device='cuda' but CUDA is not available (use auto or cpu)")
+    check_run_dir(log, resuming)
 
     # Weight files first: a wrong path must fail before any data is touched. A resumed run takes
     # every weight from its own checkpoint.

@@ -19,18 +19,40 @@ Exact resume: a checkpoint holds model, optimizer, scheduler, scaler, epoch, ste
 epoch, the best validation value, every rank's RNG states and the resolved config. ``--resume RUN_DIR``
 rebuilds everything from ``RUN_DIR/config.yaml``, skips the consumed part of the epoch's permutation
 (without loading it) and restores the RNGs, so the following steps are those of an uninterrupted run.
+
+Failure behaviour (see also :mod:`monomvsnet.atomic`):
+
+* Nothing is written to the run folder before the model is built and, on ``--resume``, the checkpoint
+  loaded into it: overrides that do not fit the checkpoint (``model.group_channels=...``) fail with
+  RUN_DIR untouched. ``config.yaml`` and every checkpoint are written atomically.
+* A new run into a folder that holds one (config.yaml or checkpoints) is refused unless
+  ``log.overwrite=true``: then the earlier run is moved to ``RUN_DIR/.previous-run/`` at the start and
+  deleted once the new run has saved its first checkpoint.
+* ``--resume`` takes the newest step checkpoint; an unreadable one (truncated, corrupt) is renamed to
+  ``*.pt.corrupt`` and the next older one is used, with a warning naming both.
+* SIGINT or SIGTERM lets the current step finish, saves a checkpoint and raises
+  :class:`TrainingInterrupted` (a KeyboardInterrupt: exit status 130 under the CLI) after a log line
+  naming the checkpoint; ``--resume`` continues exactly. A second signal aborts at once, without a
+  checkpoint. Under DDP the ranks agree on the stop every step (an all-reduce of the flag), so all of
+  them stop after the same step and save one checkpoint together.
+* A kill (SIGKILL, power loss) loses the steps since the last checkpoint; temporaries it leaves are
+  removed at the next start.
 """
 
 from __future__ import annotations
 
 import argparse
 import bisect
+import contextlib
 import logging
 import math
+import os
 import re
+import signal
+import threading
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from functools import partial
 from pathlib import Path
 
@@ -43,6 +65,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from .atomic import remove_dir, remove_stale_temporaries
 from .checkpoint import atomic_torch_save, read_checkpoint
 from .config_io import ConfigError, save_yaml, to_dict
 from .data.registry import DATASETS
@@ -60,11 +83,20 @@ from .distributed import (
     restore_rng_state,
     seed_process,
 )
+from .errors import CheckpointError, one_line
 from .losses import MonoMVSLoss
 from .metrics import mvs_metrics, mvs_visuals
 from .models.monomvsnet import MonoMVSNet
 from .models.weights import check_and_load_state_dict, load_torch_file
-from .run_config import RunConfig, check_run_config, dataset_config, load_run_config
+from .run_config import (
+    PREVIOUS_RUN,
+    RunConfig,
+    check_run_config,
+    check_run_dir,
+    dataset_config,
+    earlier_run,
+    load_run_config,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -95,6 +127,10 @@ def to_device(x, device: torch.device):
     if isinstance(x, (list, tuple)):
         return type(x)(to_device(v, device) for v in x)
     return x
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT/SIGTERM stopped the run after a checkpoint; the message names it and how to resume."""
 
 
 def _scalars(d: dict) -> dict[str, torch.Tensor]:
@@ -183,13 +219,13 @@ class Trainer:
         self._grads_checked = False
         self._tic, self._tic_step = time.perf_counter(), 0
         self.run_dir = Path(cfg.log.run_dir)
+        # The run folder is written from fit() on (after a resume's checkpoint has loaded), not here.
         self.writer = None
-        if dist.is_main:
-            (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-            save_yaml(cfg, self.run_dir / "config.yaml")
-            self.writer = SummaryWriter(str(self.run_dir / "tb"))
-            if t.random_backbones:
-                self.writer.add_text("warnings/random_backbones", RANDOM_BACKBONES_WARNING, 0)
+        self.resumed = False  # load_state_dict() was called
+        self._opened = False
+        self._previous: Path | None = None  # the earlier run, moved aside until our first checkpoint
+        self._stop_signal: int | None = None
+        self._saved_step: int | None = None
         self._seed()
 
     # ------------------------------------------------------------------ randomness
@@ -206,7 +242,135 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
     def fit(self) -> list[dict[str, float]]:
-        """Train until ``train.epochs`` (or ``train.max_steps``); returns this process's step records."""
+        """Train until ``train.epochs`` (or ``train.max_steps``); returns this process's step records.
+
+        Raises:
+            TrainingInterrupted: SIGINT/SIGTERM; a checkpoint of the last finished step was saved first.
+        """
+        if self.dist.is_main and not self._opened:
+            self.open_run_dir()
+        try:
+            with self._stop_on_signals():
+                self._fit()
+        except BaseException:
+            if self._previous is not None:
+                logger.warning(
+                    "this run saved no checkpoint: the earlier run it replaces is still in %s", self._previous
+                )
+            raise
+        return self.history
+
+    def open_run_dir(self) -> None:
+        """Rank 0, before the first step: stale temporaries out, the earlier run aside (log.overwrite),
+        then config.yaml (atomically) and the TensorBoard writer.
+
+        Raises:
+            ConfigError: a new run into a folder that holds one, without ``log.overwrite=true``.
+        """
+        self._opened = True
+        run, folder = self.run_dir, self.run_dir / "checkpoints"
+        remove_stale_temporaries(run)
+        remove_stale_temporaries(folder)
+        if not self.resumed:
+            check_run_dir(self.cfg.log)
+            if earlier_run(run) or (run / PREVIOUS_RUN).exists():
+                self._move_previous_run_aside()
+        folder.mkdir(parents=True, exist_ok=True)
+        save_yaml(self.cfg, run / "config.yaml")
+        self.writer = SummaryWriter(str(run / "tb"))
+        if self.cfg.train.random_backbones:
+            self.writer.add_text("warnings/random_backbones", RANDOM_BACKBONES_WARNING, 0)
+
+    def _move_previous_run_aside(self) -> None:
+        """log.overwrite=true: the earlier config.yaml, checkpoints/ and tb/ into RUN/.previous-run/."""
+        run = self.run_dir
+        previous = run / PREVIOUS_RUN
+        parts = ("config.yaml", "checkpoints", "tb")
+        if previous.exists():
+            if list_checkpoints(run) or (run / "checkpoints" / "best.pt").exists():
+                remove_dir(previous)  # what is in the run folder now is newer: keep that one
+            else:  # an overwrite run that died before its first checkpoint: the real run is the aside one
+                for name in parts:
+                    remove_dir(run / name)
+                self._previous = previous
+                return
+        previous.mkdir(parents=True)
+        for name in parts:
+            if (run / name).exists():
+                os.replace(run / name, previous / name)
+        self._previous = previous
+        logger.warning(
+            "log.overwrite=true: moved the earlier run in %s (config.yaml, checkpoints/, tb/) to %s; it is "
+            "deleted once this run has saved its first checkpoint",
+            run,
+            previous,
+        )
+
+    @contextlib.contextmanager
+    def _stop_on_signals(self) -> Iterator[None]:
+        """SIGINT/SIGTERM request a stop at the next step boundary (main thread only; else a no-op)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+        def request_stop(signum, frame) -> None:
+            if self._stop_signal is not None:  # the second one: stop now, without a checkpoint
+                raise KeyboardInterrupt(f"{signal.Signals(signum).name} received twice")
+            self._stop_signal = signum
+            logger.warning(
+                "%s received: stopping after this step with a checkpoint (send it again to stop at once, "
+                "without one)",
+                signal.Signals(signum).name,
+            )
+
+        for s in previous:
+            signal.signal(s, request_stop)
+        try:
+            yield
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+    def _stop_requested(self) -> bool:
+        """Whether any rank got SIGINT/SIGTERM (a collective call under DDP, made after every step)."""
+        flag = self._stop_signal is not None
+        if self.dist.enabled:
+            t = torch.tensor([int(flag)], dtype=torch.int32, device=self.device)
+            tdist.all_reduce(t, op=tdist.ReduceOp.MAX)
+            flag = bool(t.item())
+        return flag
+
+    def _interrupt(self, improved: bool = False) -> None:
+        """Save a checkpoint of the last finished step (unless just saved) and raise TrainingInterrupted."""
+        path = self.run_dir / "checkpoints" / f"step_{self.step:08d}.pt"
+        if self._saved_step != self.step:
+            path = self.save_checkpoint(improved)
+        name = signal.Signals(self._stop_signal).name if self._stop_signal else "a signal on another rank"
+        message = (
+            f"stopped by {name} after step {self.step}: saved {path}; continue with: "
+            f"python train.py --resume {self.run_dir}"
+        )
+        logger.warning("%s", message)
+        raise TrainingInterrupted(message)
+
+    def _batches(self) -> Iterator[dict]:
+        """The train loader's batches; a loader failure after a stop request (DataLoader workers ended by
+        the same Ctrl-C) ends the epoch's iteration instead of failing the run."""
+        it = iter(self.train_loader)
+        while True:
+            try:
+                batch = next(it)
+            except StopIteration:
+                return
+            except Exception:
+                if self._stop_signal is None or self.dist.enabled:
+                    raise
+                logger.warning("the data loader stopped after the stop request; saving the last step")
+                self._interrupt()
+            yield batch
+
+    def _fit(self) -> None:
         t = self.cfg.train
         max_steps = t.max_steps if t.max_steps is not None else math.inf
         trained, total = sum(p.numel() for p in self.params), sum(p.numel() for p in self.model.parameters())
@@ -220,7 +384,6 @@ class Trainer:
             self._run_epoch(max_steps)
         if self.writer is not None:
             self.writer.flush()
-        return self.history
 
     def _run_epoch(self, max_steps: float) -> None:
         cfg, bs = self.cfg, self.cfg.train.batch_size
@@ -237,7 +400,7 @@ class Trainer:
 
     def _run_steps(self, bar: tqdm, max_steps: float) -> None:
         cfg = self.cfg
-        for batch in self.train_loader:
+        for batch in self._batches():
             record = self.train_step(batch)
             bar.update(1)
             bar.set_postfix(loss=f"{record['total']:.4f}", lr=f"{record['lr']:.2e}")
@@ -250,6 +413,8 @@ class Trainer:
             every = cfg.log.checkpoint_every
             if epoch_done or stop or (every and self.step % every == 0):
                 self.save_checkpoint(improved)
+            if self._stop_requested():  # SIGINT/SIGTERM on any rank
+                self._interrupt(improved)
             if epoch_done or stop:
                 break
 
@@ -430,6 +595,7 @@ class Trainer:
             self.scaler.load_state_dict(state["scaler"])
         self.epoch, self.step, self.step_in_epoch = state["epoch"], state["step"], state["step_in_epoch"]
         self.best = state["best"]
+        self.resumed = True
         if state["world_size"] == self.dist.world_size:
             restore_rng_state(state["rng"][self.dist.rank], self._generators(), self.device)
         else:
@@ -441,17 +607,27 @@ class Trainer:
         logger.info("resumed from %s at epoch %d, step %d", source, self.epoch, self.step)
 
     def save_checkpoint(self, best: bool = False) -> Path:
-        """Write ``checkpoints/step_{step:08d}.pt`` (and ``best.pt``) on rank 0; keep the last N."""
+        """Write ``checkpoints/step_{step:08d}.pt`` (and ``best.pt``) on rank 0, atomically; keep the last N.
+
+        The first one of a ``log.overwrite=true`` run deletes the earlier run it replaces.
+        """
         state = self.state_dict()
         folder = self.run_dir / "checkpoints"
         path = folder / f"step_{self.step:08d}.pt"
         if self.dist.is_main:
+            if not self._opened:
+                self.open_run_dir()
             atomic_torch_save(state, path)
             if best:
                 atomic_torch_save(state, folder / "best.pt")
             for old in list_checkpoints(self.run_dir)[: -self.cfg.log.keep_last]:
                 old.unlink()
             logger.info("saved %s%s", path, " (best)" if best else "")
+            if self._previous is not None:
+                remove_dir(self._previous)
+                logger.info("deleted the earlier run %s (replaced by this one)", self._previous)
+                self._previous = None
+        self._saved_step = self.step
         return path
 
     def close(self) -> None:
@@ -512,7 +688,15 @@ def build_model(cfg: RunConfig, resuming: bool = False) -> MonoMVSNet:
 def build_trainer(
     cfg: RunConfig, checkpoint: str | Path | None = None, dist: DistInfo | None = None
 ) -> Trainer:
-    """Process group, datasets, model, loss and :class:`Trainer`; resumed from ``checkpoint`` if given."""
+    """Process group, datasets, model, loss and :class:`Trainer`; resumed from ``checkpoint`` if given.
+
+    Nothing is written: with ``checkpoint``, the model of ``cfg`` (the run's config.yaml with the
+    overrides) has loaded the checkpoint when this returns, so a mismatch fails with the run untouched.
+    An unreadable ``checkpoint`` falls back to the next older one (:func:`read_resume_checkpoint`).
+
+    Raises:
+        CheckpointError: no readable checkpoint, or one that does not fit the configured model.
+    """
     dist = dist or init_distributed(cfg.train.device)
     train_set, val_set = build_datasets(cfg)
     model = build_model(cfg, resuming=checkpoint is not None)
@@ -520,8 +704,68 @@ def build_trainer(
     visuals = partial(mvs_visuals, error_max=cfg.log.error_vis_max)
     trainer = Trainer(cfg, model, loss, train_set, val_set, mvs_metrics, visuals, MODEL_INPUTS, dist)
     if checkpoint is not None:
-        trainer.load_state_dict(load_torch_file(checkpoint), str(checkpoint))
+        state, used, damaged = read_resume_checkpoint(checkpoint)
+        try:
+            trainer.load_state_dict(state, str(used))
+        except CheckpointError as exc:
+            raise CheckpointError(
+                f"--resume: {one_line(exc)}; the overrides given with --resume must keep the architecture "
+                "of the checkpoint's model (RUN_DIR/config.yaml is unchanged)"
+            ) from None
+        except (ValueError, KeyError, RuntimeError, TypeError) as exc:  # optimizer / scheduler state
+            raise CheckpointError(
+                f"--resume: {used} cannot be continued with this configuration ({one_line(exc)}); "
+                "RUN_DIR/config.yaml is unchanged"
+            ) from None
+        if dist.is_main:
+            for bad in damaged:  # out of the way of list_checkpoints, kept for inspection
+                os.replace(bad, bad.with_name(bad.name + ".corrupt"))
     return trainer
+
+
+TRAINING_STATE_KEYS = ("model", "optimizer", "scheduler", "scaler", "epoch", "step", "step_in_epoch", "rng")
+
+
+def read_resume_checkpoint(checkpoint: str | Path) -> tuple[dict, Path, list[Path]]:
+    """The training state of ``checkpoint``, or, if it is unreadable, of the newest older readable one.
+
+    A file that torch cannot read (truncated, corrupt) or that lacks a training state is skipped with a
+    warning naming it and the checkpoint used instead. Only ``checkpoints/step_*.pt`` of the same run
+    folder older than ``checkpoint`` are tried.
+
+    Returns:
+        (state, the file it came from, the unreadable newer files).
+
+    Raises:
+        CheckpointError: no readable checkpoint, listing every file tried and why.
+    """
+    checkpoint = Path(checkpoint)
+    candidates = [checkpoint]
+    match = _CHECKPOINT.match(checkpoint.name)
+    if match and checkpoint.parent.name == "checkpoints":
+        step = int(match.group(1))
+        older = [p for p in list_checkpoints(checkpoint.parent.parent) if int(p.stem.split("_")[1]) < step]
+        candidates += older[::-1]
+    problems: list[tuple[Path, str]] = []
+    for path in candidates:
+        try:
+            state = load_torch_file(path)
+            missing = [k for k in TRAINING_STATE_KEYS if not isinstance(state, dict) or k not in state]
+            if missing:
+                raise CheckpointError(f"{path}: not a training checkpoint (no {', '.join(missing)})")
+        except (CheckpointError, FileNotFoundError) as exc:
+            problems.append((path, one_line(exc)))
+            continue
+        for bad, why in problems:
+            logger.warning(
+                "checkpoint %s is unreadable (%s): resuming from %s instead; the damaged file is renamed to "
+                "%s.corrupt",
+                *(bad, why, path, bad.name),
+            )
+        return state, path, [bad for bad, _ in problems]
+    raise CheckpointError(
+        "no readable checkpoint to resume from: " + "; ".join(f"{p} ({why})" for p, why in problems)
+    )
 
 
 def prepare(argv: Sequence[str] | None = None) -> tuple[RunConfig, Path | None]:
