@@ -45,7 +45,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .atomic import atomic_copy, atomic_write_text
+from .atomic import (
+    atomic_copy,
+    atomic_write_text,
+    recover_interrupted_swap,
+    remove_dir,
+    replace_dir,
+    staging_dir_for,
+)
 from .data.io import imwrite_atomic, write_cam_file, write_pair_file
 from .errors import UserError
 
@@ -91,6 +98,8 @@ class ConvertConfig:
         min_view_points: below this many observed points a view falls back to all points in front of it.
         num_sources: source views kept per reference in pair.txt.
         theta0, sigma1, sigma2: MVSNet view-selection score parameters (degrees).
+        overwrite: replace a non-empty output folder (as a whole, once the conversion has succeeded);
+            without it such a folder is an error.
     """
 
     num_depth: int = 192
@@ -107,6 +116,7 @@ class ConvertConfig:
     theta0: float = 5.0
     sigma1: float = 1.0
     sigma2: float = 10.0
+    overwrite: bool = False
 
     def __post_init__(self) -> None:
         lo, hi = self.depth_percentiles
@@ -442,19 +452,47 @@ def convert_model(
     Returns:
         Summary dict: num_views, num_points, depth_ranges [V][2], pairs, images (bool), undistorted (bool).
 
+    The scene is written into the sibling folder ``.{out name}.incomplete`` and moved to ``out_dir``
+    when it is complete, so ``out_dir`` never holds half a scene or a mix of two; a non-empty
+    ``out_dir`` is refused unless ``cfg.overwrite`` (then replaced as a whole after success).
+
     Raises:
         ColmapError: with what to do (missing/broken model, distorted model without images, fewer than 2
-            registered images, images that do not match the model).
+            registered images, images that do not match the model, a non-empty ``out_dir``).
     """
     cfg = cfg or ConvertConfig()
+    out_dir = Path(out_dir)
+    recover_interrupted_swap(out_dir)
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not cfg.overwrite:
+        raise ColmapError(
+            f"output folder {out_dir} is not empty (an earlier scene?): pass --overwrite to replace it (as a "
+            "whole, once the conversion has succeeded), or choose another folder"
+        )
     given = Path(model_dir)
     model_dir = find_model_dir(given)
     if image_dir is None and model_dir != given and (given / "images").is_dir():
         image_dir = given / "images"
         logger.info("using the workspace images in %s", image_dir)
     image_dir = None if image_dir is None else Path(image_dir)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    staging = staging_dir_for(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    if staging.exists():
+        remove_dir(staging)
+        logger.warning("removed %s, the unfinished output of an interrupted conversion", staging)
+    staging.mkdir()
+    try:
+        summary = _convert(model_dir, staging, image_dir, cfg, max_image_size)
+        replace_dir(staging, out_dir)
+    except BaseException:
+        remove_dir(staging)
+        raise
+    return summary
+
+
+def _convert(
+    model_dir: Path, out_dir: Path, image_dir: Path | None, cfg: ConvertConfig, max_image_size: int | None
+) -> dict:
+    """convert_model's work, into the (empty) folder ``out_dir``."""
     rec = read_reconstruction(model_dir)
     bad = distorted_cameras(rec)
     if not bad or image_dir is None:

@@ -26,7 +26,13 @@ Outputs under OUT_DIR::
     scene/                             MVSNet scene: images/, cams/, pair.txt, image_names.txt
     depth/                             inference output (depth/scene/{depth_est,confidence,cams,images})
     points.ply                         the fused point cloud
-    summary.json                       what was registered, counts and timings
+    summary.json                       what was registered, counts and timings (written last)
+
+An OUT_DIR holding outputs of an earlier run is refused unless ``--overwrite``. With it, the earlier
+outputs are moved to ``OUT_DIR/.previous-run/`` at the start and deleted only when the new run has
+succeeded; a run that fails puts them back (its own partial outputs are deleted), and after a kill the
+next start does the same (or, if the killed run had finished, deletes the moved-aside copy). Other files
+in OUT_DIR are left alone. Every file is written atomically (:mod:`monomvsnet.atomic`).
 """
 
 from __future__ import annotations
@@ -35,13 +41,13 @@ import argparse
 import json
 import logging
 import os
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
 
+from .atomic import atomic_write_json, remove_dir, remove_stale_temporaries
 from .colmap import ColmapError, ConvertConfig, convert_model, import_pycolmap, undistort_model
 from .config_io import ConfigError
 from .data.io import MVSFormatError
@@ -56,6 +62,7 @@ NUM_STEPS = 8
 _STAGE_DIRS = ("sfm", "dense", "scene", "depth")
 _STAGE_FILES = ("points.ply", "summary.json")
 SCENE = "scene"  # the scene folder name, which inference and fusion use as the scan name
+PREVIOUS_RUN = ".previous-run"  # --overwrite keeps the earlier outputs here until the new run succeeded
 
 
 class ReconstructError(UserError, RuntimeError):
@@ -239,17 +246,52 @@ def run_sfm(image_dir: Path, names: list[str], sfm_dir: Path, cfg: ReconstructCo
     }
 
 
-def _prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
+def _restore_previous(out_dir: Path) -> None:
+    """Put back the outputs that an ``--overwrite`` run moved aside, if it did not succeed.
+
+    ``summary.json`` is written last: if it is there, the replacing run had finished and only the deletion
+    of the aside copy was cut short. Otherwise the run's partial outputs are deleted and the earlier
+    ones moved back.
+    """
+    previous = out_dir / PREVIOUS_RUN
+    if not previous.is_dir():
+        return
+    if (out_dir / "summary.json").is_file():
+        remove_dir(previous)
+        return
+    for name in _STAGE_DIRS + _STAGE_FILES:
+        remove_dir(out_dir / name)
+    for entry in previous.iterdir():
+        os.replace(entry, out_dir / entry.name)
+    previous.rmdir()
+    logger.warning(
+        "%s: the earlier outputs are back in place (the run that was to replace them failed)", out_dir
+    )
+
+
+def _prepare_out_dir(out_dir: Path, overwrite: bool) -> Path | None:
+    """Refuse earlier outputs without ``overwrite``; with it, move them to ``OUT_DIR/.previous-run/``.
+
+    Returns:
+        the folder holding the earlier outputs, or None if there were none.
+    """
+    _restore_previous(out_dir)  # what a killed run left
     existing = [n for n in _STAGE_DIRS + _STAGE_FILES if (out_dir / n).exists()]
     if existing and not overwrite:
         raise ReconstructError(
             f"{out_dir} already holds outputs of an earlier run ({', '.join(existing)}): "
             "choose another folder or pass --overwrite"
         )
-    for name in existing:
-        path = out_dir / name
-        shutil.rmtree(path) if path.is_dir() else path.unlink()
     out_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(out_dir)
+    if not existing:
+        return None
+    previous = out_dir / PREVIOUS_RUN
+    previous.mkdir()
+    for name in existing:
+        os.replace(out_dir / name, previous / name)
+    logger.info("--overwrite: the earlier outputs wait in %s until this run has succeeded", previous)
+    return previous
 
 
 def _yaml_string(value: str | os.PathLike) -> str:
@@ -307,6 +349,8 @@ def reconstruct(image_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: R
         The summary also written to ``OUT_DIR/summary.json``: images, registered / not_registered names,
         num_sparse_points, num_views, depth_ranges, ply and num_points (with until="ply"), step seconds.
 
+    With ``cfg.overwrite`` the earlier outputs are replaced only if this run succeeds (module docstring).
+
     Raises:
         ReconstructError, ColmapError: with what went wrong and what to try.
     """
@@ -317,7 +361,20 @@ def reconstruct(image_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: R
         )
     with _Step(1, f"checking the images in {image_dir}"):
         names = list_images(image_dir)
-    _prepare_out_dir(out_dir, cfg.overwrite)
+    previous = _prepare_out_dir(out_dir, cfg.overwrite)
+    try:
+        summary = _run_steps(image_dir, out_dir, names, cfg)
+    except BaseException:
+        if previous is not None:
+            _restore_previous(out_dir)
+        raise
+    if previous is not None:
+        remove_dir(previous)
+    return summary
+
+
+def _run_steps(image_dir: Path, out_dir: Path, names: list[str], cfg: ReconstructConfig) -> dict:
+    """Steps 2-8 of the module docstring into ``out_dir``; ``summary.json`` last."""
     summary: dict = {"images": len(names), "config": asdict(cfg)}
 
     model_dir, sfm = run_sfm(image_dir, names, out_dir / "sfm", cfg)
@@ -351,7 +408,7 @@ def reconstruct(image_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: R
         summary["ply"] = str(fused.ply) if fused.ply is not None else None
         if fused.ply is None:
             logger.warning("no point passed the fusion's consistency checks: no PLY written")
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    atomic_write_json(out_dir / "summary.json", summary, default=str)
     return summary
 
 

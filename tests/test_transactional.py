@@ -1,0 +1,533 @@
+"""Runs are transactional: no run destroys or mixes results (monomvsnet.atomic and its users).
+
+Kills (SIGKILL) land at seeded random moments of real subprocess runs of train.py, test.py and fusion.py;
+after a rerun or --resume the outputs must equal an uninterrupted run's, and no temporary may be left.
+Everything is CPU-sized: 64x64 scenes, 3 views, random backbones (training without Depth Anything V2,
+so that a checkpoint is 19 MB), one torch thread.
+"""
+
+import logging
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from conftest import cpu_run_overrides
+
+from monomvsnet.atomic import is_temporary, json_text, remove_stale_temporaries, staging_dir_for
+from monomvsnet.colmap import ColmapError, ConvertConfig, convert_model
+from monomvsnet.config_io import ConfigError
+from monomvsnet.data.synthetic import render_scene
+from monomvsnet.errors import CheckpointError
+from monomvsnet.fusion import load_fusion_config, run_fusion
+from monomvsnet.inference import load_inference_config, run_inference
+from monomvsnet.models.weights import load_torch_file
+from monomvsnet.reconstruct import ReconstructConfig, ReconstructError, reconstruct
+from monomvsnet.trainer import list_checkpoints, prepare
+from monomvsnet.trainer import main as train_main
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+# No Depth Anything V2 (and so no RC loss): 19 MB checkpoints instead of 134 MB.
+LIGHT = [
+    "model.use_mono_feature=false",
+    "model.mono_sampling=false",
+    "model.return_mono_depth=false",
+    "loss.use_rc=false",
+]
+STEPS = 6  # 4 steps per epoch (validation and best.pt at step 4), stop at 6
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` by relative path (hidden ones included)."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def temporaries(folder: Path) -> list[Path]:
+    return [p for p in folder.rglob("*") if is_temporary(p.name)]
+
+
+def wait_for(condition, proc: subprocess.Popen, timeout: float = 180.0) -> None:
+    def reached() -> bool:
+        try:
+            return condition()
+        except OSError:  # a folder that the run is changing at this moment
+            return False
+
+    start = time.monotonic()
+    while not reached():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"the run ended (status {proc.returncode}) before the kill point:\n{err[-3000:]}")
+        if time.monotonic() - start > timeout:
+            proc.kill()
+            pytest.fail("timed out waiting for the run to reach the kill point")
+        time.sleep(0.02)
+
+
+# ---------------------------------------------------------------------------------------------- writers
+
+
+def test_writers_keep_the_old_file_when_the_disk_is_full(tmp_path):
+    """A write that fails part-way (here: RLIMIT_FSIZE, as a full disk) leaves the earlier file byte for
+    byte and no temporary, for PFM, JPEG/PNG, cam and pair files, YAML and JSON."""
+    script = f"""
+import resource, sys, numpy as np
+from pathlib import Path
+from monomvsnet.config import ModelConfig
+from monomvsnet.config_io import save_yaml
+from monomvsnet.data.io import write_cam_file, write_image, write_pair_file, write_pfm
+from monomvsnet.atomic import atomic_write_json
+d = Path({str(tmp_path)!r})
+rng = np.random.default_rng(0)
+def writers(k):
+    yield "a.pfm", lambda p: write_pfm(p, rng.random((64, 64)).astype(np.float32) + k)
+    yield "a.jpg", lambda p: write_image(p, rng.integers(0, 255, (64, 64, 3), dtype=np.uint8))
+    yield "a.png", lambda p: write_image(p, rng.integers(0, 255, (64, 64, 3), dtype=np.uint8))
+    yield "a_cam.txt", lambda p: write_cam_file(p, np.eye(4) * (k + 1), np.eye(3), 1.0 + k, 0.5, 192, 99.0)
+    yield "pair.txt", lambda p: write_pair_file(p, [(v, list(range(20))) for v in range(20 + k)])
+    yield "config.yaml", lambda p: save_yaml(ModelConfig(ndepths=(8 + k, 8, 4, 4)), p)
+    yield "timing.json", lambda p: atomic_write_json(p, {{"x": list(range(100 + k))}})
+for name, write in writers(0):
+    write(d / name)
+if sys.argv[1] == "good":
+    raise SystemExit(0)
+resource.setrlimit(resource.RLIMIT_FSIZE, (64, resource.RLIM_INFINITY))
+for name, write in writers(1):
+    try:
+        write(d / name)
+    except OSError:
+        continue
+    raise SystemExit(f"{{name}}: no error although the file cannot be written")
+"""
+    # The earlier files, written without a limit, are the expectation.
+    cmd = [sys.executable, "-c", script]
+    proc = subprocess.run([*cmd, "good"], env=ENV, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    before = snapshot(tmp_path)
+    assert len(before) == 7 and not temporaries(tmp_path)
+    # The same files again, then new contents under a 64-byte file size limit: every new write must fail.
+    proc = subprocess.run([*cmd, "full"], env=ENV, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert snapshot(tmp_path) == before
+    assert not temporaries(tmp_path)
+
+
+def test_json_outputs_are_strict_json_and_stale_temporaries_are_recognised(tmp_path):
+    """NaN and inf are written as null (valid JSON for any parser), and only the helper's temporaries are
+    removed by remove_stale_temporaries (not other hidden files or look-alikes)."""
+    text = json_text({"a": float("nan"), "b": [1.0, float("inf")], "c": np.float32(2.5), "d": np.int64(3)})
+    assert text == '{\n  "a": null,\n  "b": [\n    1.0,\n    null\n  ],\n  "c": 2.5,\n  "d": 3\n}\n'
+    stale = [tmp_path / ".points.ply.ab12_xyz.tmp", tmp_path / "sub" / ".00000000.png.k2j4x_9a.tmp.png"]
+    keep = [
+        tmp_path / ".gitignore",
+        tmp_path / "notes.tmp",
+        tmp_path / ".x.toolongname.tmp",
+        tmp_path / "a.ply",
+    ]
+    for p in stale + keep:
+        p.parent.mkdir(exist_ok=True)
+        p.write_text("x")
+    assert remove_stale_temporaries(tmp_path) == [stale[0]]
+    assert remove_stale_temporaries(tmp_path, recursive=True) == [stale[1]]
+    assert all(p.exists() for p in keep)
+
+
+# ---------------------------------------------------------------------------------------------- training
+
+
+@pytest.fixture(scope="module")
+def train_scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train_scene")
+    render_scene(root, seed=0, num_views=4, width=64, height=64, layouts=("dtu_training",), lights=1)
+    return root / "dtu_training"
+
+
+def train_argv(scene: Path, run_dir: Path, *extra: str) -> list[str]:
+    return cpu_run_overrides(
+        scene, run_dir, "train.epochs=2", f"train.max_steps={STEPS}", "log.checkpoint_every=1", *LIGHT, *extra
+    )
+
+
+@pytest.fixture(scope="module")
+def reference_run(train_scene, tmp_path_factory):
+    """An uninterrupted run of STEPS steps (in this process)."""
+    run_dir = tmp_path_factory.mktemp("reference") / "run"
+    trainer = train_main(train_argv(train_scene, run_dir))
+    return run_dir, trainer.history
+
+
+def assert_same_final_state(run_dir: Path, reference: Path) -> None:
+    ours, ref = (load_torch_file(list_checkpoints(d)[-1]) for d in (run_dir, reference))
+    assert (ours["step"], ours["epoch"], ours["step_in_epoch"]) == (
+        ref["step"],
+        ref["epoch"],
+        ref["step_in_epoch"],
+    )
+    for key, value in ref["model"].items():
+        torch.testing.assert_close(ours["model"][key], value, rtol=0, atol=0, msg=key)
+    for k, state in ref["optimizer"]["state"].items():
+        for name, value in state.items():
+            torch.testing.assert_close(ours["optimizer"]["state"][k][name], value, rtol=0, atol=0)
+    assert ours["rng"][0]["generators"]["loss"].equal(ref["rng"][0]["generators"]["loss"])
+    assert ours["best"] == ref["best"]
+
+
+def start_training(scene: Path, run_dir: Path) -> subprocess.Popen:
+    cmd = [sys.executable, "train.py", *train_argv(scene, run_dir)]
+    return subprocess.Popen(cmd, cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_kill9_during_training_then_resume_equals_the_uninterrupted_run(train_scene, reference_run, tmp_path):
+    """SIGKILL at a seeded random moment (after a random checkpoint, possibly in the middle of writing the
+    next one) loses at most the steps since the last checkpoint: every checkpoint left is readable, and
+    --resume ends with the weights, optimizer and RNG state of the uninterrupted run; the temporary of a
+    checkpoint write cut by a kill is removed."""
+    rng = random.Random(20240611)
+    run_dir = tmp_path / "run"
+    step = rng.randint(1, STEPS - 2)  # kill after the checkpoint of this step ...
+    proc = start_training(train_scene, run_dir)
+    wait_for(lambda: any(p.name >= f"step_{step:08d}.pt" for p in list_checkpoints(run_dir)), proc)
+    time.sleep(rng.uniform(0.0, 0.25))  # ... and a random part of a step (or checkpoint write) later
+    proc.kill()
+    proc.communicate()
+    assert proc.returncode == -signal.SIGKILL
+    for path in list_checkpoints(run_dir):
+        load_torch_file(path)  # complete, never truncated
+    # What a kill in the middle of a checkpoint write leaves (whether or not this one hit a write).
+    (run_dir / "checkpoints" / ".step_00000003.pt.k2j4x_9a.tmp").write_bytes(b"half a checkpoint")
+    train_main(["--resume", str(run_dir)])
+    assert_same_final_state(run_dir, reference_run[0])
+    assert not temporaries(run_dir)
+
+
+def test_sigint_saves_a_checkpoint_and_resume_continues_exactly(train_scene, reference_run, tmp_path):
+    """SIGINT finishes the current step, saves its checkpoint, logs where (and how to resume) and exits
+    non-zero; --resume then gives the uninterrupted run's result."""
+    run_dir = tmp_path / "run"
+    proc = start_training(train_scene, run_dir)
+    wait_for(lambda: len(list_checkpoints(run_dir)) > 0, proc)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=180)
+    # 130 under the CLI error contract (run_cli: "interrupted"); a bare uncaught KeyboardInterrupt gives 1.
+    assert proc.returncode != 0, err[-3000:]
+    line = next(line for line in err.splitlines() if "stopped by SIGINT after step" in line)
+    step = int(line.split("after step ")[1].split(":")[0])
+    saved = run_dir / "checkpoints" / f"step_{step:08d}.pt"
+    assert str(saved) in line and f"--resume {run_dir}" in line
+    assert load_torch_file(saved)["step"] == step == load_torch_file(list_checkpoints(run_dir)[-1])["step"]
+    resumed = train_main(["--resume", str(run_dir)])
+    assert resumed.history == reference_run[1][step:]
+    assert_same_final_state(run_dir, reference_run[0])
+
+
+def test_truncated_latest_checkpoint_falls_back_with_a_warning(reference_run, tmp_path, caplog):
+    """A truncated newest checkpoint: --resume warns naming it and the older one it uses instead, keeps the
+    damaged file as *.corrupt, and still reaches the uninterrupted run's final state."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run[0], run_dir)
+    latest = list_checkpoints(run_dir)[-1]
+    latest.write_bytes(latest.read_bytes()[: latest.stat().st_size // 2])
+    with caplog.at_level(logging.WARNING, logger="monomvsnet.trainer"):
+        resumed = train_main(["--resume", str(run_dir)])
+    previous = run_dir / "checkpoints" / f"step_{STEPS - 1:08d}.pt"
+    assert f"{latest} is unreadable" in caplog.text and f"resuming from {previous}" in caplog.text
+    assert (latest.parent / (latest.name + ".corrupt")).is_file()
+    assert [r["step"] for r in resumed.history] == [STEPS]
+    assert resumed.history == reference_run[1][-1:]
+    assert_same_final_state(run_dir, reference_run[0])
+
+
+def test_resume_with_a_mismatching_override_changes_nothing(reference_run, tmp_path):
+    """--resume RUN model.group_channels=[4,4,4,4] fails on the checkpoint, before anything is written:
+    config.yaml and the checkpoints are byte-identical, and a later plain --resume works."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run[0], run_dir)
+    before = snapshot(run_dir)
+    with pytest.raises(CheckpointError, match=r"(?s)shape mismatches.*must keep the architecture"):
+        train_main(["--resume", str(run_dir), "model.group_channels=[4,4,4,4]"])
+    assert snapshot(run_dir) == before
+    resumed = train_main(["--resume", str(run_dir), f"train.max_steps={STEPS + 1}"])
+    assert [r["step"] for r in resumed.history] == [STEPS + 1]
+
+
+def test_new_run_into_an_earlier_run_needs_overwrite(train_scene, reference_run, tmp_path, monkeypatch):
+    """A new run into a folder with checkpoints is refused naming log.overwrite=true. With it, a run that
+    fails before its first checkpoint leaves the earlier run's files (moved to .previous-run/); one that
+    succeeds deletes them and leaves only its own checkpoints."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run[0], run_dir)
+    before = snapshot(run_dir)
+    with pytest.raises(ConfigError, match=r"already holds a run.*--resume.*log.overwrite=true"):
+        prepare(train_argv(train_scene, run_dir))
+    assert snapshot(run_dir) == before
+
+    def broken_step(self, batch):
+        raise RuntimeError("simulated failure in the first step")
+
+    with monkeypatch.context() as m:
+        m.setattr("monomvsnet.trainer.Trainer.train_step", broken_step)
+        with pytest.raises(RuntimeError, match="simulated"):
+            train_main(train_argv(train_scene, run_dir, "log.overwrite=true"))
+    old = {k: v for k, v in before.items() if k.startswith("checkpoints/")}
+    assert {k: v for k, v in snapshot(run_dir / ".previous-run").items() if k in old} == old
+
+    train_main(train_argv(train_scene, run_dir, "log.overwrite=true", "train.max_steps=2"))
+    assert not (run_dir / ".previous-run").exists()
+    assert [p.name for p in list_checkpoints(run_dir)] == ["step_00000001.pt", "step_00000002.pt"]
+    assert len(list((run_dir / "tb").iterdir())) == 1
+
+
+# ---------------------------------------------------------------------------------------------- test.py
+
+
+@pytest.fixture(scope="module")
+def infer_scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("infer_scene")
+    render_scene(root, seed=0, num_views=3, width=64, height=64, layouts=("generic",))
+    return root / "generic"
+
+
+def infer_overrides(scene: Path, out: Path, *extra: str) -> list[str]:
+    base = ["random_weights=true", "num_workers=0", "num_threads=1", "dataset.num_views=3"]
+    return [f"dataset.root={scene}", f"output_dir={out}", *base, *extra]
+
+
+def run_test_py(scene: Path, out: Path, *extra: str, wait: bool = True):
+    cmd = [
+        sys.executable,
+        "test.py",
+        "--config",
+        "configs/generic_test.yaml",
+        *infer_overrides(scene, out, *extra),
+    ]
+    if wait:
+        return subprocess.run(cmd, cwd=REPO, env=ENV, capture_output=True, text=True, timeout=300)
+    return subprocess.Popen(cmd, cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def view_files(out: Path) -> dict[str, bytes]:
+    """The per-view outputs (config.yaml and timing.json name the run and its times)."""
+    return {k: v for k, v in snapshot(out).items() if k not in ("config.yaml", "timing.json")}
+
+
+@pytest.fixture(scope="module")
+def infer_reference(infer_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("infer_reference") / "out"
+    run_inference(
+        *load_inference_config(REPO / "configs" / "generic_test.yaml", infer_overrides(infer_scene, out))
+    )
+    return out
+
+
+def earlier_output(reference: Path, out: Path) -> dict[str, bytes]:
+    """A copy of the reference run plus a stale view that the new run does not write."""
+    shutil.copytree(reference, out)
+    (out / "generic" / "depth_est" / "00000042.pfm").write_bytes(b"stale view of an earlier run")
+    return snapshot(out)
+
+
+def test_test_py_refuses_an_earlier_run_and_replaces_it_as_a_whole(infer_scene, infer_reference, tmp_path):
+    """test.py into a non-empty output_dir: exit 2 with a one-line error naming the folder and overwrite=true,
+    nothing changed. With overwrite=true the earlier run is replaced as a whole: its stale view is gone,
+    the new outputs equal a fresh run's, and no staging folder remains."""
+    out = tmp_path / "out"
+    before = earlier_output(infer_reference, out)
+    proc = run_test_py(infer_scene, out)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and lines[-1].startswith("error: ") and "Traceback" not in proc.stderr
+    assert str(out) in lines[-1] and "overwrite=true" in lines[-1]
+    assert snapshot(out) == before
+    run_inference(
+        *load_inference_config(
+            REPO / "configs" / "generic_test.yaml", infer_overrides(infer_scene, out, "overwrite=true")
+        )
+    )
+    assert view_files(out) == view_files(infer_reference)
+    assert (out / "config.yaml").is_file() and (out / "timing.json").is_file()
+    assert not staging_dir_for(out).exists() and not temporaries(tmp_path)
+
+
+def test_failing_test_py_run_with_overwrite_keeps_the_earlier_run(
+    infer_scene, infer_reference, tmp_path, monkeypatch
+):
+    """A run with overwrite=true that fails after writing some views leaves the earlier output_dir (and its
+    config.yaml) byte-identical and removes its staging folder."""
+    out = tmp_path / "out"
+    before = earlier_output(infer_reference, out)
+    import monomvsnet.inference as inference
+
+    real, calls = inference._infer_batch, []
+
+    def fail_second_batch(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("simulated failure after the first view")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(inference, "_infer_batch", fail_second_batch)
+    cfg = load_inference_config(
+        REPO / "configs" / "generic_test.yaml", infer_overrides(infer_scene, out, "overwrite=true")
+    )
+    with pytest.raises(RuntimeError, match="simulated"):
+        run_inference(*cfg)
+    assert len(calls) == 2
+    assert snapshot(out) == before
+    assert not staging_dir_for(out).exists()
+
+
+def test_kill9_of_test_py_then_rerun_gives_the_uninterrupted_outputs(infer_scene, infer_reference, tmp_path):
+    """SIGKILL of an overwrite=true run at a seeded random moment: the output_dir holds either the whole
+    earlier run or the whole new one, never a mix; the rerun removes the staging folder and writes
+    exactly the uninterrupted run's files."""
+    rng = random.Random(7)
+    out = tmp_path / "out"
+    before = earlier_output(infer_reference, out)
+    staging = staging_dir_for(out)
+    proc = run_test_py(infer_scene, out, "overwrite=true", wait=False)
+    wait_for(lambda: staging.is_dir() and any(staging.rglob("*.pfm")), proc)
+    time.sleep(rng.uniform(0.0, 1.0))
+    proc.kill()
+    proc.communicate()
+    now = snapshot(out)
+    assert now == before or view_files(out) == view_files(infer_reference)
+    run_inference(
+        *load_inference_config(
+            REPO / "configs" / "generic_test.yaml", infer_overrides(infer_scene, out, "overwrite=true")
+        )
+    )
+    assert view_files(out) == view_files(infer_reference)
+    assert not staging.exists() and not temporaries(tmp_path)
+
+
+# ---------------------------------------------------------------------------------------------- fusion
+
+
+@pytest.fixture(scope="module")
+def fusion_inputs(tmp_path_factory):
+    """The test.py layout of a 6-view 160x128 scene's GT depth (tests/test_fusion.write_inputs)."""
+    from test_fusion import write_inputs
+
+    root = tmp_path_factory.mktemp("fusion_scene")
+    render_scene(root / "scene", seed=0, num_views=6, width=160, height=128, layouts=("generic",))
+    write_inputs(root / "scene", root / "inputs", views=range(6))
+    return root / "inputs"
+
+
+@pytest.fixture(scope="module")
+def fusion_reference(fusion_inputs, tmp_path_factory):
+    out = tmp_path_factory.mktemp("fusion_reference") / "inputs"
+    shutil.copytree(fusion_inputs, out)
+    start = time.perf_counter()
+    (result,) = run_fusion(load_fusion_config(None, ["save_masks=true"], str(out)))
+    return out, result.ply.read_bytes(), time.perf_counter() - start
+
+
+def test_fusion_out_of_range_value_is_rejected_before_the_ply_is_touched(fusion_reference, tmp_path):
+    """fusion.py dynamic.conf=5: exit 2 with a one-line error naming the key; the earlier PLY stays byte for
+    byte (before, an impossible threshold fused no point and deleted it)."""
+    out = tmp_path / "inputs"
+    shutil.copytree(fusion_reference[0], out)
+    before = snapshot(out)
+    cmd = [sys.executable, "fusion.py", "--input", str(out), "dynamic.conf=5"]
+    proc = subprocess.run(cmd, cwd=REPO, env=ENV, capture_output=True, text=True, timeout=300)
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode == 2 and "error: " in last and "conf=5" in last and "Traceback" not in proc.stderr
+    assert snapshot(out) == before
+
+
+def test_kill9_of_fusion_then_rerun_gives_the_same_ply_and_no_temporaries(
+    fusion_inputs, fusion_reference, tmp_path
+):
+    """SIGKILL of fusion.py at a seeded random moment: the PLY is the earlier run's or the new one, complete
+    either way; the rerun writes the uninterrupted run's PLY and masks byte for byte and removes the
+    temporaries that a kill during a write leaves."""
+    rng = random.Random(11)
+    out = tmp_path / "inputs"
+    shutil.copytree(fusion_inputs, out)
+    (earlier,) = run_fusion(load_fusion_config(None, ["method=normal"], str(out)))
+    earlier_bytes = earlier.ply.read_bytes()
+    cmd = [sys.executable, "fusion.py", "--input", str(out), "save_masks=true", "device=cpu"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: (out / "scan1" / "mask").is_dir() and any((out / "scan1" / "mask").iterdir()), proc)
+    time.sleep(rng.uniform(0.0, fusion_reference[2]))
+    proc.kill()
+    proc.communicate()
+    assert earlier.ply.read_bytes() in (earlier_bytes, fusion_reference[1])
+    # What a kill in the middle of the PLY or a mask write leaves (whether or not this one hit a write).
+    (out / f".{earlier.ply.name}.k2j4x_9a.tmp").write_bytes(b"half a PLY")
+    (out / "scan1" / "mask" / ".00000000_geo.png.ab12cd34.tmp.png").write_bytes(b"half a PNG")
+    (result,) = run_fusion(load_fusion_config(None, ["save_masks=true"], str(out)))
+    assert result.ply.read_bytes() == fusion_reference[1]
+    assert snapshot(out / "scan1" / "mask") == snapshot(fusion_reference[0] / "scan1" / "mask")
+    assert not temporaries(out)
+
+
+# ---------------------------------------------------------------------------------------------- colmap
+
+
+def test_colmap2mvs_refuses_a_non_empty_folder_and_a_failed_overwrite_keeps_it(tmp_path):
+    """convert_model (monomvsnet-colmap2mvs) into a non-empty folder is refused naming --overwrite; with
+    overwrite, a conversion that fails (no model here) leaves the folder as it was and no staging folder."""
+    out = tmp_path / "scene"
+    (out / "cams").mkdir(parents=True)
+    (out / "cams" / "00000000_cam.txt").write_text("an earlier scene")
+    before = snapshot(out)
+    with pytest.raises(ColmapError, match=r"not empty.*--overwrite"):
+        convert_model(tmp_path / "no_model", out)
+    with pytest.raises(ColmapError):
+        convert_model(tmp_path / "no_model", out, cfg=ConvertConfig(overwrite=True))
+    assert snapshot(out) == before and not staging_dir_for(out).exists()
+
+
+def test_reconstruct_overwrite_that_fails_keeps_the_earlier_result(tmp_path, monkeypatch):
+    """monomvsnet-reconstruct --overwrite whose SfM fails: the earlier outputs (and other files in OUT) are
+    all still there, byte for byte, and the failed run's partial output is gone. A kill in the middle
+    (the earlier outputs moved aside, partial new ones in place) is repaired at the next start."""
+    images = tmp_path / "photos"
+    images.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(2):
+        cv2.imwrite(str(images / f"{k}.png"), rng.integers(0, 256, (32, 32, 3), dtype=np.uint8))
+    out = tmp_path / "out"
+    for name, text in (("scene/pair.txt", "old pairs"), ("points.ply", "old cloud"), ("summary.json", "{}")):
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_text(text)
+    (out / "notes.txt").write_text("the user's own file")
+    before = snapshot(out)
+
+    def failing_sfm(image_dir, names, sfm_dir, cfg):
+        sfm_dir.mkdir(parents=True)
+        (sfm_dir / "database.db").write_text("partial")
+        raise ReconstructError("simulated SfM failure")
+
+    monkeypatch.setattr("monomvsnet.reconstruct.run_sfm", failing_sfm)
+    with pytest.raises(ReconstructError, match="simulated"):
+        reconstruct(images, out, ReconstructConfig(until="sfm", overwrite=True))
+    assert snapshot(out) == before
+
+    # What a SIGKILL during an --overwrite run leaves: earlier outputs aside, partial new ones in place.
+    (out / ".previous-run").mkdir()
+    for name in ("scene", "points.ply", "summary.json"):
+        os.replace(out / name, out / ".previous-run" / name)
+    (out / "sfm").mkdir()
+    (out / "sfm" / "database.db").write_text("partial")
+    with pytest.raises(ReconstructError, match="--overwrite"):
+        reconstruct(images, out, ReconstructConfig(until="sfm"))
+    assert snapshot(out) == before
