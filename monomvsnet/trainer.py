@@ -32,9 +32,11 @@ Failure behaviour (see also :mod:`monomvsnet.atomic`):
   ``*.pt.corrupt`` and the next older one is used, with a warning naming both.
 * SIGINT or SIGTERM lets the current step finish, saves a checkpoint and raises
   :class:`TrainingInterrupted` (a KeyboardInterrupt: exit status 130 under the CLI) after a log line
-  naming the checkpoint; ``--resume`` continues exactly. A second signal aborts at once, without a
-  checkpoint. Under DDP the ranks agree on the stop every step (an all-reduce of the flag), so all of
-  them stop after the same step and save one checkpoint together.
+  naming the checkpoint; ``--resume`` continues exactly. A second signal (more than 2 s after the
+  first) aborts at once, without a checkpoint. Under DDP the ranks agree on the stop every step (an
+  all-reduce of the flag), so all of them stop after the same step and save one checkpoint together;
+  torchrun forwards SIGINT/SIGTERM to its workers and kills them if they take longer than its
+  shutdown timeout (30 s), so a checkpoint that takes longer to write is lost (the previous one stays).
 * A kill (SIGKILL, power loss) loses the steps since the last checkpoint; temporaries it leaves are
   removed at the next start.
 """
@@ -102,6 +104,7 @@ logger = logging.getLogger(__name__)
 
 MODEL_INPUTS = ("images", "intrinsics", "extrinsics", "depth_range", "edge_images")
 _CHECKPOINT = re.compile(r"^step_(\d+)\.pt$")
+SIGNAL_REPEAT_S = 2.0  # a second SIGINT/SIGTERM sooner than this is the same stop request, not "abort now"
 
 
 def warmup_multistep(
@@ -314,10 +317,16 @@ class Trainer:
             return
         previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
+        first = [0.0]
+
         def request_stop(signum, frame) -> None:
-            if self._stop_signal is not None:  # the second one: stop now, without a checkpoint
+            if self._stop_signal is not None:
+                # A copy of the same stop (a terminal's Ctrl-C reaches torchrun and its workers, and
+                # torchrun forwards it once more) arrives at once: ignored. A later one: stop now.
+                if time.monotonic() - first[0] < SIGNAL_REPEAT_S:
+                    return
                 raise KeyboardInterrupt(f"{signal.Signals(signum).name} received twice")
-            self._stop_signal = signum
+            self._stop_signal, first[0] = signum, time.monotonic()
             logger.warning(
                 "%s received: stopping after this step with a checkpoint (send it again to stop at once, "
                 "without one)",
