@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import shutil
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -47,7 +46,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .data.io import write_cam_file, write_pair_file
+from .atomic import (
+    atomic_copy,
+    atomic_write_text,
+    recover_interrupted_swap,
+    remove_dir,
+    replace_dir,
+    staging_dir_for,
+)
+from .data.io import imwrite_atomic, write_cam_file, write_pair_file
 from .errors import UserError, run_cli
 
 logger = logging.getLogger(__name__)
@@ -92,6 +99,8 @@ class ConvertConfig:
         min_view_points: below this many observed points a view falls back to all points in front of it.
         num_sources: source views kept per reference in pair.txt.
         theta0, sigma1, sigma2: MVSNet view-selection score parameters (degrees).
+        overwrite: replace a non-empty output folder (as a whole, once the conversion has succeeded);
+            without it such a folder is an error.
     """
 
     num_depth: int = 192
@@ -108,6 +117,7 @@ class ConvertConfig:
     theta0: float = 5.0
     sigma1: float = 1.0
     sigma2: float = 10.0
+    overwrite: bool = False
 
     def __post_init__(self) -> None:
         lo, hi = self.depth_percentiles
@@ -382,10 +392,10 @@ def _copy_image(src: Path, dst_stem: Path, size: tuple[int, int]) -> str:
     suffix = src.suffix.lower()
     if suffix in COPY_SUFFIXES:
         dst = dst_stem.with_suffix(suffix)
-        shutil.copyfile(src, dst)
+        atomic_copy(src, dst)
     else:
         dst = dst_stem.with_suffix(".png")
-        cv2.imwrite(str(dst), pixels)
+        imwrite_atomic(dst, pixels)
     return dst.name
 
 
@@ -406,7 +416,7 @@ def write_scene(scene: SparseScene, out_dir: Path, cfg: ConvertConfig, image_dir
             d_max,
         )
     write_pair_file(out_dir / "pair.txt", pairs, pair_scores)
-    (out_dir / "image_names.txt").write_text("".join(f"{v} {n}\n" for v, n in enumerate(scene.names)))
+    atomic_write_text(out_dir / "image_names.txt", "".join(f"{v} {n}\n" for v, n in enumerate(scene.names)))
     if image_dir is not None:
         (out_dir / "images").mkdir(exist_ok=True)
         for v, name in enumerate(scene.names):
@@ -443,19 +453,47 @@ def convert_model(
     Returns:
         Summary dict: num_views, num_points, depth_ranges [V][2], pairs, images (bool), undistorted (bool).
 
+    The scene is written into the sibling folder ``.{out name}.incomplete`` and moved to ``out_dir``
+    when it is complete, so ``out_dir`` never holds half a scene or a mix of two; a non-empty
+    ``out_dir`` is refused unless ``cfg.overwrite`` (then replaced as a whole after success).
+
     Raises:
         ColmapError: with what to do (missing/broken model, distorted model without images, fewer than 2
-            registered images, images that do not match the model).
+            registered images, images that do not match the model, a non-empty ``out_dir``).
     """
     cfg = cfg or ConvertConfig()
+    out_dir = Path(out_dir)
+    recover_interrupted_swap(out_dir)
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not cfg.overwrite:
+        raise ColmapError(
+            f"output folder {out_dir} is not empty (an earlier scene?): pass --overwrite to replace it (as a "
+            "whole, once the conversion has succeeded), or choose another folder"
+        )
     given = Path(model_dir)
     model_dir = find_model_dir(given)
     if image_dir is None and model_dir != given and (given / "images").is_dir():
         image_dir = given / "images"
         logger.info("using the workspace images in %s", image_dir)
     image_dir = None if image_dir is None else Path(image_dir)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    staging = staging_dir_for(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    if staging.exists():
+        remove_dir(staging)
+        logger.warning("removed %s, the unfinished output of an interrupted conversion", staging)
+    staging.mkdir()
+    try:
+        summary = _convert(model_dir, staging, image_dir, cfg, max_image_size)
+        replace_dir(staging, out_dir)
+    except BaseException:
+        remove_dir(staging)
+        raise
+    return summary
+
+
+def _convert(
+    model_dir: Path, out_dir: Path, image_dir: Path | None, cfg: ConvertConfig, max_image_size: int | None
+) -> dict:
+    """convert_model's work, into the (empty) folder ``out_dir``."""
     rec = read_reconstruction(model_dir)
     bad = distorted_cameras(rec)
     if not bad or image_dir is None:
@@ -487,6 +525,11 @@ def _main(argv: list[str]) -> int:
     parser.add_argument(
         "--max-image-size", type=int, help="longest side of undistorted images (default: keep)"
     )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a non-empty OUT as a whole once the conversion succeeded",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     cfg = ConvertConfig(
@@ -494,6 +537,7 @@ def _main(argv: list[str]) -> int:
         near_margin=args.near_margin,
         far_margin=args.far_margin,
         num_sources=args.num_sources,
+        overwrite=args.overwrite,
     )
     s = convert_model(args.model, args.out, args.images, cfg, args.max_image_size)
     d = np.array(s["depth_ranges"])

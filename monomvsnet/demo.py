@@ -19,7 +19,6 @@ it is not a measure of the method's accuracy on real data.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import shutil
 import sys
@@ -28,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_copy, atomic_write_json
 from .data.io import read_pfm, write_pfm
 from .data.synthetic import render_scene
 from .errors import run_cli
@@ -59,7 +59,7 @@ def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
             "--config", str(REPO_ROOT / "configs" / "synthetic.yaml"),
             "data.train.name=generic", f"data.train.fields={fields}", "data.val=null", "data.num_workers=0",
             f"train.max_steps={steps}", "train.epochs=1000", "train.milestones=[1000]", f"train.lr={LR}",
-            f"train.seed={seed}", f"log.run_dir='{run_dir}'",
+            f"train.seed={seed}", f"log.run_dir='{run_dir}'", "log.overwrite=true",
         ]
     )  # fmt: skip
     return list_checkpoints(run_dir)[-1]
@@ -73,8 +73,8 @@ def write_plane_baseline(scene: Path, depth_dir: Path, out_dir: Path) -> None:
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     for name in ("cams", "images"):
-        shutil.copytree(depth_dir / name, out_dir / name, dirs_exist_ok=True)
-    shutil.copy(depth_dir / "pair.txt", out_dir / "pair.txt")
+        shutil.copytree(depth_dir / name, out_dir / name, dirs_exist_ok=True, copy_function=atomic_copy)
+    atomic_copy(depth_dir / "pair.txt", out_dir / "pair.txt")
     (out_dir / "depth_est").mkdir(exist_ok=True)
     (out_dir / "confidence").mkdir(exist_ok=True)
     for pfm in sorted((depth_dir / "depth_est").glob("*.pfm")):
@@ -133,6 +133,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
             f"checkpoint='{checkpoint}'",
             f"output_dir='{out / 'depth'}'",
             "dataset.num_views=5",
+            "overwrite=true",  # the demo's own folder: a rerun replaces it
         ],
     )
     run_inference(cfg, explicit)
@@ -180,7 +181,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
             "train": str(out / "train"),
         },
     }
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    atomic_write_json(out / "metrics.json", metrics)
     return metrics
 
 

@@ -10,7 +10,6 @@ pixels with |d - d_gt| > 2 / 4 / 8 mm; the dataset numbers are means over images
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..atomic import atomic_write_json
 from ..data.io import read_pfm
 from ..errors import run_cli
 
@@ -100,7 +100,7 @@ def _main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     result = evaluate_folder(Path(args.pred), Path(args.gt), args.gt_name, args.resize)
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
+        atomic_write_json(args.json, result)  # a metric that is NaN (no valid pixel) is written as null
     mean = result["mean"]
     sys.stdout.write(
         f"images {mean['num_images']}  MAE {mean['mae']:.3f} mm  "
