@@ -196,7 +196,6 @@ def test_worker_errors_are_the_same_one_line_as_in_the_main_process(files, tmp_p
         "configs/generic_test.yaml",
         f"dataset.root={files['broken']}",
         "random_weights=true",
-        "model.ndepths=[4,4,2,2]",
     ]
     lines = []
     for workers in (2, 0):

@@ -351,7 +351,9 @@ def test_test_py_refuses_an_earlier_run_and_replaces_it_as_a_whole(infer_scene, 
     before = earlier_output(infer_reference, out)
     proc = run_test_py(infer_scene, out)
     lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 2 and lines[-1].startswith("error: ") and "Traceback" not in proc.stderr
+    assert (
+        proc.returncode == 2 and lines[-1].startswith("test.py: error: ") and "Traceback" not in proc.stderr
+    )
     assert str(out) in lines[-1] and "overwrite=true" in lines[-1]
     assert snapshot(out) == before
     run_inference(
