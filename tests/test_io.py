@@ -190,7 +190,7 @@ def test_cam_round_trip_float32_exact(tmp_path, depth):
     intr = np.array([[1234.5678, 0, 800.123], [0, 1233.1, 600.9], [0, 0, 1]], dtype=np.float32)
     path = tmp_path / "cam.txt"
     write_cam_file(path, ext, intr, **depth)
-    cam = read_cam_file(path)
+    cam = read_cam_file(path, check=False)  # random matrices: no camera, only numbers
     np.testing.assert_array_equal(cam.extrinsic, ext.astype(np.float64))
     np.testing.assert_array_equal(cam.intrinsic, intr.astype(np.float64))
     np.testing.assert_array_equal(cam.extrinsic.astype(np.float32), ext)
@@ -204,7 +204,7 @@ def test_cam_round_trip_float64_exact(tmp_path):
     ext, intr = rng.normal(size=(4, 4)), rng.normal(size=(3, 3))
     path = tmp_path / "cam.txt"
     write_cam_file(path, ext, intr)
-    cam = read_cam_file(path)
+    cam = read_cam_file(path, check=False)  # random matrices: no camera, only numbers
     np.testing.assert_array_equal(cam.extrinsic, ext)
     np.testing.assert_array_equal(cam.intrinsic, intr)
 

@@ -9,6 +9,13 @@ belongs to.
 
 Every reader raises :class:`MVSFormatError` for a malformed file. Its message names the file and, for
 the text formats, the 1-based line number, so that a broken file among thousands can be found directly.
+
+Beyond the syntax, :func:`read_cam_file` checks that the camera is one (finite values, positive focal
+lengths, K's last row [0, 0, 1], an orthonormal rotation with det +1, E's last row [0, 0, 0, 1], a
+positive depth range) and :func:`read_image` refuses a JPEG or PNG that is cut short (OpenCV decodes a
+truncated JPEG with only a libjpeg warning, the missing rows grey). :func:`check_depth_values` is the
+value check of depth and confidence maps where they enter fusion and evaluation; :func:`read_pfm`
+itself reads any valid PFM.
 """
 
 from __future__ import annotations
@@ -166,6 +173,43 @@ def write_pfm(path: PathLike, array: np.ndarray, little_endian: bool = True) -> 
         f.write(data.tobytes())
 
 
+def check_depth_values(
+    values: np.ndarray, path: PathLike, kind: str = "depth", allow_nan: bool = False
+) -> None:
+    """Check the values of a depth or confidence map read from ``path`` (fusion and evaluation inputs).
+
+    Args:
+        values: the map.
+        path: its file, for the message.
+        kind: "depth" (finite and >= 0; 0 = no depth) or "confidence" (finite).
+        allow_nan: NaN is accepted (a depth prediction's "no depth", read as 0 by fusion and as an
+            invalid pixel by the depth metrics); inf never is.
+
+    Raises:
+        MVSFormatError: naming the file, how many values are bad and the first one's pixel.
+        ValueError: unknown ``kind``.
+    """
+    if kind not in ("depth", "confidence"):
+        raise ValueError(f"kind must be 'depth' or 'confidence', got {kind!r}")
+    arr = np.asarray(values)
+    checks = [] if allow_nan else [(np.isnan(arr), "NaN")]
+    checks.append((np.isinf(arr), "infinite"))
+    if kind == "depth":
+        with np.errstate(invalid="ignore"):
+            checks.append((arr < 0, "negative"))
+    for bad, what in checks:
+        count = int(np.count_nonzero(bad))
+        if count:
+            first = np.unravel_index(int(np.argmax(bad)), arr.shape)
+            row, col = int(first[0]), int(first[1])
+            rule = "finite and >= 0 (0 = no depth)" if kind == "depth" else "finite"
+            raise MVSFormatError(
+                path,
+                f"{count} {what} {kind} value(s) of {arr.size} (first at row {row}, column {col}: "
+                f"{float(arr[first]):g}); {kind} values must be {rule}",
+            )
+
+
 # ----------------------------------------------------------------------------------------------------
 # Text-format helpers
 
@@ -271,6 +315,8 @@ def _parse_depth_line(lines: _Lines, lineno: int, tokens: list[str], depth_line:
                 lines.path, f"expected 2 numbers, found {len(values)} (depth_min depth_max)", lineno
             )
         d_min, d_max = values
+        if not d_min > 0.0:
+            raise MVSFormatError(lines.path, f"depth_min must be positive, found {tokens[0]!r}", lineno)
         if not d_max > d_min:
             raise MVSFormatError(
                 lines.path,
@@ -287,6 +333,8 @@ def _parse_depth_line(lines: _Lines, lineno: int, tokens: list[str], depth_line:
             lineno,
         )
     out = {"depth_min": values[0], "depth_interval": values[1]}
+    if values[0] <= 0.0:
+        raise MVSFormatError(lines.path, f"depth_min must be positive, found {tokens[0]!r}", lineno)
     if values[1] <= 0.0:
         raise MVSFormatError(lines.path, f"depth_interval must be positive, found {tokens[1]!r}", lineno)
     if len(values) >= 3:
@@ -304,7 +352,41 @@ def _parse_depth_line(lines: _Lines, lineno: int, tokens: list[str], depth_line:
     return out
 
 
-def read_cam_file(path: PathLike, *, depth_line: str = "interval") -> CamFile:
+ROTATION_TOL = 1e-3  # max |R R^T - I| and |det R - 1| of a camera file's rotation
+_EXACT_TOL = 1e-6  # K's last row and E's last row
+
+
+def camera_problem(extrinsic: np.ndarray, intrinsic: np.ndarray) -> str | None:
+    """What is wrong with a pinhole camera, or None: finite values, fx, fy > 0, K = [[fx, s, cx],
+    [0, fy, cy], [0, 0, 1]], the rotation of ``extrinsic`` orthonormal with det +1 (within
+    :data:`ROTATION_TOL`) and its last row [0, 0, 0, 1]."""
+    E, K = np.asarray(extrinsic, dtype=np.float64), np.asarray(intrinsic, dtype=np.float64)
+    if E.shape != (4, 4) or K.shape != (3, 3):
+        return f"expected a 4x4 extrinsic and a 3x3 intrinsic, found {E.shape} and {K.shape}"
+    if not (np.isfinite(E).all() and np.isfinite(K).all()):
+        return "non-finite value in the camera matrices"
+    fx, fy = K[0, 0], K[1, 1]
+    if not (fx > 0 and fy > 0):
+        return f"intrinsic focal lengths must be positive, found fx={fx:g}, fy={fy:g}"
+    if np.abs(K[2] - [0.0, 0.0, 1.0]).max() > _EXACT_TOL or abs(K[1, 0]) > _EXACT_TOL:
+        return (
+            f"intrinsic is not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: row 2 is "
+            f"{' '.join(f'{v:g}' for v in K[1])}, row 3 is {' '.join(f'{v:g}' for v in K[2])}"
+        )
+    if np.abs(E[3] - [0.0, 0.0, 0.0, 1.0]).max() > _EXACT_TOL:
+        return f"extrinsic last row must be 0 0 0 1, found {' '.join(f'{v:g}' for v in E[3])}"
+    R = E[:3, :3]
+    ortho = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if ortho > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
+        return (
+            f"extrinsic rotation is not a rotation (|R R^T - I| = {ortho:.3g}, det R = {det:.6g}; "
+            f"expected orthonormal with det +1 within {ROTATION_TOL:g})"
+        )
+    return None
+
+
+def read_cam_file(path: PathLike, *, depth_line: str = "interval", check: bool = True) -> CamFile:
     """Read an MVSNet camera file.
 
     Layout (blank lines and extra whitespace are ignored): an ``extrinsic`` line, 4 rows of 4 numbers,
@@ -315,12 +397,15 @@ def read_cam_file(path: PathLike, *, depth_line: str = "interval") -> CamFile:
         path: the ``*_cam.txt`` file.
         depth_line: "interval" for ``depth_min depth_interval [num_depth depth_max]`` (DTU, BlendedMVS)
             or "min_max" for ``depth_min depth_max`` (Tanks and Temples ``cams_1``).
+        check: also check that the matrices are a camera (:func:`camera_problem`); False reads any
+            numbers (e.g. to inspect a broken file).
 
     Returns:
         The parsed :class:`CamFile`.
 
     Raises:
-        MVSFormatError: naming the file, the line and what was expected.
+        MVSFormatError: naming the file, the line and what was expected; or the file and what is wrong
+            with the camera.
         ValueError: unknown ``depth_line``.
     """
     if depth_line not in ("interval", "min_max"):
@@ -348,6 +433,10 @@ def read_cam_file(path: PathLike, *, depth_line: str = "interval") -> CamFile:
         raise MVSFormatError(
             path, f"unexpected content after the depth line: {' '.join(tokens)[:60]!r}", lineno
         )
+    if check:
+        problem = camera_problem(matrices[0], matrices[1])
+        if problem is not None:
+            raise MVSFormatError(path, problem)
     return CamFile(extrinsic=matrices[0], intrinsic=matrices[1], **depth)
 
 
@@ -605,7 +694,8 @@ def read_image(path: PathLike) -> np.ndarray:
 
     Raises:
         FileNotFoundError: the file does not exist.
-        MVSFormatError: OpenCV cannot decode it.
+        MVSFormatError: OpenCV cannot decode it, or it is a truncated JPEG or PNG
+            (:func:`image_file_problem`).
     """
     bgr = imread_checked(path, cv2.IMREAD_COLOR, "image", "the image (corrupt or unsupported format)")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -613,14 +703,69 @@ def read_image(path: PathLike) -> np.ndarray:
 
 def imread_checked(path: PathLike, flags: int, kind: str, what: str) -> np.ndarray:
     """``cv2.imread`` that names the file: FileNotFoundError ("{kind} file not found") if it does not
-    exist, MVSFormatError ("OpenCV could not decode {what}") if OpenCV cannot decode it."""
+    exist, MVSFormatError ("OpenCV could not decode {what}") if OpenCV cannot decode it, and
+    MVSFormatError if it is a JPEG or PNG that is cut short (:func:`image_file_problem`)."""
     name = os.fspath(path)
     if not os.path.isfile(name):
         raise FileNotFoundError(errno.ENOENT, f"{kind} file not found", name)
     image = cv2.imread(name, flags)
     if image is None:
         raise MVSFormatError(path, f"OpenCV could not decode {what}")
+    problem = image_file_problem(path)
+    if problem is not None:
+        raise MVSFormatError(path, problem)
     return image
+
+
+_JPEG_STANDALONE = {0x01, *range(0xD0, 0xD8)}  # TEM and RST0-7 carry no length
+_PNG_END = b"IEND\xaeB`\x82"  # the IEND chunk type and its CRC
+_JPEG_TRUNCATED = "truncated JPEG: no end-of-image marker (FFD9) after the image data"
+
+
+def _jpeg_problem(raw: bytes) -> str | None:
+    # Walk the marker segments to the first start-of-scan of the main image (an EXIF thumbnail inside
+    # APP1 has its own end marker, so "an FFD9 anywhere" is not enough), then look for the end-of-image
+    # marker after it: entropy-coded data stuffs every FF byte (FF00), so FFD9 cannot occur inside it.
+    pos, end = 2, len(raw)
+    while True:
+        while pos < end and raw[pos] == 0xFF and pos + 1 < end and raw[pos + 1] == 0xFF:
+            pos += 1  # fill bytes
+        if pos + 2 > end:
+            return "truncated JPEG: the file ends inside its header"
+        if raw[pos] != 0xFF:
+            # Not the marker structure we expect; settle for the last marker of the file.
+            return None if raw.rstrip(b"\x00 \t\r\n").endswith(b"\xff\xd9") else _JPEG_TRUNCATED
+        marker = raw[pos + 1]
+        if marker in _JPEG_STANDALONE:
+            pos += 2
+            continue
+        if marker == 0xD9:
+            return "truncated JPEG: end-of-image marker before any image data"
+        if pos + 4 > end:
+            return "truncated JPEG: the file ends inside its header"
+        length = int.from_bytes(raw[pos + 2 : pos + 4], "big")
+        pos += 2 + length
+        if marker == 0xDA:
+            break
+    if raw.find(b"\xff\xd9", min(pos, end)) < 0:
+        return _JPEG_TRUNCATED
+    return None
+
+
+def image_file_problem(path: PathLike) -> str | None:
+    """Why an image file that OpenCV may still decode is incomplete, or None.
+
+    A JPEG must have its end-of-image marker (FFD9) after the main image's data (trailing bytes after
+    it are allowed), a PNG its IEND chunk; other formats are left to the decoder. OpenCV decodes a
+    truncated JPEG with a libjpeg warning only ("Premature end of JPEG file"), the missing part grey.
+    """
+    with open(path, "rb") as f:
+        raw = f.read()
+    if raw[:2] == b"\xff\xd8":
+        return _jpeg_problem(raw)
+    if raw[:8] == b"\x89PNG\r\n\x1a\n" and raw.rfind(_PNG_END) < 8:
+        return "truncated PNG: no IEND chunk at the end"
+    return None
 
 
 def write_image(path: PathLike, rgb: np.ndarray) -> None:
