@@ -86,7 +86,9 @@ class BlendedMVSDataset(MVSDataset):
             first = min(ref for ref, _ in pairs)
             first_cam = read_cam_file(cams / f"{first:08d}_cam.txt")
             if first_cam.depth_min is None or first_cam.depth_min <= 0:
-                raise ValueError(f"{cams / f'{first:08d}_cam.txt'}: need a positive depth_min to normalise")
+                raise MVSFormatError(
+                    cams / f"{first:08d}_cam.txt", "no depth line: need a positive depth_min to normalise"
+                )
             self.scale_factors[scan] = config.depth_norm / first_cam.depth_min
             pairs = fit_sources(pairs, config.num_views, "skip", scan, pair_path)
             self.metas += [(scan, ref, srcs) for ref, srcs in pairs]

@@ -20,6 +20,12 @@ Randomness: a loader never touches a global RNG. Sample ``index`` of epoch ``e``
 ``np.random.default_rng([seed, e, index])``, so a sample is reproducible whatever worker loads it;
 call :meth:`MVSDataset.set_epoch` before each epoch for fresh draws (the DataLoader copies the dataset
 into its workers when an iterator is created, so this works unless ``persistent_workers=True``).
+
+Errors: every problem with the data is a :class:`~monomvsnet.data.io.MVSFormatError` naming the file
+(a malformed or inconsistent file, an image too small for the network) and every problem with the
+loader's settings a :class:`~monomvsnet.config_io.ConfigError`; both are
+:class:`~monomvsnet.errors.UserError`, also when raised in a DataLoader worker. Missing files are
+FileNotFoundErrors naming them.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ..config_io import ConfigError
 from .io import CamFile, MVSFormatError, depth_range_from_cam, imread_checked, read_pair_file, read_pfm
 
 logger = logging.getLogger(__name__)
@@ -68,9 +75,12 @@ class MVSDataConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in self.MODES:
-            raise ValueError(f"{type(self).__name__}.mode must be one of {self.MODES}, got {self.mode!r}")
+            raise ConfigError(f"{type(self).__name__}.mode must be one of {self.MODES}, got {self.mode!r}")
         if int(self.num_views) < 2:
-            raise ValueError(f"{type(self).__name__}.num_views must be >= 2, got {self.num_views}")
+            raise ConfigError(
+                f"{type(self).__name__}.num_views must be >= 2 (the reference and at least one source), "
+                f"got {self.num_views}"
+            )
 
 
 def read_scan_list(scans: Sequence[str] | PathLike | None) -> list[str]:
@@ -79,10 +89,10 @@ def read_scan_list(scans: Sequence[str] | PathLike | None) -> list[str]:
 
     Raises:
         FileNotFoundError: the list file does not exist.
-        ValueError: the list is empty or None.
+        ConfigError: the list is empty or None.
     """
     if scans is None:
-        raise ValueError("no scans given: pass a list of scan names or the path of a list file")
+        raise ConfigError("no scans given: pass a list of scan names or the path of a list file")
     if isinstance(scans, str | os.PathLike):
         path = os.fspath(scans)
         if not os.path.isfile(path):
@@ -91,11 +101,11 @@ def read_scan_list(scans: Sequence[str] | PathLike | None) -> list[str]:
             names = [line.split("#")[0].strip() for line in f]
         names = [n for n in names if n]
         if not names:
-            raise ValueError(f"{path}: the scan list file is empty")
+            raise ConfigError(f"{path}: the scan list file is empty")
         return names
     names = [str(s) for s in scans]
     if not names:
-        raise ValueError("empty scan list: give at least one scan name or a list file")
+        raise ConfigError("empty scan list: give at least one scan name or a list file")
     return names
 
 
@@ -134,35 +144,59 @@ def view_ids_in(folder: PathLike, suffix: str) -> set[int]:
     return out
 
 
+def _listed(items: Sequence[str], limit: int = 10) -> str:
+    shown = ", ".join(items[:limit])
+    return shown + (f" and {len(items) - limit} more" if len(items) > limit else "")
+
+
 def fit_sources(
     pairs: list[tuple[int, list[int]]], num_views: int, policy: str, scan: str, pair_path: PathLike
 ) -> list[tuple[int, list[int]]]:
     """Apply a dataset's rule for references with fewer than ``num_views - 1`` sources.
 
-    References without any source are always dropped (no loader can use them).
+    Nothing is dropped or repeated without a word: "pad" and "skip" log one warning per scan naming
+    the views and their source counts, "error" raises.
 
     Args:
-        policy: "pad" (repeat the first source, the DTU test rule), "skip" (drop the reference, the
-            BlendedMVS rule) or "error".
+        policy: "pad" (repeat the first source, the DTU test rule; a reference without any source is
+            left out), "skip" (leave the reference out, the BlendedMVS rule) or "error".
 
     Raises:
-        ValueError: policy "error" and a short reference, naming the scan, the reference and the counts.
+        MVSFormatError: policy "error" and a reference with too few (or no) sources, naming the pair
+            file, the scan, the reference and the counts.
     """
+    if policy not in ("pad", "skip", "error"):
+        raise ValueError(f"policy must be 'pad', 'skip' or 'error', got {policy!r}")
     need = num_views - 1
-    out = []
+    out, dropped, padded = [], [], []
     for ref, srcs in pairs:
-        if not srcs:
+        if len(srcs) >= need:
+            out.append((ref, list(srcs)))
             continue
-        if len(srcs) < need:
-            if policy == "skip":
-                continue
-            if policy == "error":
-                raise ValueError(
-                    f"{pair_path}: scan {scan} view {ref} has {len(srcs)} source views, "
-                    f"num_views={num_views} needs {need}; lower num_views or allow padding"
-                )
-            srcs = srcs + [srcs[0]] * (need - len(srcs))
-        out.append((ref, list(srcs)))
+        if policy == "error":
+            have = "no source views" if not srcs else f"{len(srcs)} source views"
+            raise MVSFormatError(
+                pair_path,
+                f"scan {scan} view {ref} has {have}, num_views={num_views} needs {need}; "
+                + ("lower num_views or allow padding" if srcs else "remove the view or allow padding"),
+            )
+        if policy == "skip" or not srcs:
+            dropped.append(f"view {ref} ({len(srcs)})")
+            continue
+        padded.append(f"view {ref} ({len(srcs)})")
+        out.append((ref, srcs + [srcs[0]] * (need - len(srcs))))
+    if padded:
+        logger.warning(
+            "%s: scan %s: %d view(s) have fewer than the %d source views num_views=%d needs; their first "
+            "source is repeated: %s",
+            pair_path, scan, len(padded), need, num_views, _listed(padded),
+        )  # fmt: skip
+    if dropped:
+        logger.warning(
+            "%s: scan %s: %d view(s) with fewer than the %d source views num_views=%d needs are left out "
+            "(source counts in brackets): %s",
+            pair_path, scan, len(dropped), need, num_views, _listed(dropped),
+        )  # fmt: skip
     return out
 
 
@@ -190,24 +224,37 @@ def choose_views(
 
 
 def check_same_size(images: Sequence[np.ndarray], paths: Sequence[PathLike], note: str = "") -> None:
-    """Raise ValueError naming the first image whose size differs from the reference's (view 0);
+    """Raise MVSFormatError naming the first image whose size differs from the reference's (view 0);
     ``note`` says what was done to the images before (e.g. " after cropping")."""
     h, w = images[0].shape[:2]
     for img, path in zip(images[1:], paths[1:]):
         if img.shape[:2] != (h, w):
-            raise ValueError(
-                f"{os.fspath(path)}: image is {img.shape[1]}x{img.shape[0]}{note}, but the reference "
-                f"{os.fspath(paths[0])} is {w}x{h}; all views of a sample must have the same size"
+            raise MVSFormatError(
+                path,
+                f"image is {img.shape[1]}x{img.shape[0]}{note}, but the reference "
+                f"{os.fspath(paths[0])} is {w}x{h}; all views of a sample must have the same size",
             )
 
 
 def check_size_multiple(image: np.ndarray, path: PathLike, base: int = SIZE_MULTIPLE) -> None:
-    """Raise ValueError unless the image's width and height are multiples of ``base``."""
+    """Raise MVSFormatError unless the image's width and height are multiples of ``base``."""
     h, w = image.shape[:2]
     if h % base or w % base:
-        raise ValueError(
-            f"{os.fspath(path)}: image is {w}x{h}; this loader does not resize, and the model needs "
-            f"multiples of {base}"
+        raise MVSFormatError(
+            path, f"image is {w}x{h}; this loader does not resize, and the model needs multiples of {base}"
+        )
+
+
+def check_network_size(
+    path: PathLike, width: int, height: int, new_w: int, new_h: int, rule: str, base: int = SIZE_MULTIPLE
+) -> None:
+    """Raise MVSFormatError naming the image unless the size the loader gives it (``new_w x new_h``,
+    by ``rule``, e.g. "resized under 1216x896") is at least ``base`` pixels in each dimension."""
+    if new_w < base or new_h < base:
+        raise MVSFormatError(
+            path,
+            f"image is {width}x{height}, {rule} {new_w}x{new_h}: too small for the network, which needs at "
+            f"least {base} pixels in each dimension",
         )
 
 
@@ -217,12 +264,21 @@ def floor_to_multiple(x: float, base: int = SIZE_MULTIPLE) -> int:
 
 
 def fit_size(
-    width: int, height: int, max_w: float | None, max_h: float | None, base: int = SIZE_MULTIPLE
+    width: int,
+    height: int,
+    max_w: float | None,
+    max_h: float | None,
+    base: int = SIZE_MULTIPLE,
+    path: PathLike | None = None,
 ) -> tuple[int, int]:
     """Aspect-preserving size under a maximum, each side then floored to a multiple of ``base``.
 
     One scale ``min(max_h / h, max_w / w)`` when the image exceeds the maximum (None = no limit),
     else 1; the reference's ``scale_mvs_input`` of tanks.py (1920x1080 under 1216x896 -> 1216x640).
+
+    Raises:
+        MVSFormatError: (``path`` given) a side would be below ``base``, naming the image and sizes.
+        ValueError: (no ``path``) the same.
     """
     max_w = float("inf") if max_w is None else max_w
     max_h = float("inf") if max_h is None else max_h
@@ -233,6 +289,9 @@ def fit_size(
         size = floor_to_multiple(scale * width, base), floor_to_multiple(scale * height, base)
     else:
         size = floor_to_multiple(width, base), floor_to_multiple(height, base)
+    if path is not None:
+        limit = "" if max_w == max_h == float("inf") else f" under {max_w:g}x{max_h:g}"
+        check_network_size(path, width, height, *size, f"fitted{limit} to multiples of {base} gives", base)
     if min(size) <= 0:
         raise ValueError(f"a {width}x{height} image under {max_w}x{max_h} leaves no {base}-pixel multiple")
     return size
@@ -290,11 +349,12 @@ def read_mask_png(path: PathLike, threshold: float) -> np.ndarray:
 def depth_range_of(
     cam: CamFile, cam_path: PathLike, mode: str, interval_scale: float = 1.0, num_depth: int = 192
 ) -> tuple[float, float]:
-    """:func:`~monomvsnet.data.io.depth_range_from_cam`, a failure re-raised naming the camera file."""
+    """:func:`~monomvsnet.data.io.depth_range_from_cam`, a failure re-raised as an MVSFormatError naming
+    the camera file."""
     try:
         return depth_range_from_cam(cam, interval_scale, num_depth, mode)
     except ValueError as exc:
-        raise ValueError(f"{os.fspath(cam_path)}: {exc}") from None
+        raise MVSFormatError(cam_path, str(exc)) from None
 
 
 def read_depth(path: PathLike) -> np.ndarray:
@@ -394,5 +454,5 @@ class MVSDataset(Dataset):
 
     def _check_not_empty(self, what: str) -> None:
         if not self.metas:
-            raise ValueError(f"{type(self).__name__}: no samples in {what}")
+            raise ConfigError(f"{type(self).__name__}: no samples in {what}")
         logger.info("%s (%s): %d samples", type(self).__name__, self.config.mode, len(self.metas))

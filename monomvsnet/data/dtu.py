@@ -31,6 +31,7 @@ from .common import (
     MVSDataConfig,
     MVSDataset,
     PathLike,
+    check_network_size,
     check_same_size,
     check_size_multiple,
     choose_views,
@@ -224,11 +225,14 @@ class DTUTestDataset(MVSDataset):
         cam_paths = [self.root / scan / "cams" / f"{vid:08d}_cam.txt" for vid in views]
         images, Ks, Es = [], [], []
         for i, vid in enumerate(views):
-            img = read_image(self.image_path(scan, vid))
+            image_path = self.image_path(scan, vid)
+            img = read_image(image_path)
             cam = read_cam_file(cam_paths[i])
             if i == 0:
                 ref_cam = cam
                 width, height = dtu_test_size(img.shape[1], img.shape[0], cfg.max_w, cfg.max_h)
+                rule = f"fitted under {cfg.max_w}x{cfg.max_h} to multiples of 64 gives"
+                check_network_size(image_path, img.shape[1], img.shape[0], width, height, rule)
             # All views take the reference's size (the reference's fix_res=False path).
             img, K = resize_view(img, cam.intrinsic, width, height)
             images.append(to_float_image(img))

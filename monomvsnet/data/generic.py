@@ -30,6 +30,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ..config_io import ConfigError
 from .augment import (
     ColorJitterConfig,
     apply_color_jitter,
@@ -101,9 +102,9 @@ class GenericConfig(MVSDataConfig):
         if isinstance(self.jitter, dict):
             self.jitter = ColorJitterConfig(**self.jitter)
         if self.augment not in AUGMENTS:
-            raise ValueError(f"GenericConfig.augment must be one of {AUGMENTS}, got {self.augment!r}")
+            raise ConfigError(f"GenericConfig.augment must be one of {AUGMENTS}, got {self.augment!r}")
         if self.depth_range not in DEPTH_RANGES:
-            raise ValueError(
+            raise ConfigError(
                 f"GenericConfig.depth_range must be one of {DEPTH_RANGES}, got {self.depth_range!r}"
             )
 
@@ -158,11 +159,12 @@ class GenericDataset(MVSDataset):
 
         images, Ks, Es = [], [], []
         for i, vid in enumerate(views):
-            img = read_image(folder / "images" / self.image_names[scan][vid])
+            image_path = folder / "images" / self.image_names[scan][vid]
+            img = read_image(image_path)
             cam = read_cam_file(folder / "cams" / f"{vid:08d}_cam.txt", depth_line=cfg.depth_line)
             if i == 0:
                 ref_cam, ref_cam_path = cam, folder / "cams" / f"{vid:08d}_cam.txt"
-                width, height = fit_size(img.shape[1], img.shape[0], cfg.max_w, cfg.max_h)
+                width, height = fit_size(img.shape[1], img.shape[0], cfg.max_w, cfg.max_h, path=image_path)
             img, K = resize_view(img, cam.intrinsic, width, height)
             E = cam.extrinsic.copy()
             E[:3, 3] *= scale

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from ..config_io import ConfigError
 from .blendedmvs import BlendedMVSDataset
 from .common import MVSDataset
 from .dtu import DTUTestDataset, DTUTrainDataset
@@ -27,13 +28,14 @@ def build_dataset(name: str, **cfg) -> MVSDataset:
         **cfg: fields of the loader's config dataclass (``root`` and ``scans`` at least).
 
     Raises:
-        ValueError: unknown name or unknown config field (both listed with the valid choices).
+        ConfigError: unknown name or unknown config field (both listed with the valid choices), or a
+            config value the loader refuses.
     """
     if name not in DATASETS:
-        raise ValueError(f"unknown dataset {name!r}; choose one of {sorted(DATASETS)}")
+        raise ConfigError(f"unknown dataset {name!r}; choose one of {sorted(DATASETS)}")
     cls = DATASETS[name]
     fields = {f.name for f in dataclasses.fields(cls.config_class)}
     unknown = sorted(set(cfg) - fields)
     if unknown:
-        raise ValueError(f"unknown {cls.config_class.__name__} field(s) {unknown}; valid: {sorted(fields)}")
+        raise ConfigError(f"unknown {cls.config_class.__name__} field(s) {unknown}; valid: {sorted(fields)}")
     return cls(cls.config_class(**cfg))

@@ -28,6 +28,8 @@ import numpy as np
 from .common import (
     MVSDataConfig,
     MVSDataset,
+    PathLike,
+    check_network_size,
     check_same_size,
     depth_range_of,
     fit_size,
@@ -44,12 +46,19 @@ from .io import read_cam_file, read_image
 
 
 def center_crop_to_multiple(
-    image: np.ndarray, K: np.ndarray, base: int = 64
+    image: np.ndarray, K: np.ndarray, base: int = 64, path: PathLike | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Crop rule: each side cropped (centred) to its largest multiple of ``base``; K's principal point
-    shifted by the offsets."""
+    shifted by the offsets.
+
+    Raises:
+        MVSFormatError: (``path`` given) a side is below ``base`` pixels, naming the image.
+        ValueError: (no ``path``) the same.
+    """
     h, w = image.shape[:2]
     new_h, new_w = floor_to_multiple(h, base), floor_to_multiple(w, base)
+    if path is not None:
+        check_network_size(path, w, h, new_w, new_h, f"cropped to multiples of {base} is", base)
     if new_h == 0 or new_w == 0:
         raise ValueError(f"a {w}x{h} image is smaller than {base} pixels")
     oy, ox = (h - new_h) // 2, (w - new_w) // 2
@@ -120,10 +129,10 @@ class TanksDataset(MVSDataset):
             cam_path = folder / cfg.cam_dir / f"{vid:08d}_cam.txt"
             cam = read_cam_file(cam_path, depth_line=cfg.depth_line)
             if scene in cfg.resize_scenes:
-                width, height = fit_size(img.shape[1], img.shape[0], cfg.max_w, cfg.max_h)
+                width, height = fit_size(img.shape[1], img.shape[0], cfg.max_w, cfg.max_h, path=path)
                 img, K = resize_view(img, cam.intrinsic, width, height)
             else:
-                img, K = center_crop_to_multiple(img, cam.intrinsic)
+                img, K = center_crop_to_multiple(img, cam.intrinsic, path=path)
             images.append(img)
             paths.append(path)
             Ks.append(K)
