@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import logging
 import math
 import re
@@ -41,7 +40,9 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
+from ..data.io import MVSFormatError
 from .pointcloud import capped_nn_distance, error_colours, read_ply_points, reduce_points, write_ply
+from .report import json_text
 
 logger = logging.getLogger(__name__)
 
@@ -97,12 +98,19 @@ def load_ground_truth(gt_dir: str | Path, scan: int, margin: int = 10) -> DTUGro
             raise FileNotFoundError(f"DTU ground truth of scan {scan} not found: {path}")
     mask = _load_mat(mask_path, ("ObsMask", "BB", "Res"))
     plane = _load_mat(plane_path, ("P",))["P"]
+    obs_mask = np.asarray(mask["ObsMask"])
+    bb = _mat_numbers(mask_path, mask, "BB", 6)
+    res = _mat_numbers(mask_path, mask, "Res", 1)[0]
+    if obs_mask.ndim != 3:
+        raise MVSFormatError(mask_path, f"ObsMask must be a 3-D grid, found shape {obs_mask.shape}")
+    if not res > 0:
+        raise MVSFormatError(mask_path, f"Res must be positive, found {res:g}")
     return DTUGroundTruth(
         stl=read_ply_points(stl_path),
-        obs_mask=np.asarray(mask["ObsMask"]).astype(bool),
-        bb=np.asarray(mask["BB"], dtype=np.float64).reshape(2, 3),
-        res=float(np.asarray(mask["Res"]).reshape(-1)[0]),
-        plane=np.asarray(plane, dtype=np.float64).reshape(4),
+        obs_mask=obs_mask.astype(bool),
+        bb=bb.reshape(2, 3),
+        res=float(res),
+        plane=_mat_numbers(plane_path, {"P": plane}, "P", 4),
     )
 
 
@@ -110,11 +118,24 @@ def _load_mat(path: Path, keys: tuple[str, ...]) -> dict:
     try:
         data = scipy.io.loadmat(str(path))
     except (ValueError, NotImplementedError, OSError) as exc:
-        raise ValueError(f"{path}: cannot read the MATLAB file ({exc})") from exc
+        raise MVSFormatError(path, f"cannot read the MATLAB file ({exc})") from exc
     missing = [k for k in keys if k not in data]
     if missing:
-        raise ValueError(f"{path}: missing variable(s) {missing}")
+        raise MVSFormatError(path, f"missing variable(s) {missing}")
     return data
+
+
+def _mat_numbers(path: Path, data: dict, key: str, size: int) -> np.ndarray:
+    """Variable ``key`` of a MATLAB file as ``size`` finite float64 numbers."""
+    try:
+        values = np.asarray(data[key], dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise MVSFormatError(path, f"variable {key} is not numeric") from None
+    if values.size != size or not np.isfinite(values).all():
+        raise MVSFormatError(
+            path, f"variable {key} must be {size} finite number(s), found {values.size} values"
+        )
+    return values
 
 
 def matlab_round(x: np.ndarray) -> np.ndarray:
@@ -240,7 +261,8 @@ def write_reports(out_dir: Path, results: list[DTUScanResult], mean: dict, setti
             {"scan": "mean", "acc": mean["acc"], "comp": mean["comp"], "overall": mean["overall"]}
         )
     report = {"scans": [asdict(r) for r in results], "mean": mean, "settings": settings}
-    (out_dir / "dtu_eval.json").write_text(json.dumps(report, indent=2))
+    # A scan whose mean has no point (an empty cloud: acc and comp NaN) is null, not a bare NaN.
+    (out_dir / "dtu_eval.json").write_text(json_text(report))
 
 
 def main(argv: list[str] | None = None) -> int:

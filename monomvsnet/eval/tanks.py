@@ -50,8 +50,12 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from ..config_io import ConfigError
 from ..data.common import read_scan_list
+from ..data.io import MVSFormatError
 from ..errors import UserError
+from .pointcloud import ply_vertex_count, read_ply_points
+from .report import json_text
 
 logger = logging.getLogger(__name__)
 
@@ -84,22 +88,26 @@ def read_trajectory(path: str | Path) -> list[tuple[list[int], np.ndarray]]:
     """Read a ``.log`` trajectory: per camera a metadata line of 3 ints and a 4x4 camera-to-world pose.
 
     Raises:
-        ValueError: naming the file and line for a malformed entry.
+        MVSFormatError: naming the file and lines of a malformed entry (non-finite numbers included).
     """
     lines = [line for line in Path(path).read_text().splitlines() if line.strip()]
     if not lines or len(lines) % 5:
-        raise ValueError(
-            f"{path}: expected 5 lines per camera (metadata + 4x4 pose), found {len(lines)} lines"
+        raise MVSFormatError(
+            path, f"expected 5 lines per camera (metadata + 4x4 pose), found {len(lines)} lines"
         )
     entries = []
     for i in range(0, len(lines), 5):
+        where = f"{path} lines {i + 1}-{i + 5}"
         try:
             meta = [int(t) for t in lines[i].split()]
-            pose = np.array([[float(t) for t in lines[i + r].split()] for r in range(1, 5)])
+            rows = [[float(t) for t in lines[i + r].split()] for r in range(1, 5)]
         except ValueError as exc:
-            raise ValueError(f"{path} lines {i + 1}-{i + 5}: not a trajectory entry ({exc})") from None
-        if len(meta) != 3 or pose.shape != (4, 4):
-            raise ValueError(f"{path} lines {i + 1}-{i + 5}: expected 3 ints then 4 rows of 4 numbers")
+            raise MVSFormatError(where, f"not a trajectory entry ({exc})") from None
+        if len(meta) != 3 or any(len(row) != 4 for row in rows):
+            raise MVSFormatError(where, "expected 3 ints then 4 rows of 4 numbers")
+        pose = np.array(rows)
+        if not np.isfinite(pose).all():
+            raise MVSFormatError(where, "non-finite value in the pose")
         entries.append((meta, pose))
     return entries
 
@@ -156,11 +164,92 @@ def trajectory_alignment(
 # ------------------------------------------------------------------------------------------ evaluation
 
 
-def read_crop_volume(path: str | Path) -> o3d.visualization.SelectionPolygonVolume:
-    """The toolbox's crop volume JSON (``SelectionPolygonVolume``: axis, axis_min/max, bounding_polygon)."""
+def _finite_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and bool(np.isfinite(value))
+
+
+def check_crop_volume(path: str | Path) -> dict:
+    """The crop volume JSON's contents, checked: open3d's reader would take a broken file for an
+    empty volume (which crops every point away: F = 0).
+
+    Raises:
+        FileNotFoundError: no such file.
+        MVSFormatError: not JSON, or a missing or malformed key (named), non-finite numbers, an empty
+            axis range or a polygon of fewer than 3 points.
+    """
     if not Path(path).is_file():
         raise FileNotFoundError(f"crop volume not found: {path}")
+    try:
+        data = json.loads(Path(path).read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MVSFormatError(path, f"not a JSON file ({exc})") from None
+    if not isinstance(data, dict):
+        raise MVSFormatError(path, f"expected a JSON object, found {type(data).__name__}")
+    required = ("class_name", "orthogonal_axis", "axis_min", "axis_max", "bounding_polygon")
+    missing = [k for k in required + ("version_major", "version_minor") if k not in data]
+    if missing:
+        raise MVSFormatError(path, f"crop volume lacks key(s) {missing}")
+    if data["class_name"] != "SelectionPolygonVolume" or (data["version_major"], data["version_minor"]) != (
+        1,
+        0,
+    ):
+        raise MVSFormatError(
+            path,
+            f"class_name {data['class_name']!r} version {data['version_major']}.{data['version_minor']}: "
+            "expected a SelectionPolygonVolume 1.0",
+        )
+    if str(data["orthogonal_axis"]).upper() not in ("X", "Y", "Z"):
+        raise MVSFormatError(path, f"orthogonal_axis must be X, Y or Z, found {data['orthogonal_axis']!r}")
+    for key in ("axis_min", "axis_max"):
+        if not _finite_number(data[key]):
+            raise MVSFormatError(path, f"{key} must be a finite number, found {data[key]!r}")
+    if not data["axis_min"] < data["axis_max"]:
+        raise MVSFormatError(path, f"axis_min {data['axis_min']} is not below axis_max {data['axis_max']}")
+    polygon = data["bounding_polygon"]
+    if (
+        not isinstance(polygon, list)
+        or len(polygon) < 3
+        or not all(isinstance(q, list) and len(q) == 3 and all(map(_finite_number, q)) for q in polygon)
+    ):
+        raise MVSFormatError(path, "bounding_polygon must be a list of at least 3 points of 3 finite numbers")
+    return data
+
+
+def read_crop_volume(path: str | Path) -> o3d.visualization.SelectionPolygonVolume:
+    """The toolbox's crop volume JSON (``SelectionPolygonVolume``: axis, axis_min/max, bounding_polygon),
+    checked by :func:`check_crop_volume`."""
+    check_crop_volume(path)
     return o3d.visualization.read_selection_polygon_volume(str(path))
+
+
+def read_transform(path: str | Path) -> np.ndarray:
+    """A 4x4 transform text file (``<Scene>_trans.txt``): 16 finite numbers, last row 0 0 0 1, invertible.
+
+    Raises:
+        MVSFormatError: naming the file and what is wrong.
+    """
+    try:
+        values = np.loadtxt(path, dtype=np.float64, ndmin=1).reshape(-1)
+    except ValueError as exc:
+        raise MVSFormatError(path, f"not a table of numbers ({exc})") from None
+    if values.size != 16:
+        raise MVSFormatError(path, f"expected a 4x4 matrix (16 numbers), found {values.size} numbers")
+    T = values.reshape(4, 4)
+    if not np.isfinite(T).all():
+        raise MVSFormatError(path, "non-finite value in the 4x4 matrix")
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
+        raise MVSFormatError(path, f"last row must be 0 0 0 1, found {' '.join(f'{v:g}' for v in T[3])}")
+    if abs(np.linalg.det(T[:3, :3])) < 1e-12:
+        raise MVSFormatError(path, "the 3x3 part of the matrix is singular")
+    return T
+
+
+def _read_cloud(path: Path) -> o3d.geometry.PointCloud:
+    """Points of a PLY as an open3d cloud, read by :func:`~.pointcloud.read_ply_points` (truncated files
+    and non-finite coordinates are errors; open3d reads a truncated PLY with a warning only)."""
+    if path.suffix.lower() != ".ply":
+        return o3d.io.read_point_cloud(str(path))
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(read_ply_points(path)))
 
 
 def write_crop_volume(
@@ -292,7 +381,7 @@ def evaluate_scene(
     gt_dir = Path(gt_dir)
     if tau is None:
         if scene not in TRAINING_TAU:
-            raise ValueError(
+            raise ConfigError(
                 f"no tau for scene {scene!r} (training scenes: {sorted(TRAINING_TAU)}); pass tau"
             )
         tau = TRAINING_TAU[scene]
@@ -306,11 +395,11 @@ def evaluate_scene(
     missing = [str(p) for p in [Path(ply), *files.values()] if not p.is_file()]
     if missing:
         raise FileNotFoundError(f"evaluation of {scene}: missing file(s) {missing}")
-    pcd = o3d.io.read_point_cloud(str(ply))
-    gt = o3d.io.read_point_cloud(str(files["gt"]))
+    pcd = _read_cloud(Path(ply))
+    gt = _read_cloud(files["gt"])
     if not len(pcd.points) or not len(gt.points):
-        raise ValueError(f"empty point cloud: {ply if not len(pcd.points) else files['gt']}")
-    gt_trans = np.loadtxt(files["trans"]).reshape(4, 4)
+        raise MVSFormatError(ply if not len(pcd.points) else files["gt"], "empty point cloud")
+    gt_trans = read_transform(files["trans"])
     volume = read_crop_volume(files["crop"])
     if log is None:
         init = gt_trans
@@ -341,7 +430,7 @@ def _write_outputs(out: Path, scene: str, result: dict, summary: dict) -> None:
         o3d.io.write_point_cloud(str(out / f"{scene}.{name}.ply"), cloud)
         hist, _ = np.histogram(d, bins)
         np.savetxt(out / f"{scene}.{name}.txt", np.cumsum(hist) / max(len(d), 1))
-    (out / f"{scene}.json").write_text(json.dumps(summary, indent=2))
+    (out / f"{scene}.json").write_text(json_text(summary))
 
 
 # ------------------------------------------------------------------------------------------ submission
@@ -350,7 +439,7 @@ def _write_outputs(out: Path, scene: str, result: dict, summary: dict) -> None:
 def split_scenes(split: str) -> list[str]:
     """Scene names of a split, from ``datasets/tnt/{split}.txt``."""
     if split not in SPLITS:
-        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
     return read_scan_list(REPO_ROOT / "datasets" / "tnt" / f"{split}.txt")
 
 
@@ -359,20 +448,6 @@ def _find(folder: Path, scene: str, suffix: str) -> Path | None:
         if path.is_file():
             return path
     return None
-
-
-def _ply_vertex_count(path: Path) -> int:
-    """Vertex count from a PLY header (0 if the header is not a PLY header)."""
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            return 0
-        for raw in f:
-            line = raw.decode("ascii", "replace").split()
-            if line[:2] == ["element", "vertex"] and len(line) == 3:
-                return int(line[2])
-            if line[:1] == ["end_header"]:
-                break
-    return 0
 
 
 def md5_base64(path: Path) -> str:
@@ -406,8 +481,12 @@ def package_submission(
         ply, log = _find(input_dir, scene, ".ply"), _find(logs, scene, ".log")
         if ply is None:
             problems.append(f"{scene}.ply: not in {input_dir} (nor {input_dir / scene})")
-        elif _ply_vertex_count(ply) <= 0:
-            problems.append(f"{ply}: not a PLY file with vertices")
+        else:
+            try:
+                if ply_vertex_count(ply) <= 0:
+                    problems.append(f"{ply}: the PLY file has no vertices")
+            except MVSFormatError as exc:
+                problems.append(f"{exc} (unreadable)")
         if log is None:
             problems.append(f"{scene}.log: not in {logs} (nor {logs / scene})")
         else:
