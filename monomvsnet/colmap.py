@@ -46,7 +46,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .data.io import write_cam_file, write_pair_file
+from .data.io import image_file_problem, write_cam_file, write_pair_file
 from .errors import UserError
 
 logger = logging.getLogger(__name__)
@@ -195,6 +195,16 @@ def _intrinsic(camera) -> np.ndarray:
     return np.array([[camera.focal_length_x, 0.0, cx], [0.0, camera.focal_length_y, cy], [0.0, 0.0, 1.0]])
 
 
+def intrinsic_problem(K: np.ndarray) -> str | None:
+    """Why a 3x3 pinhole K cannot be written (non-finite, a focal length <= 0: singular), or None."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        return f"its intrinsic matrix is not a finite 3x3 matrix: {K.tolist()}"
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or abs(np.linalg.det(K)) < 1e-12:
+        return f"its intrinsic matrix is singular (focal lengths fx={K[0, 0]:g}, fy={K[1, 1]:g} must be > 0)"
+    return None
+
+
 def sparse_scene(rec, min_images: int = 2) -> SparseScene:
     """Convert a pycolmap Reconstruction with pinhole cameras to a :class:`SparseScene`.
 
@@ -230,7 +240,14 @@ def sparse_scene(rec, min_images: int = 2) -> SparseScene:
         camera = rec.cameras[image.camera_id]
         E = np.eye(4)
         E[:3] = image.cam_from_world().matrix()
-        Ks.append(_intrinsic(camera))
+        K = _intrinsic(camera)
+        problem = intrinsic_problem(K)
+        if problem is not None:
+            raise ColmapError(
+                f"camera {image.camera_id} ({camera.model.name}, used by image {name}): {problem}; "
+                "the model cannot be converted (re-run SfM or fix the camera)"
+            )
+        Ks.append(K)
         Es.append(E)
         sizes.append((camera.width, camera.height))
     points, obs_point, obs_view = [], [], []
@@ -373,6 +390,9 @@ def _copy_image(src: Path, dst_stem: Path, size: tuple[int, int]) -> str:
     pixels = cv2.imread(str(src), cv2.IMREAD_COLOR)
     if pixels is None:
         raise ColmapError(f"image {src} could not be decoded (corrupt or unsupported format)")
+    truncated = image_file_problem(src)
+    if truncated is not None:
+        raise ColmapError(f"image {src}: {truncated}")
     if (pixels.shape[1], pixels.shape[0]) != tuple(size):
         raise ColmapError(
             f"image {src} is {pixels.shape[1]}x{pixels.shape[0]} but its camera is {size[0]}x{size[1]}: "
@@ -390,6 +410,10 @@ def _copy_image(src: Path, dst_stem: Path, size: tuple[int, int]) -> str:
 
 def write_scene(scene: SparseScene, out_dir: Path, cfg: ConvertConfig, image_dir: Path | None) -> dict:
     """Write cams/, pair.txt, image_names.txt and (with ``image_dir``) images/ of a converted scene."""
+    for v, name in enumerate(scene.names):  # never write a camera file that is no camera
+        problem = intrinsic_problem(scene.intrinsics[v])
+        if problem is not None:
+            raise ColmapError(f"view {v} (image {name}): {problem}; no scene written")
     ranges = depth_ranges(scene, cfg)
     pairs, pair_scores = select_sources(view_selection_scores(scene, cfg), cfg.num_sources)
     (out_dir / "cams").mkdir(parents=True, exist_ok=True)

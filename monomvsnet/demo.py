@@ -19,7 +19,6 @@ it is not a measure of the method's accuracy on real data.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import shutil
 import time
@@ -29,7 +28,9 @@ import numpy as np
 
 from .data.io import read_pfm, write_pfm
 from .data.synthetic import render_scene
-from .eval.dtu import DTUProtocol, evaluate_scan
+from .eval.depth import evaluate_folder
+from .eval.dtu import evaluate_scan
+from .eval.report import json_text
 from .fusion import fuse_scan, load_fusion_config
 from .inference import REPO_ROOT, load_inference_config, run_inference
 
@@ -83,16 +84,16 @@ def write_plane_baseline(scene: Path, depth_dir: Path, out_dir: Path) -> None:
         write_pfm(out_dir / "confidence" / pfm.name, np.ones(shape, dtype=np.float32))
 
 
-def depth_errors(depth_dir: Path, scene: Path) -> dict[str, float]:
-    """Mean over views of the depth MAE (mm) and of the share of GT pixels off by more than 4 mm."""
-    mae, bad = [], []
-    for pfm in sorted(depth_dir.glob("*.pfm")):
-        pred, gt = read_pfm(pfm), read_pfm(scene / "depths" / pfm.name)
-        valid = gt > 0
-        err = np.abs(pred[valid] - gt[valid])
-        mae.append(float(err.mean()))
-        bad.append(float((err > 4).mean()))
-    return {"depth_mae_mm": float(np.mean(mae)), "depth_err>4mm": float(np.mean(bad))}
+def depth_errors(depth_dir: Path, scene: Path) -> dict:
+    """Mean over views of the depth MAE (mm) and of the share of GT pixels off by more than 4 mm (or
+    without a valid prediction), by ``python -m monomvsnet.eval.depth``'s rule; views without a valid
+    prediction are counted in ``depth_views_missing`` (and left out of the means)."""
+    mean = evaluate_folder(depth_dir, scene / "depths")["mean"]
+    return {
+        "depth_mae_mm": mean["mae"],
+        "depth_err>4mm": mean["e4"] / 100.0,
+        "depth_views_missing": mean["num_missing"],
+    }
 
 
 def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
@@ -157,9 +158,9 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
     baseline_ply = fuse_scan(baseline_cfg, scene.name).ply
     results = {}
     for name, ply in (("monomvsnet", fused.ply), ("baseline_median_plane", baseline_ply)):
-        if ply is None:  # no point survived fusion: nothing is accurate, every GT point is at the cap
-            cap = DTUProtocol().max_dist
-            results[name] = {"acc": cap, "comp": cap, "overall": cap, "points": 0}
+        if ply is None:  # no point survived fusion: there is nothing to score (not "20 mm")
+            logger.warning("%s: empty cloud (no point survived fusion), no accuracy or completeness", name)
+            results[name] = {"acc": None, "comp": None, "overall": None, "points": 0, "note": "empty cloud"}
             continue
         r = evaluate_scan(ply, gt_dir, GT_SCAN, seed=seed)
         results[name] = {"acc": r.acc, "comp": r.comp, "overall": r.overall, "points": r.num_points}
@@ -178,7 +179,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
             "train": str(out / "train"),
         },
     }
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    (out / "metrics.json").write_text(json_text(metrics))
     return metrics
 
 
@@ -186,7 +187,19 @@ def summary(m: dict) -> str:
     net, base = m["point_cloud_mm"]["monomvsnet"], m["point_cloud_mm"]["baseline_median_plane"]
 
     def row(name: str, r: dict) -> str:
+        if r["points"] == 0 or r["acc"] is None:
+            return f"    {name:<28}{'empty cloud (no point survived fusion)':>26}  {r['points']}"
         return f"    {name:<28}{r['acc']:8.2f} {r['comp']:8.2f} {r['overall']:8.2f}  {r['points']}"
+
+    def depth_line(r: dict) -> str:
+        if r["depth_mae_mm"] is None or r["depth_mae_mm"] != r["depth_mae_mm"]:  # None or NaN
+            return "  depth maps: no view has a valid predicted depth"
+        missing = r.get("depth_views_missing", 0)
+        return (
+            f"  depth maps: MAE {r['depth_mae_mm']:.2f} mm, "
+            f"{100 * r['depth_err>4mm']:.1f}% of pixels off by > 4 mm or without depth"
+            + (f" ({missing} view(s) without any valid depth left out)" if missing else "")
+        )
 
     size = m["scene"]["size"]
     return "\n".join(
@@ -197,8 +210,7 @@ def summary(m: dict) -> str:
             "  point cloud (DTU protocol, mm)   acc      comp     overall  points",
             row("MonoMVSNet", net),
             row("median-depth planes", base),
-            f"  depth maps: MAE {net['depth_mae_mm']:.2f} mm, "
-            f"{100 * net['depth_err>4mm']:.1f}% of pixels off by > 4 mm",
+            depth_line(net),
             f"  time (s): {m['seconds']}",
             f"  outputs: {m['outputs']['ply']}, {m['outputs']['depth']}, metrics.json",
         ]

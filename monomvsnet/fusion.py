@@ -47,7 +47,9 @@ Known, intended deviations from the reference (NumPy + cv2.remap):
 * A reprojected z of exactly 0 is not replaced by 1e-5 before the division: inf/NaN fail every
   threshold, as the guarded huge coordinates do in the reference.
 * Colours are decoded with OpenCV (the reference uses PIL); JPEG decoders may differ by a grey level.
-* NaN depths are read as 0 (invalid).
+* NaN depths are read as 0 (invalid). An infinite or negative depth, a NaN or infinite confidence, a
+  camera file that is no camera or a truncated image is an MVSFormatError naming the file
+  (:func:`~monomvsnet.data.io.check_depth_values`, :func:`~monomvsnet.data.io.read_cam_file`).
 """
 
 from __future__ import annotations
@@ -69,7 +71,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from .config_io import ConfigError, check_required, load_config, merge
-from .data.io import read_cam_file, read_image, read_pair_file, read_pfm
+from .data.io import check_depth_values, read_cam_file, read_image, read_pair_file, read_pfm
 from .errors import UserError
 from .eval.pointcloud import write_ply
 from .geometry import (
@@ -531,6 +533,13 @@ def _check_inputs(scan: str, pair_path: Path, pairs: list, scan_dir: Path) -> No
         )
 
 
+def _read_depth(path: Path) -> np.ndarray:
+    """A predicted depth map, checked (finite or NaN, >= 0), NaN read as 0."""
+    depth = read_pfm(path)
+    check_depth_values(depth, path, "depth", allow_nan=True)
+    return np.nan_to_num(depth, nan=0.0)
+
+
 def _write_mask(path: Path, mask: np.ndarray) -> None:
     if not cv2.imwrite(str(path), mask.astype(np.uint8) * 255):
         raise FusionError(f"could not write {path}")
@@ -557,7 +566,7 @@ def fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) 
     # Every depth map and camera of the scan is read once (the reference re-reads them per pair).
     views = sorted({v for r, s in pairs for v in (r, *s)})
     row = {v: k for k, v in enumerate(views)}
-    depth_list = [np.nan_to_num(read_pfm(_scan_files(scan_dir, v)["depth"]), nan=0.0) for v in views]
+    depth_list = [_read_depth(_scan_files(scan_dir, v)["depth"]) for v in views]
     shapes = {d.shape for d in depth_list}
     if len(shapes) != 1 or len(next(iter(shapes))) != 2:
         raise FusionError(f"scan {scan}: depth maps must be single-channel and of one size, found {shapes}")
@@ -573,6 +582,7 @@ def fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) 
     for ref, srcs in tqdm(pairs, desc=f"fusion {scan}", unit="view"):
         files = _scan_files(scan_dir, ref)
         conf = read_pfm(files["confidence"])
+        check_depth_values(conf, files["confidence"], "confidence")
         image = read_image(files["image"])
         if conf.shape != (H, W) or image.shape[:2] != (H, W):
             raise FusionError(

@@ -3,6 +3,13 @@
 The trainer logs whatever these return; the names follow the authors' logs (facts §2.3):
 ``abs_depth_error`` and ``thres{2,4,8}mm_error`` on the winner-take-all depth, in the dataset's depth
 unit (millimetres for DTU and the synthetic scene).
+
+:func:`depth_error_stats` is the one definition of the depth errors, shared by the trainer
+(:func:`depth_error_metrics`), ``python -m monomvsnet.eval.depth`` and the demo. Over an image's GT
+pixels, a predicted depth that is NaN, infinite or <= 0 is *invalid* (a hole): it counts as an error
+above every threshold (a hole is wrong at any tolerance), and the mean absolute error is taken over the
+GT pixels with a valid prediction (the error of a hole has no size). For a network's dense, positive
+output nothing changes; a NaN prediction is never a perfect score.
 """
 
 from __future__ import annotations
@@ -14,13 +21,47 @@ import torch
 ERROR_THRESHOLDS = (2.0, 4.0, 8.0)
 
 
+def depth_error_stats(
+    depth: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, thresholds: Sequence[float] = ERROR_THRESHOLDS
+) -> dict:
+    """Per-image depth errors (the rule of the module docstring), in the dtype of ``depth``.
+
+    Args:
+        depth: ``[B, H, W]`` predicted depth.
+        gt: ``[B, H, W]`` ground truth.
+        mask: ``[B, H, W]`` bool, pixels with ground truth.
+        thresholds: error thresholds, in the depth unit (strict ">").
+
+    Returns:
+        ``num_gt`` and ``num_valid`` (``[B]`` int64: GT pixels, and those with a valid prediction),
+        ``abs_error`` (``[B]``: mean |d - d_gt| over the valid ones, NaN where there is none) and
+        ``above`` (``{t: [B]}``: fraction of the GT pixels that are invalid or off by more than t, NaN
+        where there is no GT pixel).
+    """
+    mask = mask.bool()
+    valid = mask & torch.isfinite(depth) & (depth > 0)
+    num_gt = mask.flatten(1).sum(1)
+    num_valid = valid.flatten(1).sum(1)
+    err = torch.where(valid, (depth - gt).abs(), torch.zeros((), dtype=depth.dtype, device=depth.device))
+    nan = torch.full_like(err[:, 0, 0], float("nan"))
+    abs_error = torch.where(num_valid > 0, err.flatten(1).sum(1) / num_valid.clamp_min(1), nan)
+    hole = mask & ~valid
+    above = {}
+    for t in thresholds:
+        wrong = ((err > t) & valid) | hole
+        above[t] = torch.where(num_gt > 0, wrong.to(err.dtype).flatten(1).sum(1) / num_gt.clamp_min(1), nan)
+    return {"num_gt": num_gt, "num_valid": num_valid, "abs_error": abs_error, "above": above}
+
+
 def depth_error_metrics(
     depth: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, thresholds: Sequence[float] = ERROR_THRESHOLDS
 ) -> dict[str, torch.Tensor]:
-    """Mean absolute error and the fractions of pixels with error above each threshold.
+    """Mean absolute error and the fractions of pixels with error above each threshold
+    (:func:`depth_error_stats`, float32).
 
-    Each image's value is taken over its own masked pixels, then images with at least one masked
-    pixel are averaged (NaN when none has any).
+    Each image's value is taken over its own masked pixels, then averaged over the images with at
+    least one masked pixel (the absolute error over those with a valid prediction; NaN when none has
+    any). A hole counts as an error above every threshold.
 
     Args:
         depth: ``[B, H, W]`` predicted depth.
@@ -31,19 +72,12 @@ def depth_error_metrics(
     Returns:
         ``abs_depth_error`` and ``thres{t}mm_error`` (``t`` printed as an integer when it is one).
     """
-    mask = mask.bool()
-    count = mask.flatten(1).sum(1)
-    has_gt = count > 0
-    err = (depth.float() - gt.float()).abs() * mask
-
-    def per_image_mean(values: torch.Tensor) -> torch.Tensor:
-        per_image = values.flatten(1).sum(1) / count.clamp_min(1)
-        return per_image[has_gt].mean()
-
-    out = {"abs_depth_error": per_image_mean(err)}
+    stats = depth_error_stats(depth.float(), gt.float(), mask, thresholds)
+    out = {"abs_depth_error": stats["abs_error"][stats["num_valid"] > 0].mean()}
+    has_gt = stats["num_gt"] > 0
     for t in thresholds:
         name = f"thres{int(t) if float(t).is_integer() else t}mm_error"
-        out[name] = per_image_mean(((err > t) & mask).float())
+        out[name] = stats["above"][t][has_gt].mean()
     return out
 
 

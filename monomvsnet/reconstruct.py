@@ -44,12 +44,18 @@ import cv2
 
 from .colmap import ColmapError, ConvertConfig, convert_model, import_pycolmap, undistort_model
 from .config_io import ConfigError
-from .data.io import MVSFormatError
+from .data.io import MVSFormatError, image_file_problem
 from .errors import UserError
 
 logger = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
+# Photo formats OpenCV does not decode: refused by name rather than ignored (README "Your own photos").
+UNSUPPORTED_PHOTO_SUFFIXES = (
+    ".heic", ".heif", ".hif", ".avif",  # HEIF containers (phones)
+    ".dng", ".raw", ".cr2", ".cr3", ".crw", ".nef", ".nrw", ".arw", ".srf", ".sr2", ".orf", ".rw2",
+    ".raf", ".pef", ".srw", ".x3f", ".3fr", ".erf", ".kdc", ".mrw", ".mos", ".iiq", ".rwl",  # camera RAW
+)  # fmt: skip
 MATCHERS = ("exhaustive", "sequential")
 STOPS = ("sfm", "scene", "depth", "ply")
 NUM_STEPS = 8
@@ -117,8 +123,9 @@ def list_images(image_dir: str | os.PathLike) -> list[str]:
     """Names of the images in ``image_dir`` (top level, sorted), each checked to decode.
 
     Raises:
-        ReconstructError: missing or empty folder, no file with an image suffix, fewer than 2 images, or
-            files that do not decode (all of them listed).
+        ReconstructError: missing or empty folder, HEIC/HEIF or camera RAW photos (listed: convert them
+            to JPEG first), no file with an image suffix, fewer than 2 images, or files that do not
+            decode or are truncated (all of them listed).
     """
     folder = Path(image_dir)
     if not folder.is_dir():
@@ -126,23 +133,35 @@ def list_images(image_dir: str | os.PathLike) -> list[str]:
     files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
     if not files:
         raise ReconstructError(f"image folder {folder} is empty: put the photos (JPEG or PNG) there")
+    unsupported = [p.name for p in files if p.suffix.lower() in UNSUPPORTED_PHOTO_SUFFIXES]
+    listed = f"{', '.join(unsupported[:10])}{' ...' if len(unsupported) > 10 else ''}"
     images = [p for p in files if p.suffix.lower() in IMAGE_SUFFIXES]
     others = sorted({p.suffix.lower() or p.name for p in files if p not in images})
     if not images:
         raise ReconstructError(
             f"no images in {folder}: found {len(files)} file(s) of type {', '.join(others)}; "
-            f"supported are {', '.join(IMAGE_SUFFIXES)} (convert e.g. HEIC or RAW photos to JPEG first)"
+            f"supported are {', '.join(IMAGE_SUFFIXES)} (convert e.g. HEIC or RAW photos to JPEG first"
+            + (f": {listed})" if unsupported else ")")
+        )
+    bad = [
+        p.name
+        for p in images
+        if cv2.imread(str(p), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None or image_file_problem(p) is not None
+    ]
+    if bad:
+        raise ReconstructError(
+            f"{len(bad)} of {len(images)} image(s) in {folder} cannot be decoded (corrupt, truncated or not "
+            f"the format their suffix says): {', '.join(bad[:10])}{' ...' if len(bad) > 10 else ''}; "
+            "remove or re-export them"
+        )
+    if unsupported:
+        raise ReconstructError(
+            f"{len(unsupported)} photo(s) in {folder} are HEIC/HEIF or camera RAW, which cannot be read: "
+            f"{listed}; convert them to JPEG first (or remove them)"
         )
     if others:
         logger.warning(
             "ignoring %d file(s) of type %s in %s", len(files) - len(images), ", ".join(others), folder
-        )
-    bad = [p.name for p in images if cv2.imread(str(p), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None]
-    if bad:
-        raise ReconstructError(
-            f"{len(bad)} of {len(images)} image(s) in {folder} cannot be decoded (corrupt or not the format "
-            f"their suffix says): {', '.join(bad[:10])}{' ...' if len(bad) > 10 else ''}; "
-            "remove or re-export them"
         )
     if len(images) < 2:
         raise ReconstructError(

@@ -2,23 +2,37 @@
 
     python -m monomvsnet.eval.depth --pred OUT_DIR/scan1/depth_est --gt GT_DIR [--gt-name "{vid:08d}.pfm"]
 
-As the reference's training metrics (reference facts 2.3): per image, over the pixels with GT depth
-> 0 (and the optional mask), ``mae`` = mean |d - d_gt|, ``e2``/``e4``/``e8`` = percentage of those
-pixels with |d - d_gt| > 2 / 4 / 8 mm; the dataset numbers are means over images.
+As the reference's training metrics (reference facts 2.3), with the trainer's code
+(:func:`monomvsnet.metrics.depth_error_stats`): per image, over the pixels with GT depth > 0 (and the
+optional mask), ``mae`` = mean |d - d_gt|, ``e2``/``e4``/``e8`` = percentage of those pixels with
+|d - d_gt| > 2 / 4 / 8 mm; the dataset numbers are means over images.
+
+Invalid predictions never score well:
+
+* A predicted pixel that is NaN or 0 (no depth) is a hole. It counts as an error above every
+  threshold (in ``e2``/``e4``/``e8``); ``mae`` is over the GT pixels with a prediction, and
+  ``invalid`` is the percentage of GT pixels that are holes.
+* An image with no valid prediction on any GT pixel is *missing*: its metrics are NaN (``null`` in
+  the JSON), it is left out of the means, and the mean reports ``num_missing`` (also printed). Images
+  without GT pixels are left out too (``num_no_gt``).
+* A prediction with infinite or negative depths, or a GT map with NaN, infinite or negative values,
+  is an error naming the file (a corrupt file, not a bad prediction).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
-from ..data.io import read_pfm
+from ..data.io import check_depth_values, read_pfm
+from ..metrics import depth_error_stats
+from .report import json_text
 
 logger = logging.getLogger(__name__)
 
@@ -37,7 +51,10 @@ def depth_metrics(
         thresholds: error thresholds (mm), strict ">".
 
     Returns:
-        ``mae`` and ``e{t:g}`` (percent) per threshold, ``num_pixels``; NaN metrics without valid pixels.
+        ``mae``, ``e{t:g}`` (percent) per threshold and ``invalid`` (percent of GT pixels without a
+        valid prediction); ``num_pixels`` (GT pixels), ``num_valid`` (those with a valid prediction)
+        and ``missing`` (GT but no valid prediction). All metrics are NaN without GT pixels and for a
+        missing image (module docstring).
     """
     pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
     if pred.shape != gt.shape:
@@ -45,19 +62,33 @@ def depth_metrics(
     valid = gt > 0
     if mask is not None:
         valid &= np.asarray(mask, bool)
-    err = np.abs(pred[valid] - gt[valid])
-    out = {"mae": float(err.mean()) if err.size else float("nan"), "num_pixels": int(err.size)}
+    stats = depth_error_stats(
+        torch.from_numpy(pred)[None], torch.from_numpy(gt)[None], torch.from_numpy(valid)[None], thresholds
+    )
+    num_gt, num_valid = int(stats["num_gt"][0]), int(stats["num_valid"][0])
+    missing = num_gt > 0 and num_valid == 0
+    nan = float("nan")
+    out = {"mae": float(stats["abs_error"][0]) if num_valid else nan}
     for t in thresholds:
-        out[f"e{t:g}"] = float(100.0 * (err > t).mean()) if err.size else float("nan")
+        out[f"e{t:g}"] = nan if missing or not num_gt else 100.0 * float(stats["above"][t][0])
+    out["invalid"] = nan if missing or not num_gt else 100.0 * (num_gt - num_valid) / num_gt
+    out.update(num_pixels=num_gt, num_valid=num_valid, missing=missing)
     return out
 
 
+_COUNTS = ("num_pixels", "num_valid", "missing")
+
+
 def mean_metrics(per_image: list[dict]) -> dict:
-    """Mean over images of every metric (images without valid pixels are left out)."""
-    used = [m for m in per_image if m["num_pixels"] > 0]
-    keys = [k for k in (used[0] if used else {}) if k != "num_pixels"]
-    out = {k: float(np.mean([m[k] for m in used])) for k in keys}
+    """Mean over images of every metric, over the images with GT pixels and a valid prediction;
+    ``num_images`` counts those, ``num_missing`` the images with GT but no valid prediction and
+    ``num_no_gt`` those without GT pixels. Every metric is NaN when no image is left."""
+    used = [m for m in per_image if m["num_pixels"] > 0 and not m.get("missing", False)]
+    keys = [k for k in (per_image[0] if per_image else {}) if k not in _COUNTS]
+    out = {k: float(np.mean([m[k] for m in used])) if used else float("nan") for k in keys}
     out["num_images"] = len(used)
+    out["num_missing"] = sum(1 for m in per_image if m.get("missing", False))
+    out["num_no_gt"] = sum(1 for m in per_image if m["num_pixels"] == 0)
     return out
 
 
@@ -67,6 +98,11 @@ def evaluate_folder(
     """Metrics of every ``pred_dir/{vid:08d}.pfm`` against ``gt_dir/{gt_name}``.
 
     With ``resize``, a prediction of another size is nearest-resized to the GT size first.
+
+    Raises:
+        FileNotFoundError: no prediction, or a GT file missing.
+        MVSFormatError: a malformed PFM, a prediction with infinite or negative depths or a GT with
+            NaN, infinite or negative values (naming the file).
     """
     preds = sorted(pred_dir.glob("*.pfm"))
     if not preds:
@@ -78,6 +114,8 @@ def evaluate_folder(
         if not gt_path.is_file():
             raise FileNotFoundError(f"GT depth of view {vid} not found: {gt_path}")
         pred, gt = read_pfm(path), read_pfm(gt_path)
+        check_depth_values(pred, path, "depth", allow_nan=True)
+        check_depth_values(gt, gt_path, "depth")
         if pred.shape != gt.shape and resize:
             pred = cv2.resize(pred, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST)
         per_image[vid] = depth_metrics(pred, gt)
@@ -98,13 +136,18 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"monomvsnet.eval.depth: error: {exc}\n")
         return 2
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
+        Path(args.json).write_text(json_text(result))
     mean = result["mean"]
     sys.stdout.write(
         f"images {mean['num_images']}  MAE {mean['mae']:.3f} mm  "
         + "  ".join(f"{k} {v:.2f} %" for k, v in mean.items() if k.startswith("e"))
-        + "\n"
+        + f"  invalid {mean['invalid']:.2f} %\n"
     )
+    if mean["num_missing"]:
+        sys.stdout.write(
+            f"warning: {mean['num_missing']} image(s) have no valid predicted depth on their GT pixels: "
+            "reported as missing (null) and left out of the means\n"
+        )
     return 0
 
 
