@@ -96,6 +96,17 @@ def depth_errors(depth_dir: Path, scene: Path) -> dict:
     }
 
 
+def score_cloud(name: str, ply: Path | None, gt_dir: Path, seed: int) -> dict:
+    """DTU-protocol acc / comp / overall (mm) of a fused cloud; ``ply`` None (no point survived fusion)
+    is an empty cloud: no numbers (None, ``null`` in metrics.json) and ``note`` "empty cloud", never
+    the 20 mm cut-off as if it had been measured."""
+    if ply is None:
+        logger.warning("%s: empty cloud (no point survived fusion), no accuracy or completeness", name)
+        return {"acc": None, "comp": None, "overall": None, "points": 0, "note": "empty cloud"}
+    r = evaluate_scan(ply, gt_dir, GT_SCAN, seed=seed)
+    return {"acc": r.acc, "comp": r.comp, "overall": r.overall, "points": r.num_points}
+
+
 def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
     start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
@@ -156,14 +167,10 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
         input_dir=str(out / "baseline"),
     )
     baseline_ply = fuse_scan(baseline_cfg, scene.name).ply
-    results = {}
-    for name, ply in (("monomvsnet", fused.ply), ("baseline_median_plane", baseline_ply)):
-        if ply is None:  # no point survived fusion: there is nothing to score (not "20 mm")
-            logger.warning("%s: empty cloud (no point survived fusion), no accuracy or completeness", name)
-            results[name] = {"acc": None, "comp": None, "overall": None, "points": 0, "note": "empty cloud"}
-            continue
-        r = evaluate_scan(ply, gt_dir, GT_SCAN, seed=seed)
-        results[name] = {"acc": r.acc, "comp": r.comp, "overall": r.overall, "points": r.num_points}
+    results = {
+        name: score_cloud(name, ply, gt_dir, seed)
+        for name, ply in (("monomvsnet", fused.ply), ("baseline_median_plane", baseline_ply))
+    }
     timings["evaluation"] = time.perf_counter() - t
     results["monomvsnet"].update(depth_errors(out / "depth" / scene.name / "depth_est", scene))
 
