@@ -613,6 +613,26 @@ def test_tanks_evaluation_with_a_broken_crop_is_an_error(tmp_path):
     )
 
 
+def test_tanks_log_that_does_not_match_the_reference(tmp_path):
+    """A reconstruction .log with another number of cameras than the reference COLMAP log is an
+    MVSFormatError naming the log; a .log with a NaN pose names its lines."""
+    gt_dir = tmp_path / "Barn"
+    gt_dir.mkdir()
+    _cloud(gt_dir / "Barn.ply", 100)
+    _cloud(tmp_path / "rec.ply", 100)
+    np.savetxt(gt_dir / "Barn_trans.txt", np.eye(4))
+    _crop(gt_dir / "Barn.json")
+    write_trajectory(gt_dir / "Barn_COLMAP_SfM.log", [np.eye(4)] * 3)
+    log = tmp_path / "rec.log"
+    write_trajectory(log, [np.eye(4)] * 2)
+    evaluate = lambda: evaluate_scene(tmp_path / "rec.ply", gt_dir, "Barn", log=log)  # noqa: E731
+    raises_user_error(evaluate, str(log), "the log has 2 cameras, the reference COLMAP log 3")
+    pose = np.eye(4)
+    pose[0, 3] = np.nan
+    write_trajectory(log, [np.eye(4)] * 2 + [pose])
+    raises_user_error(evaluate, f"{log} lines 11-15", "non-finite value in the pose")
+
+
 # ----------------------------------------------------------------------------------------------------
 # Metrics never hide failure
 

@@ -405,9 +405,14 @@ def evaluate_scene(
         init = gt_trans
     else:
         mapping = gt_dir / f"{scene}_mapping_reference.txt"
-        init = trajectory_alignment(
-            read_trajectory(log), read_trajectory(files["reference_log"]), gt_trans, mapping
-        )
+        try:
+            init = trajectory_alignment(
+                read_trajectory(log), read_trajectory(files["reference_log"]), gt_trans, mapping
+            )
+        except MVSFormatError:
+            raise
+        except ValueError as exc:  # the log does not match the reference log
+            raise MVSFormatError(log, f"{exc} ({files['reference_log']})") from None
     trans = refine_alignment(pcd, gt, init, volume, tau, icp_criteria)
     result = precision_recall(pcd, gt, trans, volume, tau)
     summary = {k: result[k] for k in ("precision", "recall", "fscore", "tau")}
