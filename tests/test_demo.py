@@ -14,6 +14,13 @@ def test_demo_pipeline_writes_cloud_depth_and_metrics(tmp_path):
     assert len(list((tmp_path / "depth" / "generic" / "confidence").glob("*.png"))) == 16
     net = m["point_cloud_mm"]["monomvsnet"]
     assert net["depth_mae_mm"] > 0 and 0 <= net["depth_err>4mm"] <= 1
-    for r in m["point_cloud_mm"].values():
-        assert 0 <= r["acc"] <= 20 and 0 <= r["comp"] <= 20
+    # 3 steps may leave the network's cloud empty: then it is recorded as such (null, "empty cloud"),
+    # never as the 20 mm cut-off; the baseline's planes always give points.
+    for name, r in m["point_cloud_mm"].items():
+        if r["points"] == 0:
+            assert name == "monomvsnet" and r["acc"] is None and r["note"] == "empty cloud"
+            assert "empty cloud" in summary(m)
+        else:
+            assert 0 <= r["acc"] <= 20 and 0 <= r["comp"] <= 20
     assert "MonoMVSNet" in summary(m) and "median-depth planes" in summary(m)
+    json.loads((tmp_path / "metrics.json").read_text(), parse_constant=lambda c: 1 / 0)  # strict JSON
