@@ -31,7 +31,8 @@ from .atomic import atomic_copy, atomic_write_json
 from .data.io import read_pfm, write_pfm
 from .data.synthetic import render_scene
 from .errors import run_cli
-from .eval.dtu import DTUProtocol, evaluate_scan
+from .eval.depth import evaluate_folder
+from .eval.dtu import evaluate_scan
 from .fusion import fuse_scan, load_fusion_config
 from .inference import REPO_ROOT, load_inference_config, run_inference
 
@@ -85,16 +86,27 @@ def write_plane_baseline(scene: Path, depth_dir: Path, out_dir: Path) -> None:
         write_pfm(out_dir / "confidence" / pfm.name, np.ones(shape, dtype=np.float32))
 
 
-def depth_errors(depth_dir: Path, scene: Path) -> dict[str, float]:
-    """Mean over views of the depth MAE (mm) and of the share of GT pixels off by more than 4 mm."""
-    mae, bad = [], []
-    for pfm in sorted(depth_dir.glob("*.pfm")):
-        pred, gt = read_pfm(pfm), read_pfm(scene / "depths" / pfm.name)
-        valid = gt > 0
-        err = np.abs(pred[valid] - gt[valid])
-        mae.append(float(err.mean()))
-        bad.append(float((err > 4).mean()))
-    return {"depth_mae_mm": float(np.mean(mae)), "depth_err>4mm": float(np.mean(bad))}
+def depth_errors(depth_dir: Path, scene: Path) -> dict:
+    """Mean over views of the depth MAE (mm) and of the share of GT pixels off by more than 4 mm (or
+    without a valid prediction), by ``python -m monomvsnet.eval.depth``'s rule; views without a valid
+    prediction are counted in ``depth_views_missing`` (and left out of the means)."""
+    mean = evaluate_folder(depth_dir, scene / "depths")["mean"]
+    return {
+        "depth_mae_mm": mean["mae"],
+        "depth_err>4mm": mean["e4"] / 100.0,
+        "depth_views_missing": mean["num_missing"],
+    }
+
+
+def score_cloud(name: str, ply: Path | None, gt_dir: Path, seed: int) -> dict:
+    """DTU-protocol acc / comp / overall (mm) of a fused cloud; ``ply`` None (no point survived fusion)
+    is an empty cloud: no numbers (None, ``null`` in metrics.json) and ``note`` "empty cloud", never
+    the 20 mm cut-off as if it had been measured."""
+    if ply is None:
+        logger.warning("%s: empty cloud (no point survived fusion), no accuracy or completeness", name)
+        return {"acc": None, "comp": None, "overall": None, "points": 0, "note": "empty cloud"}
+    r = evaluate_scan(ply, gt_dir, GT_SCAN, seed=seed)
+    return {"acc": r.acc, "comp": r.comp, "overall": r.overall, "points": r.num_points}
 
 
 def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
@@ -158,14 +170,10 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
         input_dir=str(out / "baseline"),
     )
     baseline_ply = fuse_scan(baseline_cfg, scene.name).ply
-    results = {}
-    for name, ply in (("monomvsnet", fused.ply), ("baseline_median_plane", baseline_ply)):
-        if ply is None:  # no point survived fusion: nothing is accurate, every GT point is at the cap
-            cap = DTUProtocol().max_dist
-            results[name] = {"acc": cap, "comp": cap, "overall": cap, "points": 0}
-            continue
-        r = evaluate_scan(ply, gt_dir, GT_SCAN, seed=seed)
-        results[name] = {"acc": r.acc, "comp": r.comp, "overall": r.overall, "points": r.num_points}
+    results = {
+        name: score_cloud(name, ply, gt_dir, seed)
+        for name, ply in (("monomvsnet", fused.ply), ("baseline_median_plane", baseline_ply))
+    }
     timings["evaluation"] = time.perf_counter() - t
     results["monomvsnet"].update(depth_errors(out / "depth" / scene.name / "depth_est", scene))
 
@@ -189,7 +197,19 @@ def summary(m: dict) -> str:
     net, base = m["point_cloud_mm"]["monomvsnet"], m["point_cloud_mm"]["baseline_median_plane"]
 
     def row(name: str, r: dict) -> str:
+        if r["points"] == 0 or r["acc"] is None:
+            return f"    {name:<28}{'empty cloud (no point survived fusion)':>26}  {r['points']}"
         return f"    {name:<28}{r['acc']:8.2f} {r['comp']:8.2f} {r['overall']:8.2f}  {r['points']}"
+
+    def depth_line(r: dict) -> str:
+        if r["depth_mae_mm"] is None or r["depth_mae_mm"] != r["depth_mae_mm"]:  # None or NaN
+            return "  depth maps: no view has a valid predicted depth"
+        missing = r.get("depth_views_missing", 0)
+        return (
+            f"  depth maps: MAE {r['depth_mae_mm']:.2f} mm, "
+            f"{100 * r['depth_err>4mm']:.1f}% of pixels off by > 4 mm or without depth"
+            + (f" ({missing} view(s) without any valid depth left out)" if missing else "")
+        )
 
     size = m["scene"]["size"]
     return "\n".join(
@@ -200,8 +220,7 @@ def summary(m: dict) -> str:
             "  point cloud (DTU protocol, mm)   acc      comp     overall  points",
             row("MonoMVSNet", net),
             row("median-depth planes", base),
-            f"  depth maps: MAE {net['depth_mae_mm']:.2f} mm, "
-            f"{100 * net['depth_err>4mm']:.1f}% of pixels off by > 4 mm",
+            depth_line(net),
             f"  time (s): {m['seconds']}",
             f"  outputs: {m['outputs']['ply']}, {m['outputs']['depth']}, metrics.json",
         ]
