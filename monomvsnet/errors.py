@@ -72,6 +72,8 @@ def run_cli(
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = debug_requested(argv)
     argv = [a for a in argv if a != "--debug"]
+    if not debug:
+        _quiet_opencv()
     prefix = f"{prog}: " if prog else ""
     try:
         status = main(argv)
@@ -86,6 +88,18 @@ def run_cli(
         sys.stderr.write(f"{prefix}interrupted\n")
         return EXIT_INTERRUPTED
     return int(status or 0)
+
+
+def _quiet_opencv() -> None:
+    """Silence OpenCV's own log lines (``[ERROR:0@0.4] ... grfmt_png.cpp``): every image is checked
+    where it is read and a file that does not decode is reported as one error naming it. A process-wide
+    setting, so only entry points call it (DataLoader workers inherit it)."""
+    try:
+        import cv2
+
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    except (ImportError, AttributeError):
+        pass
 
 
 def cli_entry(main: Callable[[list[str]], int | None], prog: str = "") -> Callable[[], None]:

@@ -652,37 +652,39 @@ def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None)
     H, W = depths.shape[1:]
 
     xyz_parts, rgb_parts = [], []
-    for ref, srcs in tqdm(pairs, desc=f"fusion {scan}", unit="view"):
-        files = _scan_files(scan_dir, ref)
-        conf = read_pfm(files["confidence"])
-        check_depth_values(conf, files["confidence"], "confidence")
-        image = read_image(files["image"])
-        if conf.shape != (H, W) or image.shape[:2] != (H, W):
-            raise FusionError(
-                f"scan {scan} view {ref}: confidence {conf.shape} / image {image.shape[:2]} do not match "
-                f"the depth size {(H, W)} ({files['confidence']}, {files['image']})"
-            )
-        r = row[ref]
-        idx = torch.tensor([row[s] for s in srcs], dtype=torch.long)
-        with torch.no_grad():
-            out = fuse_view(
-                depths[r].to(device),
-                torch.from_numpy(conf).to(device),
-                P[r].to(device),
-                depths[idx],
-                P[idx],
-                rule,
-                cfg.source_chunk,
-                all_pixels=cfg.save_masks,
-            )
-            final = out["final"]
-            pts = backproject(out["depth"][None], K[r : r + 1].to(device), E[r : r + 1].to(device))[0]
-            xyz_parts.append(pts[final].float().cpu().numpy())
-        final_np = final.cpu().numpy()
-        rgb_parts.append(image[final_np])
-        if cfg.save_masks:
-            for name in ("photo", "geo", "final"):
-                _write_mask(out_dir / scan / "mask" / f"{ref:08d}_{name}.png", out[name].cpu().numpy())
+    # "with": the bar is closed before an error propagates, so the error line is the last one.
+    with tqdm(pairs, desc=f"fusion {scan}", unit="view") as bar:
+        for ref, srcs in bar:
+            files = _scan_files(scan_dir, ref)
+            conf = read_pfm(files["confidence"])
+            check_depth_values(conf, files["confidence"], "confidence")
+            image = read_image(files["image"])
+            if conf.shape != (H, W) or image.shape[:2] != (H, W):
+                raise FusionError(
+                    f"scan {scan} view {ref}: confidence {conf.shape} / image {image.shape[:2]} do not match "
+                    f"the depth size {(H, W)} ({files['confidence']}, {files['image']})"
+                )
+            r = row[ref]
+            idx = torch.tensor([row[s] for s in srcs], dtype=torch.long)
+            with torch.no_grad():
+                out = fuse_view(
+                    depths[r].to(device),
+                    torch.from_numpy(conf).to(device),
+                    P[r].to(device),
+                    depths[idx],
+                    P[idx],
+                    rule,
+                    cfg.source_chunk,
+                    all_pixels=cfg.save_masks,
+                )
+                final = out["final"]
+                pts = backproject(out["depth"][None], K[r : r + 1].to(device), E[r : r + 1].to(device))[0]
+                xyz_parts.append(pts[final].float().cpu().numpy())
+            final_np = final.cpu().numpy()
+            rgb_parts.append(image[final_np])
+            if cfg.save_masks:
+                for name in ("photo", "geo", "final"):
+                    _write_mask(out_dir / scan / "mask" / f"{ref:08d}_{name}.png", out[name].cpu().numpy())
 
     xyz = np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3), np.float32)
     rgb = np.concatenate(rgb_parts) if rgb_parts else np.zeros((0, 3), np.uint8)

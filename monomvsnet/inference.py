@@ -536,12 +536,12 @@ def _run(
             num_workers=cfg.num_workers,
             pin_memory=device.type == "cuda",
         )
-        bar = tqdm(total=len(indices), desc=scan, unit="view", disable=ranks.rank != 0)
-        for batch in loader:
-            seconds = _infer_batch(model, batch, device, dtype, confidence_mode(cfg, scan), folder, cfg)
-            batches.append((ranks.rank, scan, len(batch["ref_id"]), seconds))
-            bar.update(len(batch["ref_id"]))
-        bar.close()
+        # "with": the bar is closed before an error propagates, so the error line is the last one.
+        with tqdm(total=len(indices), desc=scan, unit="view", disable=ranks.rank != 0) as bar:
+            for batch in loader:
+                seconds = _infer_batch(model, batch, device, dtype, confidence_mode(cfg, scan), folder, cfg)
+                batches.append((ranks.rank, scan, len(batch["ref_id"]), seconds))
+                bar.update(len(batch["ref_id"]))
         mine = [(n, sec) for _, s, n, sec in batches if s == scan]
         if mine:
             views, seconds = sum(n for n, _ in mine), sum(sec for _, sec in mine)

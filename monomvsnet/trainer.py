@@ -403,9 +403,8 @@ class Trainer:
         show = self.dist.is_main and cfg.log.progress
         desc = f"epoch {self.epoch + 1}/{cfg.train.epochs}"
         bar = tqdm(total=self.steps_per_epoch, initial=self.step_in_epoch, desc=desc, disable=not show)
-        with logging_redirect_tqdm():  # log lines above the bar, not through it
+        with bar, logging_redirect_tqdm():  # log lines above the bar; closed before an error propagates
             self._run_steps(bar, max_steps)
-        bar.close()
 
     def _run_steps(self, bar: tqdm, max_steps: float) -> None:
         cfg = self.cfg
