@@ -8,17 +8,21 @@ Errors raised in DataLoader worker processes reach the user as the same one line
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from monomvsnet.data.io import MVSFormatError
+from monomvsnet.data.io import MVSFormatError, read_pfm, write_pfm
 from monomvsnet.data.synthetic import render_scene
 from monomvsnet.errors import UserError, one_line, run_cli
+from monomvsnet.eval.pointcloud import write_ply
+from monomvsnet.eval.tanks import write_trajectory
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -169,6 +173,63 @@ def test_cli_user_errors_are_one_line_and_exit_2(files, name):
     """Each CLI answers a missing file, an unreadable checkpoint or an unknown key with one line."""
     _, argv, needles = next(c for c in cases(files) if c[0] == name)
     assert_one_line_error(run(argv, REPO), *needles)
+
+
+def test_file_faults_reach_the_user_as_one_line(files, tmp_path):
+    """Faults inside files, through the real CLIs: an infinite depth given to fusion, a PLY cut short
+    given to the TnT packager, a HEIC photo given to reconstruct, num_views=1 given to test.py."""
+    gen = files["generic"]
+    outputs = tmp_path / "outputs" / "scan1"
+    for sub in ("depth_est", "confidence", "cams", "images"):
+        (outputs / sub).mkdir(parents=True)
+    for vid in range(4):
+        name = f"{vid:08d}"
+        depth = read_pfm(gen / "depths" / f"{name}.pfm")
+        if vid == 1:
+            depth[3, 5] = np.inf
+        write_pfm(outputs / "depth_est" / f"{name}.pfm", depth)
+        write_pfm(outputs / "confidence" / f"{name}.pfm", np.ones_like(depth))
+        shutil.copy(gen / "cams" / f"{name}_cam.txt", outputs / "cams")
+        shutil.copy(gen / "images" / f"{name}.png", outputs / "images" / f"{name}.jpg")
+    shutil.copy(gen / "pair.txt", outputs / "pair.txt")
+    argv = ["fusion.py", "--config", "configs/fusion_dtu.yaml", "--input", str(tmp_path / "outputs")]
+    assert_one_line_error(run(argv, REPO), "00000001.pfm")
+
+    fused = tmp_path / "fused"
+    fused.mkdir()
+    for scene in ("Family", "Horse", "Playground", "Francis", "Train", "Lighthouse", "M60", "Panther"):
+        write_ply(fused / f"{scene}.ply", np.random.default_rng(0).normal(size=(20, 3)).astype(np.float32))
+        write_trajectory(fused / f"{scene}.log", [np.eye(4)] * 3)
+    data = (fused / "Horse.ply").read_bytes()
+    (fused / "Horse.ply").write_bytes(data[: len(data) - 30])
+    argv = ["-m", "monomvsnet.eval.tanks", "package", "--input", str(fused), "--split", "intermediate"]
+    assert_one_line_error(run([*argv, "--out", str(tmp_path / "sub")], REPO), "Horse.ply")
+    assert not (tmp_path / "sub").exists()
+
+    photos = tmp_path / "photos"
+    shutil.copytree(gen / "images", photos)
+    (photos / "IMG_0001.HEIC").write_bytes(b"\x00\x00\x00\x18ftypheic")
+    argv = ["-m", "monomvsnet.reconstruct", str(photos), str(tmp_path / "rec"), "--until", "sfm"]
+    assert_one_line_error(run(argv, REPO), "IMG_0001.HEIC")
+
+    argv = ["test.py", "--config", "configs/generic_test.yaml", f"dataset.root={gen}", "random_weights=true"]
+    proc = run([*argv, f"output_dir={tmp_path / 'o'}", "dataset.num_views=1"], REPO)
+    assert_one_line_error(proc, "num_views")
+
+
+def test_a_prediction_without_valid_pixels_is_missing_not_perfect(files, tmp_path):
+    """eval.depth on an all-NaN prediction: exit 0, the image reported missing and null in the JSON (it
+    used to score 0 % of pixels above every threshold)."""
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    gt = read_pfm(files["generic"] / "depths" / "00000000.pfm")
+    write_pfm(pred / "00000000.pfm", np.full_like(gt, np.nan))
+    out = tmp_path / "m.json"
+    argv = ["-m", "monomvsnet.eval.depth", "--pred", str(pred), "--gt", str(files["generic"] / "depths")]
+    proc = run([*argv, "--json", str(out)], REPO)
+    assert proc.returncode == 0, proc.stderr
+    mean = json.loads(out.read_text())["mean"]  # strict JSON: NaN would not parse
+    assert mean["num_missing"] == 1 and mean["mae"] is None
 
 
 def test_debug_flag_and_environment_show_the_traceback(files):
