@@ -252,7 +252,13 @@ def test_batch_elements_are_independent(model):
     with torch.no_grad():
         both = model(images, K, E, rng)
         one = model(images[1:], K[1:], E[1:], rng[1:])
-    assert torch.allclose(both["depth"][1], one["depth"][0], rtol=1e-4)
+    # The kernels split their sums differently for a batch of 2 and of 1: with random weights the
+    # probabilities are near-uniform, so a rounding-level difference can flip the arg-max of a few pixels
+    # to a neighbouring hypothesis (0.4 % here with one thread). Mixing the samples would change them all.
+    for a, b in zip(both["stages"], one["stages"]):
+        assert torch.allclose(a["prob_volume"][1], b["prob_volume"][0], atol=1e-4)
+    same = torch.isclose(both["depth"][1], one["depth"][0], rtol=1e-4)
+    assert same.float().mean() > 0.98
     assert torch.allclose(both["confidence"][1], one["confidence"][0], atol=1e-4)
 
 
