@@ -6,6 +6,8 @@ from pathlib import Path
 import pytest
 import torch
 
+pytestmark = pytest.mark.slow  # end to end; `pytest -m 'not slow'` skips it
+
 REPO = Path(__file__).resolve().parents[1]
 
 

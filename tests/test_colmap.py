@@ -354,6 +354,7 @@ def _sfm_alignment(gt_dir: Path, out: Path):
     return gt_vids, cams, C_gt, C_est, _similarity(C_est, C_gt)
 
 
+@pytest.mark.slow
 def test_sfm_registers_all_and_matches_gt(gt_dir, sfm_run):
     """pycolmap SfM registers all 16 views; after a similarity alignment the converted cameras are within
     0.5 degree and 1 % of the scene size (largest camera distance from the rig centroid) of the GT, and
@@ -378,6 +379,7 @@ def test_sfm_registers_all_and_matches_gt(gt_dir, sfm_run):
         assert cam.intrinsic[0, 0] == pytest.approx(K_gt[0, 0], rel=0.02)
 
 
+@pytest.mark.slow
 def test_sfm_depth_ranges_and_sources(gt_dir, sfm_run):
     """Each converted depth range (in GT units via the alignment scale) holds >= 99 % of that view's GT
     depths, and every selected source sees at least 30 % of its reference's surface (the first one 60 %)."""
@@ -392,6 +394,7 @@ def test_sfm_depth_ranges_and_sources(gt_dir, sfm_run):
         assert overlaps[0] >= 0.6, (ref, srcs, overlaps)
 
 
+@pytest.mark.slow
 def test_reconstruct_end_to_end_writes_ply(gt_dir, tmp_path):
     """reconstruct() on 8 of the views (every other one, both camera arcs) runs SfM, undistortion,
     conversion, MonoMVSNet and fusion on the CPU and writes a non-empty PLY. The network has random weights
@@ -423,6 +426,7 @@ def test_reconstruct_end_to_end_writes_ply(gt_dir, tmp_path):
     assert (tmp_path / "out" / "summary.json").is_file()
 
 
+@pytest.mark.slow
 def test_reconstruct_cli_messages(gt_dir, tmp_path, capsys):
     """The CLI exits with status 2 and one `error:` line for: an empty folder, a single image, no weights
     for the MVS steps, an output folder of an earlier run, an unknown camera model, and photos SfM cannot

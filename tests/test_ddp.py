@@ -25,6 +25,8 @@ from monomvsnet.models.weights import load_torch_file
 from monomvsnet.run_config import check_run_config, load_run_config
 from monomvsnet.trainer import MODEL_INPUTS, Trainer, build_datasets, build_model, warmup_multistep
 
+pytestmark = pytest.mark.slow  # end to end; `pytest -m 'not slow'` skips it
+
 REPO = Path(__file__).resolve().parents[1]
 WORLD = 2
 STEPS = 3  # 4 samples / 2 ranks / batch 1 = 2 steps per epoch: steps 1-2, validation, step 3 in epoch 2

@@ -2,7 +2,11 @@
 
 import json
 
+import pytest
+
 from monomvsnet.demo import run_demo, summary
+
+pytestmark = pytest.mark.slow  # end to end; `pytest -m 'not slow'` skips it
 
 
 def test_demo_pipeline_writes_cloud_depth_and_metrics(tmp_path):

@@ -171,6 +171,7 @@ def test_batch_of_three_writes_the_same_views_as_batch_of_one(scene, base_run, t
         assert np.abs(c1 - c3)[close].max() < 1e-3
 
 
+@pytest.mark.slow
 def test_torchrun_two_processes_give_the_single_process_files(scene, base_run, tmp_path):
     """``torchrun --nproc_per_node=2 test.py`` (gloo, CPU) splits the views; the files are byte-identical."""
     _, base_out, _ = base_run

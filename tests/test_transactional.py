@@ -194,6 +194,7 @@ def start_training(scene: Path, run_dir: Path) -> subprocess.Popen:
     return subprocess.Popen(cmd, cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+@pytest.mark.slow
 def test_kill9_during_training_then_resume_equals_the_uninterrupted_run(train_scene, reference_run, tmp_path):
     """SIGKILL at a seeded random moment (after a random checkpoint, possibly in the middle of writing the
     next one) loses at most the steps since the last checkpoint: every checkpoint left is readable, and
@@ -217,6 +218,7 @@ def test_kill9_during_training_then_resume_equals_the_uninterrupted_run(train_sc
     assert not temporaries(run_dir)
 
 
+@pytest.mark.slow
 def test_sigint_saves_a_checkpoint_and_resume_continues_exactly(train_scene, reference_run, tmp_path):
     """SIGINT finishes the current step, saves its checkpoint, logs where (and how to resume) and exits
     non-zero; --resume then gives the uninterrupted run's result."""
@@ -394,6 +396,7 @@ def test_failing_test_py_run_with_overwrite_keeps_the_earlier_run(
     assert not staging_dir_for(out).exists()
 
 
+@pytest.mark.slow
 def test_kill9_of_test_py_then_rerun_gives_the_uninterrupted_outputs(infer_scene, infer_reference, tmp_path):
     """SIGKILL of an overwrite=true run at a seeded random moment: the output_dir holds either the whole
     earlier run or the whole new one, never a mix; the rerun removes the staging folder and writes
@@ -454,6 +457,7 @@ def test_fusion_out_of_range_value_is_rejected_before_the_ply_is_touched(fusion_
     assert snapshot(out) == before
 
 
+@pytest.mark.slow
 def test_kill9_of_fusion_then_rerun_gives_the_same_ply_and_no_temporaries(
     fusion_inputs, fusion_reference, tmp_path
 ):
