@@ -20,7 +20,10 @@ def group_correlation(ref: torch.Tensor, warped: torch.Tensor, groups: int) -> t
         ``[B, G, D, H, W]``.
     """
     B, C, D, H, W = warped.shape
-    prod = warped.view(B, groups, C // groups, D, H, W) * ref.view(B, groups, C // groups, 1, H, W)
+    warped = warped.view(B, groups, C // groups, D, H, W)
+    ref = ref.view(B, groups, C // groups, 1, H, W)
+    # Without autograd the product goes in place into the (temporary) warped volume: same values.
+    prod = warped * ref if torch.is_grad_enabled() else warped.mul_(ref)
     return prod.mean(dim=2)
 
 
@@ -52,12 +55,17 @@ def fused_cost_volume(
     C = ref.shape[1]
     weight_sum: torch.Tensor | float = 1e-8
     fused: torch.Tensor | float = 0.0
+    lean = not torch.is_grad_enabled()  # then accumulate in place (same values, fewer full-size maps)
     for n in range(src.shape[1]):
         corr = group_correlation(ref, plane_sweep_warp(src[:, n], src_P_ref[:, n], hypotheses), groups)
         weight = torch.softmax(corr.sum(dim=1) / temperature, dim=1) / C**0.5  # B,D,H,W
         weight_sum = weight_sum + weight
-        fused = fused + weight.unsqueeze(1) * corr
-    return fused / weight_sum.unsqueeze(1)
+        if lean and n > 0:
+            fused.add_(corr.mul_(weight.unsqueeze(1)))
+        else:
+            fused = fused + weight.unsqueeze(1) * corr
+        del corr, weight
+    return fused.div_(weight_sum.unsqueeze(1)) if lean else fused / weight_sum.unsqueeze(1)
 
 
 def depth_readout(prob: torch.Tensor, hypotheses: torch.Tensor) -> dict[str, torch.Tensor]:
