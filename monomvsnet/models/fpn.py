@@ -61,21 +61,50 @@ class FPN4(nn.Module):
 
         Args:
             enc: the maps of :meth:`encode`.
-            chunk: decode this many images at a time (0 = all at once). The top-down path holds
-                64-channel maps at full resolution, the largest tensors of the network; chunking
-                bounds the peak memory by ``chunk`` images instead of N, with identical results.
+            chunk: decode the two finest levels this many images at a time (0 = all at once). They
+                hold 64-channel maps at 1/2 and full resolution, the largest tensors of the network;
+                chunking bounds the peak memory by ``chunk`` images instead of N. The coarse levels
+                (1/16 of that memory) run on all N at once, as unchunked: convolutions over few
+                pixels can round differently for another batch size, and so the chunked features
+                equal the unchunked ones bit for bit. (:class:`MonoMVSNet` picks 1 without autograd,
+                see ``ModelConfig.fpn_decode_chunk``.)
         """
-        n = enc[0].shape[0]
-        if 0 < chunk < n:
-            parts = [self.decode([e[i : i + chunk] for e in enc]) for i in range(0, n, chunk)]
-            return [torch.cat(level) for level in zip(*parts)]
         c0, c1, c2, t3 = enc
-        # In-place sums onto the lateral outputs: the full-resolution 64-channel maps of all views
-        # are the largest tensors of the network, so avoid a third copy of each (same values).
-        t2 = self.inner1(c2).add_(_up2(t3))
-        t1 = self.inner2(c1).add_(_up2(t2))
-        t0 = self.inner3(c0).add_(_up2(t1))
-        return [self.out1(t3), self.out2(t2), self.out3(t1), self.out4(t0)]
+        t2 = _lateral_add(self.inner1, c2, t3)
+        coarse = [self.out1(t3), self.out2(t2)]
+        n = c0.shape[0]
+        if 0 < chunk < n:
+            parts = [
+                self._decode_fine(c0[i : i + chunk], c1[i : i + chunk], t2[i : i + chunk])
+                for i in range(0, n, chunk)
+            ]
+            return coarse + [torch.cat(level) for level in zip(*parts)]
+        return coarse + self._decode_fine(c0, c1, t2)
+
+    def _decode_fine(self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor) -> list[torch.Tensor]:
+        t1 = _lateral_add(self.inner2, c1, t2)
+        t0 = _lateral_add(self.inner3, c0, t1)
+        return [self.out3(t1), self.out4(t0)]
+
+
+# Rows per band of the lateral 1x1 conv without autograd (64 rows of a 1152-wide 64-channel map: 19 MB).
+LATERAL_BAND_ROWS = 64
+
+
+def _lateral_add(inner: nn.Conv2d, fine: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
+    """``inner(fine) + up2(coarse)``, the top-down step, without a third map of the output's size.
+
+    The 64-channel maps of this path are the largest tensors of the network. With autograd the sum
+    goes in place onto the lateral output. Without it the lateral 1x1 conv runs in row bands added
+    in place onto the upsampled map, so only one full-size map exists (a 1x1 conv is per pixel and
+    float addition commutes: the same values).
+    """
+    if torch.is_grad_enabled():
+        return inner(fine).add_(_up2(coarse))
+    out = _up2(coarse)
+    for r in range(0, fine.shape[-2], LATERAL_BAND_ROWS):
+        out[:, :, r : r + LATERAL_BAND_ROWS].add_(inner(fine[:, :, r : r + LATERAL_BAND_ROWS]))
+    return out
 
 
 def vit_down(cin: int, cout: int = 64) -> nn.Sequential:
