@@ -11,7 +11,6 @@ dataset:
   max_h: 832
   max_w: 1152
 model:
-  fpn_decode_chunk: 1   # decode the FPN one image at a time: same outputs, much lower peak memory
   ndepths: [8, 8, 4, 4]
   input_norm: imagenet
 confidence: final

@@ -9,7 +9,6 @@ dataset:
   scans: null
   num_views: 5
 model:
-  fpn_decode_chunk: 1   # decode the FPN one image at a time: same outputs, much lower peak memory
   ndepths: [8, 8, 4, 4]
 confidence: final
 output_dir: ???

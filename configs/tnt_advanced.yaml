@@ -10,7 +10,6 @@ dataset:
   scans: datasets/tnt/advanced.txt
   num_views: 21
 model:
-  fpn_decode_chunk: 1   # decode the FPN one image at a time: same outputs, much lower peak memory
   ndepths: [16, 8, 4, 4]
   input_norm: none
 confidence: product

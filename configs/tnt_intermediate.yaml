@@ -11,7 +11,6 @@ dataset:
   scans: datasets/tnt/intermediate.txt
   num_views: 21
 model:
-  fpn_decode_chunk: 1   # decode the FPN one image at a time: same outputs, much lower peak memory
   ndepths: [8, 8, 4, 4]
   input_norm: none
 confidence: product

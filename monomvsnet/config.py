@@ -67,9 +67,22 @@ class ModelConfig:
     cvpe_heads: int = 8
 
     # --- Efficiency (results are identical) ------------------------------------------------
-    # Run the FPN decoder on this many images at a time (0 = all B*V at once). Its full-resolution
-    # 64-channel maps dominate peak memory: 1 keeps 832x1152 inference with 5 views near 2 GB.
+    # Run the FPN decoder's two finest levels on this many images at a time. 0 = automatic: one image
+    # at a time without autograd for images of 256x256 pixels and more (inference: the full-resolution
+    # 64-channel maps of all views would otherwise dominate peak memory, 3.8 GB instead of 1.6 GB at
+    # 832x1152 with 5 views), all images at once with autograd (training keeps every image's maps for
+    # backward anyway). N >= 1 forces N images at a time (N >= B*V: all at once). Checkpoints that
+    # stored 0 (the former "all at once") get the automatic choice; the features are the same.
     fpn_decode_chunk: int = 0
+
+    # --- Training statistics ---------------------------------------------------------------
+    # True: in train mode (BatchNorm in training) run the FPN once per view (reference first, then
+    # the sources in order, batch B each) and the CVPE camera encoder once per source view and
+    # direction, as the authors' per-view loops do, so that BatchNorm batch statistics and running
+    # statistics (updated once per call) are the authors'. False: all views in one FPN call and both
+    # CVPE directions of all sources in one camera-encoder call (statistics over all of them). Eval
+    # mode is the same either way.
+    train_bn_per_view: bool = True
 
     # --- Reference defects, correct behaviour by default ------------------------------------
     # Camera matrix fed to the CVPE camera encoder: "inverse" = inv(E) @ inv(K) (the authors' fix
@@ -144,7 +157,7 @@ class ModelConfig:
         if self.use_cvpe and not self.use_attention:
             raise ValueError("model.use_cvpe=true needs model.use_attention=true (CVPE feeds the attention)")
         if self.fpn_decode_chunk < 0:
-            raise ValueError(f"model.fpn_decode_chunk={self.fpn_decode_chunk} must be >= 0 (0 = all at once)")
+            raise ValueError(f"model.fpn_decode_chunk={self.fpn_decode_chunk} must be >= 0 (0 = automatic)")
         if self.cvpe_planes < 2:
             raise ValueError(f"model.cvpe_planes={self.cvpe_planes} must be >= 2")
 

@@ -7,11 +7,19 @@ inverse-depth planes, compressed by a camera-conditioned conv/SE block. The enha
 source feature is then pushed down to the finer stages by a reduce/upsample/add/smooth pathway.
 Reference features are never modified.
 
-All sources are processed as one batch of ``B * (V - 1)`` pairs.
+The attention and the pathway process all sources as one batch of ``B * (V - 1)`` pairs. The camera
+encoder holds the only BatchNorms here. In train mode it is called as in the authors' per-source loop:
+for each source view, first on the reference warped onto that source (with the source's camera), then
+on the source warped onto the reference (with the reference's camera), batch B each, so that its batch
+and running statistics are the authors'. ``bn_per_view=False``, and batch 1 (BatchNorm1d cannot
+normalise a single camera; the authors' code fails there), use one call over both directions of all
+sources instead. In eval mode BatchNorm uses its running statistics and the encoder runs once over all
+``2 B (V - 1)`` volumes, which are warped one source at a time straight into its input.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 
 import torch
@@ -20,6 +28,8 @@ import torch.nn.functional as F
 
 from ..geometry import plane_sweep_warp, projection_matrix, relative_projection
 from ..sampling import inverse_hypotheses
+
+logger = logging.getLogger(__name__)
 
 
 def sinusoidal_position_encoding(channels: int, height: int, width: int, device=None) -> torch.Tensor:
@@ -59,9 +69,11 @@ class _SEGate(nn.Module):
         self.conv_reduce = nn.Conv2d(channels, channels, 1)
         self.conv_expand = nn.Conv2d(channels, channels, 1)
 
+    def gate(self, context: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.conv_expand(F.relu(self.conv_reduce(context))))
+
     def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        gate = torch.sigmoid(self.conv_expand(F.relu(self.conv_reduce(context))))
-        return x * gate
+        return x * self.gate(context)
 
 
 class CameraEncoder(nn.Module):
@@ -81,12 +93,20 @@ class CameraEncoder(nn.Module):
 
     def forward(self, volume: torch.Tensor, camera: torch.Tensor) -> torch.Tensor:
         """Args: volume ``[N, C, P, H, W]``; camera ``[N, 4, 4]``. Returns ``[N, C, H, W]``."""
+        return self.apply_gate(volume, self.camera_gate(camera))
+
+    def camera_gate(self, camera: torch.Tensor) -> torch.Tensor:
+        """The camera path, BN1d -> MLP -> SE gate: ``[N, 4, 4]`` -> ``[N, C, 1, 1]`` in (0, 1)."""
+        N = camera.shape[0]
+        context = self.context_mlp(self.bn(camera.reshape(N, 16)))
+        return self.context_se.gate(context.view(N, -1, 1, 1))
+
+    def apply_gate(self, volume: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
+        """The feature path, gated: ``[N, C, P, H, W]`` and ``[N, C, 1, 1]`` -> ``[N, C, H, W]``."""
         N, C, P, H, W = volume.shape
-        cam = self.bn(camera.reshape(N, 16))
         # Channel index c * P + p: the B,C,D,H,W memory order kept by the reshape.
         feat = self.reduce_conv(volume.reshape(N, C * P, H, W))
-        context = self.context_mlp(cam).view(N, C, 1, 1)
-        return self.context_conv(self.context_se(feat, context))
+        return self.context_conv(feat * gate)
 
 
 class LinearAttention(nn.Module):
@@ -189,10 +209,13 @@ class SourceEnhancer(nn.Module):
         planes: int = 8,
         cvpe: bool = True,
         camera_mode: str = "inverse",
+        bn_per_view: bool = True,
     ) -> None:
         super().__init__()
         self.planes = planes
         self.camera_mode = camera_mode
+        self.bn_per_view = bn_per_view
+        self._warned_batch1 = False
         self.FMT_with_CVPE = CVPETransformer(d_model, heads, pairs, planes, cvpe)
         chans = (d_model, d_model // 2, d_model // 4, d_model // 8)
         for k in (1, 2, 3):
@@ -226,7 +249,7 @@ class SourceEnhancer(nn.Module):
         ref_in, src_in = ref_rep + pe, src1 + pe
         encoder = self.FMT_with_CVPE.cam_encode
         if encoder is not None:
-            cvpe_ref, cvpe_src = self._cvpe(encoder, ref_rep, src1, K1, extrinsics, depth_range, (h, w))
+            cvpe_ref, cvpe_src = self._cvpe(encoder, ref, src1, K1, extrinsics, depth_range, (h, w))
             ref_in, src_in = ref_in + cvpe_src, src_in + cvpe_ref
         tokens = self.FMT_with_CVPE(_tokens(src_in), _tokens(ref_in))
         out = [tokens.transpose(1, 2).reshape(B * S, C, h, w)]
@@ -247,14 +270,71 @@ class SourceEnhancer(nn.Module):
         depth_range: torch.Tensor,
         size: tuple[int, int],
     ):
-        """CVPE of the reference (warped onto each source) and of each source (onto the reference)."""
+        """CVPE of the reference (warped onto each source) and of each source (onto the reference).
+
+        Args:
+            ref: ``[B, C, h, w]`` reference stage-1 feature.
+            src: ``[B * S, C, h, w]`` source stage-1 features (index ``b * S + s``).
+
+        Returns:
+            ``(cvpe_ref, cvpe_src)``, each ``[B * S, C, h, w]``: the first lives on the source grids.
+        """
         B, V = K1.shape[:2]
         S = V - 1
         P = projection_matrix(K1, extrinsics)  # B,V,4,4
-        P_ref = P[:, :1].expand(B, S, 4, 4).reshape(B * S, 4, 4)
-        P_src = P[:, 1:].reshape(B * S, 4, 4)
         i2w = image_to_world(K1.reshape(B * V, 3, 3), extrinsics.reshape(B * V, 4, 4), size, self.camera_mode)
         i2w = i2w.view(B, V, 4, 4)
+        if encoder.training and (not self.bn_per_view or B == 1):
+            if self.bn_per_view and not self._warned_batch1:
+                # BatchNorm1d cannot normalise one camera (the authors' code fails here); use all.
+                logger.warning(
+                    "train mode with batch 1: the CVPE camera encoder's BatchNorm takes one call over all "
+                    "%d cameras instead of the authors' per-source calls of B cameras (use batch >= 2)",
+                    2 * S,
+                )
+                self._warned_batch1 = True
+            return self._cvpe_one_call(encoder, ref, src, P, i2w, depth_range, size)
+        ones = torch.ones(B, *size, device=ref.device, dtype=ref.dtype)
+        planes = 1.0 / inverse_hypotheses(
+            ones / depth_range[:, 1, None, None], ones / depth_range[:, 0, None, None], self.planes
+        )
+        src = src.view(B, S, *src.shape[1:])
+
+        def calls():
+            # Per source view: the reference seen from the source grid (with the source's camera), then
+            # the source seen from the reference grid (with the reference's camera).
+            for n in range(S):
+                P_src = P[:, n + 1]
+                yield plane_sweep_warp(ref, relative_projection(P[:, 0], P_src), planes), i2w[:, n + 1]
+                yield plane_sweep_warp(src[:, n], relative_projection(P_src, P[:, 0]), planes), i2w[:, 0]
+
+        if encoder.training:
+            out = [encoder(volume, camera) for volume, camera in calls()]
+            # Back to the b * S + n order of the pairs.
+            return torch.stack(out[0::2], dim=1).flatten(0, 1), torch.stack(out[1::2], dim=1).flatten(0, 1)
+        # Eval: BatchNorm uses its running statistics, so one call over both directions of all sources
+        # is the same maths; it stays one call because small matrix products (the camera MLP, the 1x1
+        # convs at low resolution) round differently for other batch sizes. The warps go straight into
+        # that call's input, one source at a time (no concatenated copy of all of them).
+        volumes = None
+        for k, (volume, _) in enumerate(calls()):
+            if volumes is None:
+                volumes = volume.new_empty((2, B, S, *volume.shape[1:]))
+            volumes[k % 2, :, k // 2] = volume  # direction, batch element, source
+            del volume
+        cameras = torch.cat(
+            [i2w[:, 1:].reshape(B * S, 4, 4), i2w[:, :1].expand(B, S, 4, 4).reshape(B * S, 4, 4)]
+        )
+        both = encoder(volumes.flatten(0, 2), cameras)
+        return both[: B * S], both[B * S :]
+
+    def _cvpe_one_call(self, encoder, ref, src, P, i2w, depth_range, size):
+        """``bn_per_view=False`` in train mode: one encoder call over both directions of all sources."""
+        B, V = P.shape[:2]
+        S = V - 1
+        ref = ref.unsqueeze(1).expand(B, S, *ref.shape[1:]).reshape(B * S, *ref.shape[1:])
+        P_ref = P[:, :1].expand(B, S, 4, 4).reshape(B * S, 4, 4)
+        P_src = P[:, 1:].reshape(B * S, 4, 4)
         i2w_ref = i2w[:, :1].expand(B, S, 4, 4).reshape(B * S, 4, 4)
         i2w_src = i2w[:, 1:].reshape(B * S, 4, 4)
         rng = depth_range.repeat_interleave(S, dim=0)
@@ -262,10 +342,8 @@ class SourceEnhancer(nn.Module):
         planes = 1.0 / inverse_hypotheses(
             ones / rng[:, 1, None, None], ones / rng[:, 0, None, None], self.planes
         )
-        # Reference feature seen from each source grid, and each source seen from the reference grid.
         ref_on_src = plane_sweep_warp(ref, relative_projection(P_ref, P_src), planes)
         src_on_ref = plane_sweep_warp(src, relative_projection(P_src, P_ref), planes)
-        # One call over both directions: in eval mode BatchNorm makes this identical to two calls.
         both = encoder(torch.cat([ref_on_src, src_on_ref]), torch.cat([i2w_src, i2w_ref]))
         return both[: B * S], both[B * S :]
 

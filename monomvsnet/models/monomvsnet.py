@@ -23,6 +23,8 @@ logger = logging.getLogger(__name__)
 
 # Input sizes must be multiples of this: stage 1 is 1/8 and its regulariser halves it 3 times.
 SIZE_MULTIPLE = 64
+# fpn_decode_chunk=0 (automatic) decodes one image at a time without autograd from this image size on.
+CHUNK_MIN_PIXELS = 256 * 256
 
 
 class MonoMVSNet(nn.Module):
@@ -48,6 +50,7 @@ class MonoMVSNet(nn.Module):
                 cfg.cvpe_planes,
                 cfg.use_cvpe,
                 cfg.cvpe_camera,
+                cfg.train_bn_per_view,
             )
             if cfg.use_attention
             else None
@@ -89,29 +92,16 @@ class MonoMVSNet(nn.Module):
         cfg = self.config
         self._check_inputs(images, intrinsics, extrinsics, depth_range)
         B, V, _, H, W = images.shape
-        x = (images - self.pixel_mean) / self.pixel_std if cfg.input_norm == "imagenet" else images
-
         mono_depth = tokens = None
         if self.mono is not None:
             all_views = cfg.use_mono_feature and cfg.mono_feature_views == "all"
-            mono_depth, tokens = mono_prior(self.mono, x.flatten(0, 1) if all_views else x[:, 0])
+            mono_in = self._normalise(images.flatten(0, 1) if all_views else images[:, 0])
+            mono_depth, tokens = mono_prior(self.mono, mono_in)
+            del mono_in
             mono_depth = mono_depth.view(B, -1, 1, H, W)[:, 0]  # B,1,H,W of the reference
 
-        enc = self.feature.encode(x.flatten(0, 1))
-        del x
-        if self.vit_down is not None:
-            mono_feat = self.vit_down(tokens)
-            coarse = enc[3].view(B, V, *enc[3].shape[1:])
-            if cfg.mono_feature_views == "all":
-                coarse = coarse + mono_feat.view_as(coarse)
-            else:
-                coarse = torch.cat([coarse[:, :1] + mono_feat.unsqueeze(1), coarse[:, 1:]], dim=1)
-            enc[3] = coarse.flatten(0, 1)
-            del mono_feat, coarse, tokens
-        decoded = self.feature.decode(enc, cfg.fpn_decode_chunk)
-        del enc  # the encoder maps are as large as the decoded ones (inference frees them here)
-        feats = [f.view(B, V, *f.shape[1:]) for f in decoded]  # per stage B,V,C,h,w
-        del decoded
+        feats = self._features(images, tokens)  # per stage B,V,C,h,w
+        del tokens
         ref_feats = [f[:, 0] for f in feats]
         src_feats = [f[:, 1:] for f in feats]
 
@@ -176,6 +166,61 @@ class MonoMVSNet(nn.Module):
             "edge": None if edge_prob is None else edge_prob[:, 0],
             "stages": stages,
         }
+
+    def _features(self, images: torch.Tensor, tokens: torch.Tensor | None) -> list[torch.Tensor]:
+        """FPN features of all views, with the monocular feature added to the coarsest encoder map.
+
+        Args:
+            images: ``[B, V, 3, H, W]`` in [0, 1] (normalised here, per call).
+            tokens: Depth Anything tokens ``[B or B*V, C, H/8, W/8]`` (None without the RMF feature).
+
+        Returns:
+            Per stage, coarse to fine, ``[B, V, C_s, h_s, w_s]``.
+        """
+        cfg = self.config
+        B, V = images.shape[:2]
+        chunk = cfg.fpn_decode_chunk
+        if chunk == 0:
+            # Automatic: without autograd one image at a time bounds the full-resolution decoder maps by
+            # one image; small images decode at once (their maps are small, and convolutions over very
+            # few pixels can round differently for another batch size).
+            big = images.shape[-2] * images.shape[-1] >= CHUNK_MIN_PIXELS
+            chunk = 1 if big and not torch.is_grad_enabled() else 0
+        if self.feature.training and cfg.train_bn_per_view:
+            # The authors' loop: one FPN call per view (reference first, then the sources in order) on
+            # a batch of B images, so that each BatchNorm normalises with one view's batch statistics
+            # and updates its running statistics once per view.
+            mono_feat = self.vit_down(tokens) if self.vit_down is not None else None
+            views = []
+            for v in range(V):
+                enc = self.feature.encode(self._normalise(images[:, v]))
+                if mono_feat is not None and cfg.mono_feature_views == "all":
+                    enc[3] = enc[3] + mono_feat.view(B, V, *mono_feat.shape[1:])[:, v]
+                elif mono_feat is not None and v == 0:
+                    enc[3] = enc[3] + mono_feat
+                views.append(self.feature.decode(enc, chunk))
+                del enc
+            return [torch.stack(level, dim=1) for level in zip(*views)]
+
+        enc = self.feature.encode(self._normalise(images.flatten(0, 1)))
+        if self.vit_down is not None:
+            mono_feat = self.vit_down(tokens)
+            coarse = enc[3].view(B, V, *enc[3].shape[1:])
+            if cfg.mono_feature_views == "all":
+                coarse = coarse + mono_feat.view_as(coarse)
+            else:
+                coarse = torch.cat([coarse[:, :1] + mono_feat.unsqueeze(1), coarse[:, 1:]], dim=1)
+            enc[3] = coarse.flatten(0, 1)
+            del mono_feat, coarse
+        decoded = self.feature.decode(enc, chunk)
+        del enc  # the encoder maps are as large as the decoded ones (inference frees them here)
+        return [f.view(B, V, *f.shape[1:]) for f in decoded]
+
+    def _normalise(self, images: torch.Tensor) -> torch.Tensor:
+        """``[..., 3, H, W]`` in [0, 1] -> what the network sees (ImageNet statistics or as is)."""
+        if self.config.input_norm != "imagenet":
+            return images
+        return (images - self.pixel_mean.view(3, 1, 1)) / self.pixel_std.view(3, 1, 1)
 
     def _check_inputs(self, images, intrinsics, extrinsics, depth_range) -> None:
         check_shape(images, ["B", "V", 3, "H", "W"], "images")
