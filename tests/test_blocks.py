@@ -69,3 +69,22 @@ def test_regularizer_runs_under_bf16_autocast():
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         out = reg(torch.randn(1, 4, 4, 16, 16))
     assert out.shape == (1, 4, 16, 16) and torch.isfinite(out.float()).all()
+
+
+def test_banded_lean_decoder_equals_autograd_decoder(monkeypatch):
+    """Without autograd the lateral 1x1 convs and the 3x3 output convs run in row bands (small bands
+    here, to get many of them, border bands included); chunked decoding of the fine levels: all bit for
+    bit equal to the plain decode with autograd."""
+    from monomvsnet.models import fpn as fpn_module
+
+    monkeypatch.setattr(fpn_module, "BAND_BYTES", 1 << 20)
+    fpn = FPN4().eval()
+    images = torch.rand(3, 3, 128, 192)
+    with torch.enable_grad():
+        plain = [t.detach() for t in fpn.decode(fpn.encode(images))]
+    with torch.no_grad():
+        enc = fpn.encode(images)
+        assert fpn_module._band_rows(64, enc[0]) < 128 // 2  # really banded
+        for chunk in (0, 1, 2):
+            for a, b in zip(fpn.decode(enc, chunk=chunk), plain):
+                assert torch.equal(a, b), chunk

@@ -83,27 +83,58 @@ class FPN4(nn.Module):
 
     def _decode_fine(self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor) -> list[torch.Tensor]:
         t1 = _lateral_add(self.inner2, c1, t2)
+        out3 = _conv3x3_rows(self.out3, t1)
         t0 = _lateral_add(self.inner3, c0, t1)
-        return [self.out3(t1), self.out4(t0)]
+        del t1
+        return [out3, _conv3x3_rows(self.out4, t0)]
 
 
-# Rows per band of the lateral 1x1 conv without autograd (64 rows of a 1152-wide 64-channel map: 19 MB).
-LATERAL_BAND_ROWS = 64
+# Size of a band without autograd: above glibc's largest automatic mmap threshold (32 MiB), so that the
+# band temporaries are mapped and unmapped rather than fragmenting the heap (RSS, not only live memory).
+BAND_BYTES = 48 << 20
+
+
+def _band_rows(channels: int, x: torch.Tensor) -> int:
+    """Rows per band so that a ``channels``-channel band of ``x``'s batch and width is ``BAND_BYTES``."""
+    row = channels * x.shape[0] * x.shape[-1] * x.element_size()
+    # At least 16 rows: convolutions over very few pixels can round differently.
+    return max(16, -(-BAND_BYTES // row))
 
 
 def _lateral_add(inner: nn.Conv2d, fine: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
     """``inner(fine) + up2(coarse)``, the top-down step, without a third map of the output's size.
 
     The 64-channel maps of this path are the largest tensors of the network. With autograd the sum
-    goes in place onto the lateral output. Without it the lateral 1x1 conv runs in row bands added
-    in place onto the upsampled map, so only one full-size map exists (a 1x1 conv is per pixel and
-    float addition commutes: the same values).
+    goes in place onto the lateral output. Without it the lateral 1x1 conv runs in row bands (of
+    ``BAND_BYTES``) added in place onto the upsampled map, so only one full-size map exists (a 1x1
+    conv is per pixel and float addition commutes: the same values).
     """
     if torch.is_grad_enabled():
         return inner(fine).add_(_up2(coarse))
     out = _up2(coarse)
-    for r in range(0, fine.shape[-2], LATERAL_BAND_ROWS):
-        out[:, :, r : r + LATERAL_BAND_ROWS].add_(inner(fine[:, :, r : r + LATERAL_BAND_ROWS]))
+    rows = _band_rows(inner.out_channels, fine)
+    for r in range(0, fine.shape[-2], rows):
+        out[:, :, r : r + rows].add_(inner(fine[:, :, r : r + rows]))
+    return out
+
+
+def _conv3x3_rows(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+    """``conv(x)`` for a 3x3, stride-1, padding-1 conv; without autograd in row bands.
+
+    The convolution reorders its whole input into a blocked copy; on a full-resolution 64-channel map
+    that copy is as large as the map. Each band of output rows reads its input rows plus one halo row
+    on each side (zeros at the image border, as the padding gives): the same values.
+    """
+    H = x.shape[-2]
+    rows = _band_rows(x.shape[1], x)
+    if torch.is_grad_enabled() or H <= rows:
+        return conv(x)
+    out = x.new_empty(x.shape[0], conv.out_channels, H, x.shape[-1])
+    for r in range(0, H, rows):
+        r1 = min(r + rows, H)
+        band = x[:, :, max(r - 1, 0) : r1 + 1]
+        band = F.pad(band, (0, 0, int(r == 0), int(r1 == H)))
+        out[:, :, r:r1] = F.conv2d(band, conv.weight, conv.bias, padding=(0, 1))
     return out
 
 
