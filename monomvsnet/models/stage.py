@@ -8,13 +8,16 @@ import torch.nn as nn
 from ..geometry import plane_sweep_warp
 
 
-def group_correlation(ref: torch.Tensor, warped: torch.Tensor, groups: int) -> torch.Tensor:
+def group_correlation(
+    ref: torch.Tensor, warped: torch.Tensor, groups: int, in_place: bool = False
+) -> torch.Tensor:
     """Mean over each group's channels of ``ref * warped``.
 
     Args:
         ref: ``[B, C, H, W]`` reference feature.
         warped: ``[B, C, D, H, W]`` warped source feature.
         groups: G, contiguous channel blocks.
+        in_place: overwrite ``warped`` with the product (a temporary of the caller's; same values).
 
     Returns:
         ``[B, G, D, H, W]``.
@@ -22,8 +25,7 @@ def group_correlation(ref: torch.Tensor, warped: torch.Tensor, groups: int) -> t
     B, C, D, H, W = warped.shape
     warped = warped.view(B, groups, C // groups, D, H, W)
     ref = ref.view(B, groups, C // groups, 1, H, W)
-    # Without autograd the product goes in place into the (temporary) warped volume: same values.
-    prod = warped * ref if torch.is_grad_enabled() else warped.mul_(ref)
+    prod = warped.mul_(ref) if in_place else warped * ref
     return prod.mean(dim=2)
 
 
@@ -57,7 +59,9 @@ def fused_cost_volume(
     fused: torch.Tensor | float = 0.0
     lean = not torch.is_grad_enabled()  # then accumulate in place (same values, fewer full-size maps)
     for n in range(src.shape[1]):
-        corr = group_correlation(ref, plane_sweep_warp(src[:, n], src_P_ref[:, n], hypotheses), groups)
+        warped = plane_sweep_warp(src[:, n], src_P_ref[:, n], hypotheses)
+        corr = group_correlation(ref, warped, groups, in_place=lean)
+        del warped
         weight = torch.softmax(corr.sum(dim=1) / temperature, dim=1) / C**0.5  # B,D,H,W
         weight_sum = weight_sum + weight
         if lean and n > 0:
