@@ -33,6 +33,19 @@ class MonoMVSNet(nn.Module):
     Attribute names (``feature``, ``mono``, ``vit_down``, ``edge``, ``transformer``, ``reg``)
     match the authors' checkpoint, so their state dict loads without renaming. ``mono``
     (Depth Anything V2) and ``edge`` (TEED) are frozen and stay in eval mode.
+
+    Memory: without autograd (``torch.inference_mode()`` / ``torch.no_grad()``) the forward takes the
+    lean path by itself: the FPN decoder runs one image at a time (``ModelConfig.fpn_decode_chunk=0``,
+    automatic), large intermediates are freed as soon as they are used, and sums go in place; the
+    outputs equal the autograd path's bit for bit. What the model cannot do is choose glibc's malloc
+    policy, which is process-wide: under glibc's default (a moving mmap threshold) the heap fragments
+    and the peak RSS of repeated 1152x832 forwards creeps (1.72 to 1.98 GB over four views). A process
+    that runs many forwards should call ``monomvsnet.malloc.fixed_mmap_threshold()`` once at start-up,
+    as ``test.py`` and ``scripts/benchmark.py`` do.
+
+    Training: in train mode the FPN runs once per view and the CVPE camera encoder once per source
+    view and direction, so that BatchNorm sees the authors' per-view batches
+    (``ModelConfig.train_bn_per_view``).
     """
 
     def __init__(self, config: ModelConfig | None = None) -> None:
