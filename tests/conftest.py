@@ -23,6 +23,16 @@ def read_tsv(name: str) -> dict[str, list[int]]:
     return out
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """torch on one thread for a module: on a shared 2-core machine two OpenMP threads are many times
+    slower than one for these small runs."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(autouse=True)
 def _torch_seed():
     torch.manual_seed(0)

@@ -35,11 +35,8 @@ SIZE = 64
 
 
 @pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _one_thread(one_torch_thread):
+    """One torch thread for every test of this module (see conftest.one_torch_thread)."""
 
 
 @pytest.fixture(scope="module")

@@ -47,11 +47,8 @@ STEPS = 6  # 4 steps per epoch (validation and best.pt at step 4), stop at 6
 
 
 @pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _one_thread(one_torch_thread):
+    """One torch thread for every test of this module (see conftest.one_torch_thread)."""
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
