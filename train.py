@@ -2,8 +2,8 @@
 
 Multi-GPU: ``torchrun --nproc_per_node=4 train.py --config configs/dtu.yaml ...``; continue a run
 exactly: ``python train.py --resume RUN_DIR [KEY=VALUE ...]``. See the README's Training section.
-A problem with the input ends with ``error: ...`` on one line and exit status 2 (``--debug`` shows
-the traceback).
+The same as the console script ``monomvsnet-train`` (monomvsnet.trainer.cli_main) of an installed
+package.
 """
 
 import sys

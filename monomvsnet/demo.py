@@ -34,7 +34,8 @@ from .errors import run_cli
 from .eval.depth import evaluate_folder
 from .eval.dtu import evaluate_scan
 from .fusion import fuse_scan, load_fusion_config
-from .inference import REPO_ROOT, load_inference_config, run_inference
+from .inference import load_inference_config, run_inference
+from .resources import shipped_preset
 
 logger = logging.getLogger("monomvsnet.demo")
 
@@ -57,7 +58,7 @@ def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
     fields = f"{{root: '{scene}', num_views: 3, mode: train, augment: dtu}}"
     train_main(
         [
-            "--config", str(REPO_ROOT / "configs" / "synthetic.yaml"),
+            "--config", str(shipped_preset("synthetic")),
             "data.train.name=generic", f"data.train.fields={fields}", "data.val=null", "data.num_workers=0",
             f"train.max_steps={steps}", "train.epochs=1000", "train.milestones=[1000]", f"train.lr={LR}",
             f"train.seed={seed}", f"log.run_dir='{run_dir}'", "log.overwrite=true",
@@ -139,7 +140,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
     logger.info("[3/5] inferring depth for all %d views", SCENE_VIEWS)
     t = time.perf_counter()
     cfg, explicit = load_inference_config(
-        REPO_ROOT / "configs" / "generic_test.yaml",
+        shipped_preset("generic_test"),
         [
             f"dataset.root='{scene}'",
             f"checkpoint='{checkpoint}'",
@@ -154,7 +155,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
     logger.info("[4/5] fusing the depth maps")
     t = time.perf_counter()
     fusion_cfg = load_fusion_config(
-        REPO_ROOT / "configs" / "fusion_dtu.yaml",
+        shipped_preset("fusion_dtu"),
         [f"output='{out}'", "ply_name=points.ply", *FUSION_OVERRIDES],
         input_dir=str(out / "depth"),
     )
@@ -165,7 +166,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
     t = time.perf_counter()
     write_plane_baseline(scene, out / "depth" / scene.name, out / "baseline" / scene.name)
     baseline_cfg = load_fusion_config(
-        REPO_ROOT / "configs" / "fusion_dtu.yaml",
+        shipped_preset("fusion_dtu"),
         [f"output='{out}'", "ply_name=baseline_median_plane.ply", *FUSION_OVERRIDES],
         input_dir=str(out / "baseline"),
     )

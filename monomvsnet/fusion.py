@@ -62,10 +62,12 @@ Known, intended deviations from the reference (NumPy + cv2.remap):
 
 from __future__ import annotations
 
+import argparse
 import logging
 import math
 import os
 import re
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -80,7 +82,7 @@ from tqdm import tqdm
 from .atomic import remove_stale_temporaries
 from .config_io import ConfigError, check_required, load_config, merge
 from .data.io import check_depth_values, imwrite_atomic, read_cam_file, read_image, read_pair_file, read_pfm
-from .errors import UserError
+from .errors import UserError, run_cli
 from .eval.pointcloud import write_ply
 from .geometry import (
     backproject,
@@ -90,6 +92,7 @@ from .geometry import (
     relative_projection,
 )
 from .malloc import keep_freed_memory
+from .resources import preset_path
 
 logger = logging.getLogger(__name__)
 
@@ -252,9 +255,13 @@ def rule_for_scan(cfg: FusionConfig, scan: str) -> ConsistencyRule:
 def load_fusion_config(
     path: str | os.PathLike | None, overrides: list[str] | None = None, input_dir: str | None = None
 ) -> FusionConfig:
-    """Defaults, then the YAML, then ``input=`` (from ``--input``) and the dotted overrides; checked."""
+    """Defaults, then the YAML, then ``input=`` (from ``--input``) and the dotted overrides; checked.
+
+    ``path`` is a YAML file or a shipped preset (``fusion_dtu``, ``configs/fusion_dtu.yaml``: see
+    :func:`monomvsnet.resources.preset_path`).
+    """
     extra = ([f"input={input_dir}"] if input_dir is not None else []) + list(overrides or [])
-    cfg = load_config(FusionConfig, path, extra)
+    cfg = load_config(FusionConfig, preset_path(path) if path is not None else None, extra)
     check_required(cfg)
     for scan in cfg.scenes:
         rule_for_scan(cfg, scan)
@@ -717,3 +724,37 @@ def run_fusion(cfg: FusionConfig) -> list[ScanResult]:
     results = [_fuse_scan(cfg, scan, device) for scan in scans]
     remove_stale_plys(results)
     return results
+
+
+# ----------------------------------------------------------------------------------------------------
+# Command line
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``fusion.py`` / ``monomvsnet-fuse``: fuse, print one line per scan (errors are raised)."""
+    parser = argparse.ArgumentParser(
+        description="Fuse the depth maps written by test.py into one point cloud per scan."
+    )
+    parser.add_argument(
+        "--config", help="YAML file or shipped preset, e.g. fusion_dtu or configs/fusion_dtu.yaml"
+    )
+    parser.add_argument("--input", help="the inference output folder (sets input=...)")
+    parser.add_argument("overrides", nargs="*", help="KEY=VALUE config overrides")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    results = run_fusion(load_fusion_config(args.config, args.overrides, args.input))
+    for r in results:
+        where = r.ply if r.ply is not None else "no PLY (no point survived)"
+        sys.stdout.write(
+            f"{r.scan}: {r.num_points} points, {r.num_views} views, {r.seconds:.1f} s -> {where}\n"
+        )
+    return 0
+
+
+def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-fuse") -> int:
+    """:func:`main` under the CLI error contract (:func:`monomvsnet.errors.run_cli`): the exit status.
+
+    Start it from :mod:`monomvsnet.fuse_cli` (the console script) or ``fusion.py``, which set
+    ``OMP_WAIT_POLICY=PASSIVE`` before torch is imported.
+    """
+    return run_cli(main, argv, prog=prog)

@@ -1,7 +1,8 @@
-"""Depth inference over a test set: the library behind ``test.py``.
+"""Depth inference over a test set: the library behind ``test.py`` and ``monomvsnet-test``.
 
     python test.py --config configs/dtu_test.yaml dataset.root=/path/to/dtu_test \\
         checkpoint=/path/to/dtu_best.ckpt output_dir=outputs/dtu
+    monomvsnet-test --config dtu_test dataset.root=/path/to/dtu_test ...   # installed package
 
 Output layout under ``output_dir`` (what depth-map fusion reads; fusion needs nothing else)::
 
@@ -39,6 +40,7 @@ split their reductions differently); give ``num_threads`` to compare runs bit fo
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import logging
 import os
@@ -73,14 +75,15 @@ from .data.common import MVSDataset
 from .data.io import imwrite_atomic, write_cam_file, write_image, write_pfm
 from .data.registry import DATASETS, build_dataset
 from .distributed import DistInfo, init_distributed
+from .errors import run_cli
 from .malloc import fixed_mmap_threshold
 from .models.monomvsnet import MonoMVSNet
 from .models.weights import check_and_load_state_dict
+from .resources import preset_path
 from .visualize import colorize
 
 logger = logging.getLogger(__name__)
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIDENCE_MODES = ("final", "product")
 AUTOCAST_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 # Number of hypotheses of the depth line written to the output cams (the MVSNet/DTU convention; for DTU
@@ -113,8 +116,9 @@ class InferenceDataConfig:
     Attributes:
         name: "dtu_test", "tanks", "blendedmvs" (its validation mode) or "generic".
         root: dataset folder (see the loader's docstring for the layout).
-        scans: scan names or a list file (relative paths are tried from the working directory, then
-            from the repository root); None for a generic ``root`` that is itself the scene.
+        scans: scan names or a list file (a relative path is tried from the working directory, then as
+            a split list shipped in the package, ``datasets/dtu/test.txt``: see
+            :func:`monomvsnet.resources.split_list`); None for a generic ``root`` that is itself the scene.
         num_views: reference + sources.
         max_h, max_w, split: loader fields, passed only when set (None = the loader's default).
         options: any other field of the loader's config, e.g. ``{pad_sources: true}``.
@@ -201,9 +205,13 @@ def load_inference_config(
 ) -> tuple[InferenceConfig, set[str]]:
     """The run config (defaults < YAML < overrides) and the model fields that the YAML or the overrides set.
 
+    ``path`` is a YAML file or a shipped preset (``dtu_test``, ``configs/dtu_test.yaml``: see
+    :func:`monomvsnet.resources.preset_path`).
+
     Raises:
         ConfigError: unknown keys, wrong types, or the problems :meth:`InferenceConfig.validate` finds.
     """
+    path = preset_path(path) if path is not None else None
     cfg = load_config(InferenceConfig, path, overrides)
     explicit = set(read_yaml(path).get("model") or {}) if path is not None else set()
     explicit |= set(parse_overrides(list(overrides or [])).get("model") or {})
@@ -300,20 +308,11 @@ def _load_checkpoint_state(model: MonoMVSNet, state: dict[str, torch.Tensor], cf
 # ------------------------------------------------------------------------------------------ data
 
 
-def resolve_list_path(scans: list[str] | str | None) -> list[str] | str | None:
-    """A relative list-file path that does not exist from the working directory, tried from the repo root."""
-    if isinstance(scans, str) and not os.path.isabs(scans) and not os.path.exists(scans):
-        candidate = REPO_ROOT / scans
-        if candidate.exists():
-            return str(candidate)
-    return scans
-
-
 def build_test_dataset(cfg: InferenceDataConfig) -> MVSDataset:
     """The loader of ``cfg.name`` in its deterministic mode ("test", or "val" where it has none)."""
     fields: dict[str, Any] = {
         "root": cfg.root,
-        "scans": resolve_list_path(cfg.scans),
+        "scans": cfg.scans,  # a list file: the loader's read_scan_list finds it (resources.split_list)
         "num_views": cfg.num_views,
     }
     for name in ("max_h", "max_w", "split"):
@@ -650,3 +649,30 @@ def timing_summary(
         "peak_memory_kind": "cuda_max_memory_allocated" if device.type == "cuda" else "process_max_rss",
         "scans": scans,
     }
+
+
+# ------------------------------------------------------------------------------------------ command line
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``test.py`` / ``monomvsnet-test``: load the config and run inference (errors are raised)."""
+    parser = argparse.ArgumentParser(
+        description="Depth inference on a test set: per-view depth, confidence, cams and images."
+    )
+    parser.add_argument(
+        "--config", required=True, help="YAML file or shipped preset, e.g. dtu_test or configs/dtu_test.yaml"
+    )
+    parser.add_argument("overrides", nargs="*", help="dotted KEY=VALUE overrides, e.g. dataset.root=/x")
+    args = parser.parse_args(argv)
+    rank = int(os.environ.get("RANK", "0"))
+    logging.basicConfig(
+        level=logging.INFO if rank == 0 else logging.WARNING,
+        format=f"%(asctime)s %(levelname)s [rank {rank}] %(name)s: %(message)s",
+    )
+    cfg, model_keys = load_inference_config(args.config, args.overrides)
+    run_inference(cfg, model_keys)
+
+
+def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-test") -> int:
+    """:func:`main` under the CLI error contract (:func:`monomvsnet.errors.run_cli`): the exit status."""
+    return run_cli(main, argv, prog=prog)

@@ -53,6 +53,7 @@ from .colmap import ConvertConfig, convert_model, import_pycolmap, undistort_mod
 from .config_io import ConfigError
 from .data.io import image_file_problem
 from .errors import UserError, run_cli
+from .resources import preset_path, shipped_preset
 
 logger = logging.getLogger(__name__)
 
@@ -320,14 +321,11 @@ def _yaml_string(value: str | os.PathLike) -> str:
 
 
 def _preset(given: str | None, name: str, flag: str) -> str:
-    """The YAML preset to use: ``given``, else the shipped ``configs/NAME`` (an error if it is missing)."""
-    from .inference import REPO_ROOT
-
-    path = Path(given) if given is not None else REPO_ROOT / "configs" / name
-    if not path.is_file():
-        hint = "" if given is not None else f" (the shipped preset; pass {flag} to use another file)"
-        raise ReconstructError(f"preset {path} not found{hint}")
-    return str(path)
+    """The YAML preset to use: ``given`` (a file or a shipped preset's name), else the shipped ``NAME``."""
+    try:
+        return str(preset_path(given) if given is not None else shipped_preset(name))
+    except ConfigError as exc:
+        raise ConfigError(f"{flag}: {exc}") from None
 
 
 def inference_config(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig):
@@ -480,12 +478,12 @@ def _main(argv: list[str]) -> int:
     parser.add_argument("--edge-weights", help="TEED weights (TEED_model.pth)")
     parser.add_argument("--random-weights", action="store_true", help="untrained network (smoke test only)")
     parser.add_argument(
-        "--inference-config", help="inference YAML preset (default configs/generic_test.yaml)"
+        "--inference-config", help="inference YAML file or shipped preset name (default generic_test)"
     )
     parser.add_argument(
         "--infer", action="append", default=[], metavar="KEY=VALUE", help="inference override"
     )
-    parser.add_argument("--fusion-config", help="fusion YAML (default configs/fusion_tnt.yaml)")
+    parser.add_argument("--fusion-config", help="fusion YAML or preset name (default fusion_tnt)")
     parser.add_argument("--fuse", action="append", default=[], metavar="KEY=VALUE", help="fusion override")
     parser.add_argument("--until", choices=STOPS, default="ply", help="last output to produce")
     parser.add_argument("--matcher", choices=MATCHERS, default="exhaustive")

@@ -21,6 +21,7 @@ from .config import LossConfig, ModelConfig
 from .config_io import MISSING, ConfigError, check_required, load_config, merge
 from .data.common import MVSDataConfig
 from .data.registry import DATASETS
+from .resources import preset_path, split_list
 
 AMP_MODES = ("none", "bf16", "fp16")
 DEVICES = ("auto", "cpu", "cuda")
@@ -113,8 +114,12 @@ class RunConfig:
 
 
 def load_run_config(path: str | Path | None, overrides: list[str] | None = None) -> RunConfig:
-    """Defaults, then the YAML file, then the dotted overrides (errors name the key)."""
-    return load_config(RunConfig, path, overrides)
+    """Defaults, then the YAML file, then the dotted overrides (errors name the key).
+
+    ``path`` is a YAML file or a shipped preset (``dtu``, ``configs/dtu.yaml``: see
+    :func:`monomvsnet.resources.preset_path`).
+    """
+    return load_config(RunConfig, preset_path(path) if path is not None else None, overrides)
 
 
 def dataset_config(cfg: DataConfig, split: str) -> tuple[str, MVSDataConfig]:
@@ -270,5 +275,8 @@ def check_run_config(cfg: RunConfig, resuming: bool = False) -> None:
         if not os.path.isdir(ds_cfg.root):
             raise ConfigError(f"data.{split}.fields.root: dataset folder not found: {ds_cfg.root}")
         scans = ds_cfg.scans
-        if isinstance(scans, str) and not os.path.isfile(scans):
-            raise ConfigError(f"data.{split}.fields.scans: scan list file not found: {scans}")
+        if isinstance(scans, str):  # a list file: as given, else a shipped split list
+            try:
+                split_list(scans)
+            except ConfigError as exc:
+                raise ConfigError(f"data.{split}.fields.scans: {exc}") from None

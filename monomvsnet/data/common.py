@@ -43,6 +43,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..config_io import ConfigError
+from ..resources import split_list
 from .io import CamFile, MVSFormatError, depth_range_from_cam, imread_checked, read_pair_file, read_pfm
 
 logger = logging.getLogger(__name__)
@@ -85,18 +86,16 @@ class MVSDataConfig:
 
 def read_scan_list(scans: Sequence[str] | PathLike | None) -> list[str]:
     """Scan names from an explicit list or from a list file (one per line, blank lines and # comments
-    ignored).
+    ignored). A list file is found by :func:`monomvsnet.resources.split_list`: the path as given, else
+    (``datasets/dtu/train.txt``) the split list shipped in the package.
 
     Raises:
-        FileNotFoundError: the list file does not exist.
-        ConfigError: the list is empty or None.
+        ConfigError: the list file does not exist, the list is empty or None.
     """
     if scans is None:
         raise ConfigError("no scans given: pass a list of scan names or the path of a list file")
     if isinstance(scans, str | os.PathLike):
-        path = os.fspath(scans)
-        if not os.path.isfile(path):
-            raise FileNotFoundError(errno.ENOENT, "scan list file not found", path)
+        path = os.fspath(split_list(scans))
         with open(path, encoding="utf-8") as f:
             names = [line.split("#")[0].strip() for line in f]
         names = [n for n in names if n]

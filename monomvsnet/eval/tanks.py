@@ -54,11 +54,11 @@ from ..config_io import ConfigError
 from ..data.common import read_scan_list
 from ..data.io import MVSFormatError
 from ..errors import UserError, run_cli
+from ..resources import shipped_split_list
 from .pointcloud import ply_vertex_count, read_ply_points
 
 logger = logging.getLogger(__name__)
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 SPLITS = ("intermediate", "advanced")
 # Distance threshold tau per training scene (toolbox config.py; GT units, metres).
 TRAINING_TAU = {
@@ -444,10 +444,10 @@ def _write_outputs(out: Path, scene: str, result: dict, summary: dict) -> None:
 
 
 def split_scenes(split: str) -> list[str]:
-    """Scene names of a split, from ``datasets/tnt/{split}.txt``."""
+    """Scene names of a split, from the shipped ``datasets/tnt/{split}.txt``."""
     if split not in SPLITS:
         raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
-    return read_scan_list(REPO_ROOT / "datasets" / "tnt" / f"{split}.txt")
+    return read_scan_list(shipped_split_list("tnt", split))
 
 
 def _find(folder: Path, scene: str, suffix: str) -> Path | None:
