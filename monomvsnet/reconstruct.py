@@ -96,10 +96,11 @@ class ReconstructConfig:
         convert: conversion parameters.
         checkpoint, mono_weights, edge_weights: MonoMVSNet checkpoint and backbone weights (as test.py).
         random_weights: run the untrained network instead of a checkpoint (smoke tests only).
-        inference_config: YAML preset of the inference run; None: the repository's
-            ``configs/generic_test.yaml`` (the defaults of InferenceConfig where it is not there).
+        inference_config: YAML file or shipped preset name of the inference run; None: the shipped
+            ``generic_test`` preset (``configs/generic_test.yaml``; the defaults of InferenceConfig where
+            it is not there).
         inference_overrides: dotted KEY=VALUE overrides of that run (e.g. ``dataset.max_w=1152``).
-        fusion_config, fusion_overrides: the same for fusion (None: ``configs/fusion_tnt.yaml``, the
+        fusion_config, fusion_overrides: the same for fusion (None: the shipped ``fusion_tnt``, the
             Tanks and Temples dynamic fusion, whose base setting is meant for your own scenes).
     """
 
