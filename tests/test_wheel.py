@@ -87,6 +87,14 @@ def console_scripts() -> list[str]:
     return re.findall(r"^(monomvsnet-[\w-]+) = ", block, flags=re.M)
 
 
+def _has_setuptools(major: int) -> bool:
+    try:
+        import setuptools
+    except ImportError:
+        return False
+    return int(setuptools.__version__.split(".")[0]) >= major
+
+
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory) -> Installed:
     inst = Installed(tmp_path_factory.mktemp("wheel"))
@@ -97,10 +105,11 @@ def installed(tmp_path_factory) -> Installed:
         shutil.copy(REPO / name, src / name)
     shutil.copytree(PACKAGE, src / "monomvsnet", ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+    # This environment's setuptools when it has one that builds pyproject.toml projects (offline);
+    # else pip's isolated build, which fetches setuptools from the package index.
+    isolation = ["--no-build-isolation"] if _has_setuptools(64) else []
     start = time.perf_counter()
-    subprocess.run(
-        [*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", inst.root / "dist", src], check=True
-    )
+    subprocess.run([*pip, "wheel", "--no-deps", *isolation, "-w", inst.root / "dist", src], check=True)
     (wheel,) = (inst.root / "dist").glob("monomvsnet-*.whl")
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", inst.venv], check=True)
     purelib = subprocess.run(
@@ -120,7 +129,6 @@ def installed(tmp_path_factory) -> Installed:
             "-q",
             "install",
             "--no-deps",
-            "--no-build-isolation",
             wheel,
         ],
         check=True,
