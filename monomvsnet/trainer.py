@@ -1,6 +1,7 @@
 """One dataset-agnostic trainer: epochs of steps, DDP through torchrun, AMP, TensorBoard, exact resume.
 
     python train.py --config configs/dtu.yaml data.train.fields.root=/path/to/dtu_training ...
+    monomvsnet-train --config dtu data.train.fields.root=/path/to/dtu_training ...   # installed package
     torchrun --nproc_per_node=4 train.py --config configs/dtu.yaml ...
     python train.py --resume outputs/train/dtu
 
@@ -779,8 +780,11 @@ def read_resume_checkpoint(checkpoint: str | Path) -> tuple[dict, Path, list[Pat
 
 def prepare(argv: Sequence[str] | None = None) -> tuple[RunConfig, Path | None]:
     """Parse the command line, merge and check the configuration (nothing is built or written yet)."""
-    parser = argparse.ArgumentParser(prog="train.py", description="Train MonoMVSNet.")
-    parser.add_argument("--config", help="YAML file of overrides of the defaults (configs/*.yaml)")
+    parser = argparse.ArgumentParser(description="Train MonoMVSNet.")  # prog: train.py or monomvsnet-train
+    parser.add_argument(
+        "--config",
+        help="YAML file of overrides of the defaults, or a shipped preset's name (dtu, configs/dtu.yaml)",
+    )
     parser.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR exactly")
     parser.add_argument(
         "overrides", nargs="*", metavar="KEY=VALUE", help="dotted overrides, e.g. train.lr=5e-4"

@@ -442,7 +442,8 @@ def handle_colmap2mvs(ws: Workspace, command: str) -> None:
 
 
 def handle_test_on_converted_scene(ws: Workspace, command: str) -> None:
-    handle_colmap2mvs(ws, "monomvsnet-colmap2mvs MODEL_DIR scene/ [--images IMAGE_DIR]")
+    if not (ws.root / "scene" / "pair.txt").is_file():  # the README's colmap2mvs command writes it first
+        handle_colmap2mvs(ws, "monomvsnet-colmap2mvs MODEL_DIR scene/ [--images IMAGE_DIR]")
     ws.run(f"{command} dataset.max_w=128 dataset.max_h=128 num_workers=0 overwrite=true")
     assert any((ws.root / "outputs" / "my_scene").glob("*/depth_est/*.pfm"))
 
