@@ -9,8 +9,8 @@ files of the source tree; the demo (``--steps 1``) runs; the console scripts exi
 a tiny synthetic scene; and ``monomvsnet-reconstruct`` with a checkpoint gives the same depth maps and
 point cloud as the source checkout.
 
-Cost on 2 busy cores: build + venv + install ~10 s, the demo ~80 s, the console-script runs ~40 s, the
-reconstruct comparison ~60 s (two SfM runs).
+Cost on 2 cores (idle / shared with other jobs): build + venv + install 5-12 s, the demo 45-80 s, the
+console-script runs 14-40 s, the reconstruct comparison 18-36 s: 1.5 to 3 minutes in all.
 """
 
 from __future__ import annotations
