@@ -16,12 +16,19 @@ weights the probabilities are near uniform, so the WTA depth flips on tiny diffe
 probability difference means much; pass ``--checkpoint`` for a meaningful depth difference.
 ``--fusion`` runs scripts/benchmark_fusion.py's measurement afterwards (1152x832-sized depth maps of
 its own surface with ``--fusion-sources`` sources), in the same process and printed table.
+
+Ratios that survive a change of machine: the frozen Depth Anything V2 forward is the same computation in
+every implementation of the method, so it is timed in every run and each figure is also reported as a
+multiple of it (``*_per_depth_anything``; the per-module split with ``--breakdown``); peak memory is
+also reported as a multiple of the network's parameter bytes plus the input bytes. The machine (CPU
+model, cores, threads) and the load average before and after the run are part of the result.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import statistics
@@ -114,6 +121,40 @@ class ModuleTimer:
 
         return hook
 
+    @classmethod
+    def only(cls, model: MonoMVSNet, device: torch.device, name: str) -> ModuleTimer:
+        """A timer of one of the parts of ``__init__`` (e.g. "depth_anything") alone."""
+        timer = cls.__new__(cls)
+        timer.device, timer.times, timer._start = device, {}, {}
+        module = {"depth_anything": model.mono}[name]
+        if module is not None:
+            module.register_forward_pre_hook(timer._pre(name))
+            module.register_forward_hook(timer._post(name))
+        return timer
+
+
+def machine_description(device: torch.device) -> dict:
+    """CPU model and core count (and the GPU name on CUDA), for the absolute figures."""
+    cpu = platform.processor() or "cpu"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    out = {"cpu": cpu, "cpu_cores": os.cpu_count(), "threads": torch.get_num_threads()}
+    if device.type == "cuda":
+        out["gpu"] = torch.cuda.get_device_name(device)
+    return out
+
+
+def load_average() -> list[float]:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return []
+
 
 def peak_memory_gb(device: torch.device) -> float:
     if device.type == "cuda":
@@ -155,6 +196,8 @@ def main(argv=None) -> dict:
     else:
         model = MonoMVSNet(cfg).to(device).eval()
     timer = ModuleTimer(model, device) if args.breakdown else None
+    # The yardstick: Depth Anything V2's forward alone, timed in every run (hooks cost microseconds).
+    yardstick = timer or ModuleTimer.only(model, device, "depth_anything")
     if args.scene == "synthetic":
         inputs = synthetic_inputs(args.views, args.height, args.width, device)
     else:
@@ -163,17 +206,18 @@ def main(argv=None) -> dict:
     autocast = torch.autocast(device.type, dtype=dtype) if dtype is not None else nullcontext()
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    times = []
+    times, mono_times = [], []
+    load_before = load_average()
     with torch.inference_mode(), autocast:
         for i in range(args.warmup + args.runs):
-            if timer:
-                timer.times.clear()
+            yardstick.times.clear()
             sync(device)
             t = time.perf_counter()
             out = model(*inputs)
             sync(device)
             if i >= args.warmup:
                 times.append(time.perf_counter() - t)
+                mono_times.append(yardstick.times.get("depth_anything", 0.0))
     peak = peak_memory_gb(device)  # before the float32 comparison run
     if dtype is not None:
         # What autocast costs in accuracy: the final depth against a float32 run on the same inputs.
@@ -185,10 +229,15 @@ def main(argv=None) -> dict:
             float((a["prob_volume"].float() - b["prob_volume"]).abs().max())
             for a, b in zip(out["stages"], reference["stages"])
         ]
+    mono_s = statistics.median(mono_times)
+    param_bytes = sum(t.numel() * t.element_size() for t in model.state_dict().values())
+    input_bytes = sum(t.numel() * t.element_size() for t in inputs)
     result = {
         "device": torch.cuda.get_device_name(device)
         if device.type == "cuda"
         else platform.processor() or "cpu",
+        "machine": machine_description(device),
+        "load_average_before": load_before,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "size": f"{args.width}x{args.height}",
@@ -203,6 +252,11 @@ def main(argv=None) -> dict:
         "runs": len(times),
         "peak_memory_gb": round(peak, 3),
         "peak_memory_kind": "cuda_max_allocated" if device.type == "cuda" else "process_peak_rss",
+        "depth_anything_seconds_median": mono_s,
+        "seconds_per_view_per_depth_anything": statistics.median(times) / mono_s if mono_s else None,
+        "seconds_without_depth_anything_median": statistics.median(t - m for t, m in zip(times, mono_times)),
+        "params_plus_inputs_gb": round((param_bytes + input_bytes) / 2**30, 4),
+        "peak_memory_per_params_plus_inputs": round(peak * 2**30 / (param_bytes + input_bytes), 2),
     }
     if dtype is not None:
         result["prob_diff_vs_fp32_max_per_stage"] = [round(d, 6) for d in prob_diff]
@@ -211,6 +265,11 @@ def main(argv=None) -> dict:
         result["depth_diff_vs_fp32_over_1pct_of_range"] = float((diff > 0.01 * span).float().mean())
     if timer:
         result["breakdown_seconds_last_run"] = {k: round(v, 3) for k, v in timer.times.items()}
+        mono_last = timer.times.get("depth_anything", 0.0)
+        if mono_last:
+            result["breakdown_per_depth_anything_last_run"] = {
+                k: round(v / mono_last, 3) for k, v in timer.times.items()
+            }
     if args.train_step:
         model.train()
         batch = dtu_like_inputs(2, args.views, args.height, args.width, device)
@@ -225,6 +284,8 @@ def main(argv=None) -> dict:
             sync(device)
             step_times.append(time.perf_counter() - t)
         result["train_iterations_per_second_batch2"] = 1.0 / min(step_times)
+        if mono_s:
+            result["train_step_batch2_per_depth_anything"] = min(step_times) / mono_s
     if args.fusion:
         from benchmark_fusion import benchmark_fusion  # this folder; sets its own malloc policy
 
@@ -239,6 +300,7 @@ def main(argv=None) -> dict:
         result["fusion_seconds_per_view"] = fusion["seconds_per_view"]
         result["fusion_setting"] = f"dynamic, {args.fusion_sources} sources, {fusion['device']}"
         result["fusion_photo_fraction"] = args.photo_fraction
+    result["load_average_after"] = load_average()
     print(f"{'metric':<42}value")
     for k, v in result.items():
         print(f"{k:<42}{v:.3f}" if isinstance(v, float) else f"{k:<42}{v}")

@@ -41,3 +41,17 @@ def test_benchmark_reports_time_memory_breakdown_and_fusion(bench_script, tmp_pa
         result["breakdown_seconds_last_run"]
     )
     assert result["fusion_seconds_per_view"] > 0
+    # Machine-independent ratios: against the Depth Anything V2 forward of the same run, and memory
+    # against the network's parameter bytes plus the input bytes.
+    mono = result["depth_anything_seconds_median"]
+    assert 0 < mono < result["seconds_per_view_median"]
+    assert result["seconds_per_view_per_depth_anything"] == pytest.approx(
+        result["seconds_per_view_median"] / mono
+    )
+    assert result["seconds_without_depth_anything_median"] == pytest.approx(
+        result["seconds_per_view_median"] - mono
+    )
+    assert result["breakdown_per_depth_anything_last_run"]["depth_anything"] == 1.0
+    assert result["params_plus_inputs_gb"] > 0.1  # 27.7 M float32 parameters alone are 0.103 GB
+    assert result["peak_memory_per_params_plus_inputs"] > 1
+    assert result["machine"]["cpu_cores"] >= 1 and len(result["load_average_after"]) == 3
