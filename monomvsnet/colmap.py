@@ -54,7 +54,7 @@ from .atomic import (
     replace_dir,
     staging_dir_for,
 )
-from .data.io import image_file_problem, imwrite_atomic, write_cam_file, write_pair_file
+from .data.io import CAM_NUM_DEPTH, image_file_problem, imwrite_atomic, write_cam_file, write_pair_file
 from .errors import UserError, run_cli
 
 logger = logging.getLogger(__name__)
@@ -103,7 +103,7 @@ class ConvertConfig:
             without it such a folder is an error.
     """
 
-    num_depth: int = 192
+    num_depth: int = CAM_NUM_DEPTH
     # 1/99 as colmap2mvsnet: a few mismatched points must not stretch the range.
     depth_percentiles: tuple[float, float] = (1.0, 99.0)
     # Measured on the project's synthetic scene (320x256, 16 views, ~1250 SIFT points): without margins

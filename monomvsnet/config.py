@@ -17,6 +17,9 @@ MONO_FEATURE_VIEWS = ("reference", "all")
 CVPE_CAMERA_MODES = ("inverse", "legacy")
 EDGE_INPUTS = ("rgb255", "bgr_mean")
 
+# Image H and W must be multiples of this: stage 1 runs at 1/8 and its cost regulariser halves that 3 times.
+SIZE_MULTIPLE = 64
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 

@@ -72,7 +72,7 @@ from .config import ModelConfig
 from .config_io import MISSING, ConfigError, check_required, load_config, merge, parse_overrides, read_yaml
 from .config_io import save_yaml as save_config_yaml
 from .data.common import MVSDataset
-from .data.io import imwrite_atomic, write_cam_file, write_image, write_pfm
+from .data.io import CAM_NUM_DEPTH, imwrite_atomic, write_cam_file, write_image, write_pfm
 from .data.registry import DATASETS, build_dataset
 from .distributed import DistInfo, init_distributed
 from .errors import run_cli
@@ -86,9 +86,6 @@ logger = logging.getLogger(__name__)
 
 CONFIDENCE_MODES = ("final", "product")
 AUTOCAST_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
-# Number of hypotheses of the depth line written to the output cams (the MVSNet/DTU convention; for DTU
-# d_min 425 and d_max 931.15 it gives back the loader's 2.65 mm interval).
-CAM_NUM_DEPTH = 192
 # Pair file of a scan, per loader (fusion reads {output_dir}/{scan}/pair.txt).
 PAIR_FILES = {
     "dtu_test": lambda ds, scan: ds.root / scan / "pair.txt",
@@ -432,6 +429,7 @@ def write_view(
     write_pfm(folder / "depth_est" / f"{name}.pfm", depth)
     write_pfm(folder / "confidence" / f"{name}.pfm", confidence)
     d_min, d_max = (float(d) for d in depth_range)
+    # CAM_NUM_DEPTH steps from d_min end at d_max: a loader in DTU's "test" mode reads the range back.
     write_cam_file(
         folder / "cams" / f"{name}_cam.txt",
         E,

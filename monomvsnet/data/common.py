@@ -42,14 +42,22 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ..config import SIZE_MULTIPLE
 from ..config_io import ConfigError
 from ..resources import split_list
-from .io import CamFile, MVSFormatError, depth_range_from_cam, imread_checked, read_pair_file, read_pfm
+from .io import (
+    CAM_NUM_DEPTH,
+    CamFile,
+    MVSFormatError,
+    depth_range_from_cam,
+    imread_checked,
+    read_pair_file,
+    read_pfm,
+)
 
 logger = logging.getLogger(__name__)
 
 STAGE_FACTORS = (8, 4, 2, 1)  # coarse to fine, as the model's four stages
-SIZE_MULTIPLE = 64  # the model needs H, W divisible by 64 (models.monomvsnet.SIZE_MULTIPLE)
 
 PathLike = str | os.PathLike
 
@@ -346,7 +354,7 @@ def read_mask_png(path: PathLike, threshold: float) -> np.ndarray:
 
 
 def depth_range_of(
-    cam: CamFile, cam_path: PathLike, mode: str, interval_scale: float = 1.0, num_depth: int = 192
+    cam: CamFile, cam_path: PathLike, mode: str, interval_scale: float = 1.0, num_depth: int = CAM_NUM_DEPTH
 ) -> tuple[float, float]:
     """:func:`~monomvsnet.data.io.depth_range_from_cam`, a failure re-raised as an MVSFormatError naming
     the camera file."""

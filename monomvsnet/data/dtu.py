@@ -26,6 +26,7 @@ from typing import ClassVar
 import cv2
 import numpy as np
 
+from ..config import SIZE_MULTIPLE
 from .augment import ColorJitterConfig, apply_color_jitter, sample_color_jitter
 from .common import (
     MVSDataConfig,
@@ -48,7 +49,7 @@ from .common import (
     to_float_image,
     view_ids_in,
 )
-from .io import MVSFormatError, read_cam_file, read_image
+from .io import CAM_NUM_DEPTH, MVSFormatError, read_cam_file, read_image
 
 
 def crop_raw_to_image(raw: np.ndarray, height: int, width: int, path: PathLike) -> np.ndarray:
@@ -89,7 +90,7 @@ class DTUTrainConfig(MVSDataConfig):
 
     num_views: int = 5
     interval_scale: float = 1.06
-    num_depth: int = 192
+    num_depth: int = CAM_NUM_DEPTH
     lights: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6)
     scale_range: tuple[float, float] = (0.8, 1.25)
     cam_scale: float = 4.0
@@ -165,7 +166,9 @@ class DTUTrainDataset(MVSDataset):
         )
 
 
-def dtu_test_size(width: int, height: int, max_w: int, max_h: int, base: int = 64) -> tuple[int, int]:
+def dtu_test_size(
+    width: int, height: int, max_w: int, max_h: int, base: int = SIZE_MULTIPLE
+) -> tuple[int, int]:
     """DTU test resize target: each side floored to a multiple of ``base`` under its own maximum
     (independent x/y scales): 1600x1200 under 1152x832 -> 1152x832; smaller images keep their size
     floored to ``base``. The reference uses max_w (max_h) even for a side below it when the other side
@@ -190,7 +193,7 @@ class DTUTestConfig(MVSDataConfig):
     mode: str = "test"
     num_views: int = 5
     interval_scale: float = 1.06
-    num_depth: int = 192
+    num_depth: int = CAM_NUM_DEPTH
     max_h: int = 832
     max_w: int = 1152
 

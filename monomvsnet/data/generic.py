@@ -55,7 +55,7 @@ from .common import (
     to_float_image,
     view_ids_in,
 )
-from .io import read_cam_file, read_image
+from .io import CAM_NUM_DEPTH, read_cam_file, read_image
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 AUGMENTS = ("none", "dtu", "blendedmvs")
@@ -88,7 +88,7 @@ class GenericConfig(MVSDataConfig):
     max_h: int | None = None
     depth_range: str = "auto"
     interval_scale: float = 1.0
-    num_depth: int = 192
+    num_depth: int = CAM_NUM_DEPTH
     depth_line: str = "interval"
     with_gt: bool | None = None
     mask_threshold: float = 127.0

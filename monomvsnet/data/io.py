@@ -36,6 +36,11 @@ logger = logging.getLogger(__name__)
 
 PathLike = str | os.PathLike
 
+# Depth hypotheses of an MVSNet camera file's depth line: depth_interval is the step of this many
+# hypotheses from depth_min (the MVSNet/DTU convention). Written into the cam files we produce and the
+# loaders' default for turning an interval into a range.
+CAM_NUM_DEPTH = 192
+
 _PFM_CHANNELS = {"Pf": 1, "PF": 3}
 
 
@@ -498,7 +503,7 @@ def write_cam_file(
 
 
 def depth_range_from_cam(
-    cam: CamFile, interval_scale: float = 1.0, num_depth: int = 192, mode: str = "train"
+    cam: CamFile, interval_scale: float = 1.0, num_depth: int = CAM_NUM_DEPTH, mode: str = "train"
 ) -> tuple[float, float]:
     """Depth range the reference loaders derive from a camera file.
 

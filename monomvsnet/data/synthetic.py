@@ -111,7 +111,14 @@ import scipy.io
 from scipy import ndimage
 
 from monomvsnet.atomic import atomic_open, atomic_write_bytes, atomic_write_json
-from monomvsnet.data.io import imwrite_atomic, write_cam_file, write_image, write_pair_file, write_pfm
+from monomvsnet.data.io import (
+    CAM_NUM_DEPTH,
+    imwrite_atomic,
+    write_cam_file,
+    write_image,
+    write_pair_file,
+    write_pfm,
+)
 from monomvsnet.errors import run_cli
 
 logger = logging.getLogger(__name__)
@@ -121,7 +128,6 @@ DTU_CROP = (80, 44)  # DTU training: columns/rows cut from each side of the /2 r
 # 64 (320x256 is the smallest DTU-shaped size it takes).
 DEFAULT_SIZE = (160, 128)
 LAYOUTS = ("generic", "dtu_test", "dtu_training", "dtu_eval")
-NUM_DEPTH = 192
 LIGHT_GAINS = (0.70, 0.80, 0.90, 1.00, 1.10, 1.20, 1.30)  # DTU's 7 lights, as brightness variations
 TEST_LIGHT = 3  # the light of the generic / dtu_test images (DTU evaluates "l3")
 # GT cloud voxel at W = 640 (scaled by 640 / W, see default_gt_voxel): DTU's STL spacing is 0.2 mm, but at
@@ -538,7 +544,7 @@ def _write_ply(
 def _depth_range(depth: np.ndarray) -> list:
     d_min = float(np.floor(0.95 * depth[depth > 0].min()))
     d_max = float(np.ceil(1.05 * depth[depth > 0].max()))
-    return [d_min, (d_max - d_min) / (NUM_DEPTH - 1), NUM_DEPTH, d_max]
+    return [d_min, (d_max - d_min) / (CAM_NUM_DEPTH - 1), CAM_NUM_DEPTH, d_max]
 
 
 def _select_pairs(depths: np.ndarray, K: np.ndarray, extrinsics: np.ndarray) -> tuple[list, list]:

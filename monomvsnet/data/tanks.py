@@ -25,6 +25,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ..config import SIZE_MULTIPLE
 from .common import (
     MVSDataConfig,
     MVSDataset,
@@ -46,7 +47,7 @@ from .io import read_cam_file, read_image
 
 
 def center_crop_to_multiple(
-    image: np.ndarray, K: np.ndarray, base: int = 64, path: PathLike | None = None
+    image: np.ndarray, K: np.ndarray, base: int = SIZE_MULTIPLE, path: PathLike | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Crop rule: each side cropped (centred) to its largest multiple of ``base``; K's principal point
     shifted by the offsets.

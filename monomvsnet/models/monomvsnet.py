@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from ..config import IMAGENET_MEAN, IMAGENET_STD, ModelConfig
+from ..config import IMAGENET_MEAN, IMAGENET_STD, SIZE_MULTIPLE, ModelConfig
 from ..geometry import check_shape, projection_matrix, relative_projection, scale_intrinsics
 from ..sampling import initial_hypotheses, refined_hypotheses
 from .cvpe import SourceEnhancer
@@ -21,8 +21,6 @@ from .weights import check_and_load_state_dict
 
 logger = logging.getLogger(__name__)
 
-# Input sizes must be multiples of this: stage 1 is 1/8 and its regulariser halves it 3 times.
-SIZE_MULTIPLE = 64
 # fpn_decode_chunk=0 (automatic) decodes one image at a time without autograd from this image size on.
 CHUNK_MIN_PIXELS = 256 * 256
 
