@@ -35,6 +35,7 @@ from .eval.depth import evaluate_folder
 from .eval.dtu import evaluate_scan
 from .fusion import fuse_scan, load_fusion_config
 from .inference import load_inference_config, run_inference
+from .malloc import fixed_mmap_threshold
 from .resources import shipped_preset
 
 logger = logging.getLogger("monomvsnet.demo")
@@ -111,6 +112,11 @@ def score_cloud(name: str, ply: Path | None, gt_dir: Path, seed: int) -> dict:
 
 
 def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
+    """Run the five steps of the module docstring into ``out``; return the metrics (also ``metrics.json``).
+
+    It leaves glibc's malloc policy to the caller; :func:`main` fixes the mmap threshold once for the
+    whole run (:func:`monomvsnet.malloc.fixed_mmap_threshold`).
+    """
     start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
@@ -229,7 +235,13 @@ def summary(m: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m monomvsnet.demo``: the exit status (2 with ``error: ...`` for a user error)."""
+    """``python -m monomvsnet.demo``: the exit status (2 with ``error: ...`` for a user error).
+
+    One malloc policy for the whole process: inference's fixed mmap threshold, which keeps the peak
+    memory lower than fusion's :func:`~monomvsnet.malloc.keep_freed_memory` (the fusion of this small
+    scene hardly depends on it).
+    """
+    fixed_mmap_threshold()
     return run_cli(_main, argv, prog="monomvsnet.demo")
 
 

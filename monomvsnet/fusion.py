@@ -603,6 +603,11 @@ def fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) 
 
     The PLY is replaced atomically. If no point survives, an earlier PLY of the scan is deleted (with a
     warning naming it) after the fusion has succeeded; a failure leaves it as it was.
+
+    It leaves the process-wide settings to the caller: on CPU a process that fuses many views may want
+    to call :func:`monomvsnet.malloc.keep_freed_memory` once (``fusion.py`` does), which keeps the large
+    per-view temporaries for reuse, and to start with ``OMP_WAIT_POLICY=PASSIVE`` (see
+    :mod:`monomvsnet.fuse_cli`).
     """
     result = _fuse_scan(cfg, scan, device)
     remove_stale_plys([result])
@@ -625,7 +630,6 @@ def remove_stale_plys(results: list[ScanResult]) -> None:
 def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) -> ScanResult:
     """Fuse one scan; an earlier PLY that this run cannot replace is reported, not deleted."""
     start = time.perf_counter()
-    keep_freed_memory()
     device = device or resolve_device(cfg.device)
     scan_dir = Path(cfg.input) / scan
     out_dir = Path(cfg.output or cfg.input)
@@ -715,6 +719,8 @@ def run_fusion(cfg: FusionConfig) -> list[ScanResult]:
     """Fuse every scan of ``cfg.scans`` (default: all scan folders of ``cfg.input``).
 
     Earlier PLYs of scans without surviving points are deleted only after every scan has succeeded.
+
+    Process-wide settings are the caller's, as for :func:`fuse_scan`.
     """
     check_required(cfg)
     scans = list(cfg.scans) or find_scans(Path(cfg.input))
@@ -757,6 +763,8 @@ def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-fuse") -> in
     """:func:`main` under the CLI error contract (:func:`monomvsnet.errors.run_cli`): the exit status.
 
     Start it from :mod:`monomvsnet.fuse_cli` (the console script) or ``fusion.py``, which set
-    ``OMP_WAIT_POLICY=PASSIVE`` before torch is imported.
+    ``OMP_WAIT_POLICY=PASSIVE`` before torch is imported. It sets glibc's malloc policy for fusion for
+    the whole process first (:func:`monomvsnet.malloc.keep_freed_memory`).
     """
+    keep_freed_memory()
     return run_cli(main, argv, prog=prog)

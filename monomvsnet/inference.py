@@ -465,6 +465,10 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
     The views are written into a staging folder that replaces ``output_dir`` once the run has succeeded
     (module docstring); a failing run leaves ``output_dir`` as it was.
 
+    It leaves glibc's malloc policy to the caller: a process that infers many views may want to call
+    :func:`monomvsnet.malloc.fixed_mmap_threshold` once at start-up (``test.py`` does), for a peak
+    memory that does not creep from view to view.
+
     Returns:
         the timing summary that is also written to ``timing.json``.
 
@@ -472,7 +476,6 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
         ConfigError: among others, a non-empty ``output_dir`` without ``overwrite=true``.
     """
     cfg.validate()
-    fixed_mmap_threshold()  # a stable peak RSS over many views (monomvsnet.malloc)
     out_root = Path(cfg.output_dir)
     check_earlier_run(out_root, cfg.overwrite)  # every rank, before any of them writes
     if cfg.device == "cuda" and not torch.cuda.is_available():
@@ -672,5 +675,9 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-test") -> int:
-    """:func:`main` under the CLI error contract (:func:`monomvsnet.errors.run_cli`): the exit status."""
+    """:func:`main` under the CLI error contract (:func:`monomvsnet.errors.run_cli`): the exit status.
+
+    Fixes glibc's mmap threshold for the whole process first (:func:`monomvsnet.malloc.fixed_mmap_threshold`).
+    """
+    fixed_mmap_threshold()
     return run_cli(main, argv, prog=prog)

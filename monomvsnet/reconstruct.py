@@ -53,6 +53,7 @@ from .colmap import ConvertConfig, convert_model, import_pycolmap, undistort_mod
 from .config_io import ConfigError
 from .data.io import image_file_problem
 from .errors import UserError, run_cli
+from .malloc import fixed_mmap_threshold
 from .resources import preset_path, shipped_preset
 
 logger = logging.getLogger(__name__)
@@ -466,7 +467,12 @@ def _run_steps(image_dir: Path, out_dir: Path, names: list[str], cfg: Reconstruc
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console script ``monomvsnet-reconstruct``: the exit status (2 with ``error: ...`` for a user error)."""
+    """Console script ``monomvsnet-reconstruct``: the exit status (2 with ``error: ...`` for a user error).
+
+    One malloc policy for the whole process, inference's (:func:`monomvsnet.malloc.fixed_mmap_threshold`):
+    it keeps the peak memory lower than fusion's ``keep_freed_memory``.
+    """
+    fixed_mmap_threshold()
     return run_cli(_main, argv, prog="monomvsnet-reconstruct")
 
 

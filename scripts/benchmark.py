@@ -9,7 +9,8 @@ Random weights (the cost is independent of the weights). Inputs: by default a vi
 built-in synthetic scene rendered at the requested size (``--scene synthetic``, a few seconds);
 ``--scene random`` uses random images with DTU-like cameras instead. Peak memory is the CUDA
 allocator peak on GPU and the process's peak RSS on CPU (which includes the model itself, as a
-user's process would). Like test.py, the script fixes glibc's mmap threshold (monomvsnet.malloc).
+user's process would). Like test.py, the script fixes glibc's mmap threshold (monomvsnet.malloc);
+``--fusion`` then switches to fusion.py's policy (keep freed memory) for the fusion measurement.
 With ``--dtype bf16|fp16`` a float32 run on the same inputs follows the timed ones and the JSON
 reports the largest probability difference per stage and the final depth difference. With random
 weights the probabilities are near uniform, so the WTA depth flips on tiny differences and only the
@@ -37,7 +38,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
-from monomvsnet.malloc import fixed_mmap_threshold  # noqa: E402
+from monomvsnet.malloc import fixed_mmap_threshold, keep_freed_memory  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -226,8 +227,9 @@ def main(argv=None) -> dict:
             step_times.append(time.perf_counter() - t)
         result["train_iterations_per_second_batch2"] = 1.0 / min(step_times)
     if args.fusion:
-        from benchmark_fusion import benchmark_fusion  # this folder; sets its own malloc policy
+        from benchmark_fusion import benchmark_fusion  # this folder
 
+        keep_freed_memory()  # fusion.py's malloc policy from here on: the inference figures are taken
         fusion = benchmark_fusion(
             args.height,
             args.width,

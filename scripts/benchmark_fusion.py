@@ -69,8 +69,11 @@ def benchmark_fusion(
     photo_fraction: float = 0.45,
     seed: int = 0,
 ) -> dict:
-    """Median seconds per reference view (after one warm-up run) and the setting."""
-    keep_freed_memory()
+    """Median seconds per reference view (after one warm-up run) and the setting.
+
+    Measured under the process's malloc policy: :func:`main` sets fusion.py's
+    (:func:`monomvsnet.malloc.keep_freed_memory`).
+    """
     dev = resolve_device(device)
     K, E, depth = synthetic_views(height, width, num_sources + 1, seed)
     P = projection_matrix(K.expand(len(E), 3, 3), E)
@@ -121,6 +124,7 @@ def main() -> None:
     parser.add_argument("--photo-fraction", type=float, default=0.45)
     parser.add_argument("--json", help="also write the result here")
     args = parser.parse_args()
+    keep_freed_memory()  # as fusion.py does
     if args.threads:
         torch.set_num_threads(args.threads)
     result = benchmark_fusion(

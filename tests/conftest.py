@@ -4,6 +4,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from monomvsnet import malloc
 from monomvsnet.geometry import projection_matrix
 
 REPO = Path(__file__).resolve().parents[1]
@@ -31,6 +32,13 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+def record_mallopt(mp: pytest.MonkeyPatch) -> list[tuple[int, int]]:
+    """Replace glibc's mallopt (:mod:`monomvsnet.malloc`) by a recorder: the (param, value) of each call."""
+    calls: list[tuple[int, int]] = []
+    mp.setattr(malloc, "_mallopt", lambda param, value: calls.append((param, value)) or True)
+    return calls
 
 
 @pytest.fixture(autouse=True)

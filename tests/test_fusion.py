@@ -14,7 +14,7 @@ import plyfile
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import random_views
+from conftest import random_views, record_mallopt
 
 from monomvsnet.config_io import ConfigError
 from monomvsnet.data import synthetic
@@ -26,7 +26,9 @@ from monomvsnet.fusion import (
     FusionError,
     LevelCounter,
     LevelIndex,
+    cli_main,
     dynamic_rule,
+    fuse_scan,
     fuse_view,
     load_fusion_config,
     normal_rule,
@@ -293,7 +295,10 @@ def noise_results(scene, tmp_path_factory) -> dict:
         out = tmp_path_factory.mktemp(f"fused_{sigma}")
         write_inputs(scene, out, sigma=sigma)
         extra = ["save_masks=true"] if sigma == 0 else []
-        (fused,) = run_fusion(load_fusion_config(REPO / "configs" / "fusion_dtu.yaml", extra, str(out)))
+        with pytest.MonkeyPatch.context() as mp:
+            mallopt_calls = record_mallopt(mp)
+            (fused,) = run_fusion(load_fusion_config(REPO / "configs" / "fusion_dtu.yaml", extra, str(out)))
+        assert mallopt_calls == []  # see test_malloc_policy_is_the_entry_points
         results[sigma] = (fused, evaluate_scan(fused.ply, scene / "dtu_eval", 1, seed=0))
     return results
 
@@ -398,3 +403,14 @@ def test_cli_reports_errors_with_exit_code(tmp_path):
         cwd=REPO,
     )
     assert proc.returncode == 2 and "input folder not found" in proc.stderr
+
+
+def test_malloc_policy_is_the_entry_points(scene, tmp_path, monkeypatch):
+    """fuse_scan and run_fusion leave glibc's malloc settings alone (noise_results checks run_fusion on
+    whole runs); fusion.py's entry keeps freed memory for reuse, even before it reads its arguments."""
+    calls = record_mallopt(monkeypatch)
+    write_inputs(scene, tmp_path)
+    assert fuse_scan(load_fusion_config(None, [], str(tmp_path)), "scan1").num_points > 0
+    assert calls == []
+    assert cli_main(["--input", str(tmp_path / "missing")]) == 2
+    assert calls == [(-3, 1 << 30), (-1, 1 << 30)]  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD

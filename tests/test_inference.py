@@ -15,6 +15,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 import torch
+from conftest import record_mallopt
 from torch.utils.data import default_collate
 
 from monomvsnet import ModelConfig, MonoMVSNet
@@ -26,6 +27,7 @@ from monomvsnet.inference import (
     InferenceConfig,
     build_model,
     build_test_dataset,
+    cli_main,
     confidence_mode,
     final_confidence,
     load_inference_config,
@@ -56,7 +58,10 @@ def base_run(scene, tmp_path_factory):
     """Single process, batch size 1: the reference output of the other tests."""
     out = tmp_path_factory.mktemp("base")
     cfg, keys = generic_run(scene, out)
-    summary = run_inference(cfg, keys)
+    with pytest.MonkeyPatch.context() as mp:
+        mallopt_calls = record_mallopt(mp)
+        summary = run_inference(cfg, keys)
+    assert mallopt_calls == []  # see test_malloc_policy_is_the_entry_points
     return cfg, out, summary
 
 
@@ -343,3 +348,11 @@ def test_cli_reports_a_mismatching_checkpoint_with_the_config_hint(scene, tmp_pa
     assert proc.returncode == 2
     assert "shape mismatches" in proc.stderr and "model.group_channels" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_malloc_policy_is_the_entry_points(base_run, tmp_path, monkeypatch):
+    """run_inference leaves glibc's malloc settings alone (base_run checks it on a whole run); the CLI
+    entry (test.py, monomvsnet-test) fixes the mmap threshold, even before it reads its arguments."""
+    calls = record_mallopt(monkeypatch)
+    assert cli_main(["--config", str(tmp_path / "missing.yaml")]) == 2
+    assert calls == [(-3, 16 << 20)]  # M_MMAP_THRESHOLD, monomvsnet.malloc.fixed_mmap_threshold()
