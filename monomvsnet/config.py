@@ -70,12 +70,12 @@ class ModelConfig:
     cvpe_heads: int = 8
 
     # --- Efficiency (results are identical) ------------------------------------------------
-    # Run the FPN decoder's two finest levels on this many images at a time. 0 = automatic: one image
-    # at a time without autograd for images of 256x256 pixels and more (inference: the full-resolution
-    # 64-channel maps of all views would otherwise dominate peak memory, 3.8 GB instead of 1.6 GB at
-    # 832x1152 with 5 views), all images at once with autograd (training keeps every image's maps for
-    # backward anyway). N >= 1 forces N images at a time (N >= B*V: all at once). Checkpoints that
-    # stored 0 (the former "all at once") get the automatic choice; the features are the same.
+    # Run the FPN decoder's two finest levels on this many images at a time. 0 = automatic: one image at
+    # a time without autograd for images of 256x256 pixels and more (inference: the full-resolution
+    # 64-channel maps of all views would otherwise dominate peak memory, more than twice as high), all
+    # images at once with autograd (training keeps every image's maps for backward anyway). N >= 1
+    # forces N images at a time (N >= B*V: all at once). Checkpoints that stored 0 (the former "all at
+    # once") get the automatic choice; the features are the same.
     fpn_decode_chunk: int = 0
 
     # --- Training statistics ---------------------------------------------------------------

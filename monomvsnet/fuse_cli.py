@@ -2,8 +2,8 @@
 threads wait passively.
 
 ``OMP_WAIT_POLICY`` is read once, when torch loads its OpenMP runtime, so it is set here, before this
-module imports :mod:`monomvsnet.fusion` (and with it torch): spinning worker threads made fusion 20x
-slower on busy cores. ``import monomvsnet`` itself does not import torch (see monomvsnet/__init__.py).
+module imports :mod:`monomvsnet.fusion` (and with it torch): spinning worker threads made fusion many
+times slower on busy cores. ``import monomvsnet`` itself does not import torch (see monomvsnet/__init__.py).
 """
 
 import os

@@ -22,19 +22,20 @@ only once the whole run has succeeded. Out-of-range settings (``dynamic.conf=5``
 config is loaded, before any file is touched. Temporaries of the PLYs and masks that a killed run left
 are removed when the next run of the same scan starts.
 
-Per reference view and source (reference facts 5.2): back-project each reference pixel with its depth,
-project into the source (:func:`geometry.plane_sweep_grid`), sample the source depth there
-(bilinear, zeros outside, as :func:`geometry.sample_at_pixels`), lift that sample and project it back
-into the reference: reprojected depth ``d'`` = its z, ``dist`` = pixel distance to the start pixel,
-``rel = |d' - D_ref| / D_ref``. A :class:`ConsistencyRule` holds strict thresholds per level l; a source
-passes level l if ``dist < dist_l`` and ``rel < rel_l``; the pixel is geometrically consistent if for
-some l at least ``min_count_l`` sources pass; the fused depth averages the reference depth with the
-``d'`` of the sources passing the last (loosest) level; the final mask is that and
-``confidence > conf``. ``dynamic`` (DTU, facts 5.3): levels i = s..e-1 with ``dist_i = i dist_base``
-and ``rel_i = log10(max(i, 1.05)) rel_base`` (law "log"; TnT's law "linear": ``i rel_base``),
-``min_count_i = i``, and the fused depth replaced by the own depth where ``confidence >
-conf_override``. The reference also accepts ``count_last >= e``; that is implied by ``count_last >=
-e - 1`` and left out. ``normal`` (facts 5.4): one level, ``dist < 0.25``, ``rel < 0.001``, at least 2.
+Per reference view and source (the consistency check of the authors' fusion scripts): back-project each
+reference pixel with its depth, project into the source (:func:`geometry.plane_sweep_grid`), sample the
+source depth there (bilinear, zeros outside, as :func:`geometry.sample_at_pixels`), lift that sample and
+project it back into the reference: reprojected depth ``d'`` = its z, ``dist`` = pixel distance to the
+start pixel, ``rel = |d' - D_ref| / D_ref``. A :class:`ConsistencyRule` holds strict thresholds per
+level l; a source passes level l if ``dist < dist_l`` and ``rel < rel_l``; the pixel is geometrically
+consistent if for some l at least ``min_count_l`` sources pass; the fused depth averages the reference
+depth with the ``d'`` of the sources passing the last (loosest) level; the final mask is that and
+``confidence > conf``. ``dynamic`` (DTU, as the authors' ``test_dtu_dypcd.py``): levels i = s..e-1 with
+``dist_i = i dist_base`` and ``rel_i = log10(max(i, 1.05)) rel_base`` (law "log"; TnT's law "linear":
+``i rel_base``), ``min_count_i = i``, and the fused depth replaced by the own depth where ``confidence >
+conf_override``. The reference also accepts ``count_last >= e``; that is implied by ``count_last >= e -
+1`` and left out. ``normal`` (``test_dtu_pcd.py``): one level, ``dist < 0.25``, ``rel < 0.001``, at
+least 2.
 
 Implementation: all depth maps and cameras of a scan are read once; for each reference all sources
 (``source_chunk`` at a time) go through one batched torch pass, on the GPU when there is one.
@@ -43,8 +44,7 @@ with depth > 0 that pass the photometric test are checked (all pixels with depth
 saved), which gives the same points. Per source and pixel the kernel keeps one number, the first level
 it passes (:class:`LevelIndex`: arithmetic or a table lookup instead of L comparisons); per pixel, packed
 integer fields count the sources at or below every level and test all the ``min_count`` at once
-(:class:`LevelCounter`). 1152x832 with 10 sources: about 0.2 s per reference view on 2 CPU cores
-(``scripts/benchmark_fusion.py``; the reference's NumPy fusion: 2.4 s).
+(:class:`LevelCounter`). ``scripts/benchmark_fusion.py`` times it (figures in the README).
 
 Known, intended deviations from the reference (NumPy + cv2.remap):
 * cv2.remap (OpenCV 4.x) rounds the sub-pixel position to 1/32 pixel before the bilinear weights;
@@ -114,7 +114,7 @@ def _check_positive(name: str, value: float) -> None:
 
 @dataclass
 class DynamicFusionConfig:
-    """D2HC-style dynamic consistency (reference facts 5.3; defaults = the authors' DTU values)."""
+    """D2HC-style dynamic consistency (defaults = the authors' DTU values, ``test_dtu_dypcd.py``)."""
 
     conf: float = 0.55  # photometric mask: confidence > conf
     # Where confidence > conf_override the fused depth is the reference's own depth; null disables (TnT).
@@ -141,7 +141,8 @@ class DynamicFusionConfig:
 
 @dataclass
 class NormalFusionConfig:
-    """Fixed-threshold consistency (reference facts 5.4, the paper's Table 3 ablation)."""
+    """Fixed-threshold consistency (the authors' ``test_dtu_pcd.py``; the ablation of MonoMVSNet (ICCV 2025),
+    Table 3)."""
 
     conf: float = 0.6
     dist: float = 0.25  # pixels, strict
@@ -279,7 +280,7 @@ def reproject_sources(
     ref_P_src: torch.Tensor,
     pixels: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Reference depth checked against S source depth maps (reference facts 5.2).
+    """Reference depth checked against S source depth maps (the module docstring's consistency check).
 
     Args:
         ref_depth: [H, W] reference depth.

@@ -3,9 +3,12 @@
 PyTorch's CPU tensors come straight from malloc. glibc serves blocks above its mmap threshold with
 mmap (returned to the system on free) and smaller ones from its heap (kept, and fragmented). The
 threshold starts at 128 KiB and rises to the size of each freed mmapped block, up to 32 MiB, so after
-a few forward passes every temporary below 32 MiB lives in a growing, fragmented heap: the peak RSS of
-inference at 1152x832 crept from 1.72 to 1.98 GB over four views. Both functions are no-ops without
-glibc (other platforms, musl).
+a few forward passes every temporary below 32 MiB lives in a growing, fragmented heap, and the peak RSS
+of inference creeps up from view to view (figures in the README, "Speed and memory").
+
+The settings hold for the whole process, so the library never calls these functions itself: the entry
+points do (test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks), one policy per
+process. Both functions are no-ops without glibc (other platforms, musl).
 """
 
 from __future__ import annotations
@@ -25,10 +28,9 @@ def _mallopt(param: int, value: int) -> bool:
 def fixed_mmap_threshold(nbytes: int = 16 << 20) -> bool:
     """Inference: blocks of ``nbytes`` and more always use mmap (a fixed threshold stops the creep).
 
-    Measured at 1152x832 with 5 views on 2 CPU cores (peak RSS over four views / time per view):
-    glibc's default 1.72-1.98 GB / 11-12.5 s; fixed 32 MiB 1.79-2.05 GB / 11-12.5 s; 16 MiB 1.72 GB /
-    12.7-13.4 s; 8 MiB 1.60 GB / 14-15.5 s (smaller thresholds page-fault more large temporaries afresh).
-    Returns whether glibc accepted it.
+    A smaller threshold lowers the peak a little more but page-faults more large temporaries afresh
+    (slower); 16 MiB is the trade-off chosen (README, "Speed and memory"). Returns whether glibc
+    accepted it.
     """
     return _mallopt(_M_MMAP_THRESHOLD, nbytes)
 
@@ -37,7 +39,7 @@ def keep_freed_memory() -> bool:
     """Fusion: keep freed large blocks in the heap for reuse instead of unmapping them.
 
     Every per-view temporary of the fusion is large; unmapped, it is page-faulted and zeroed again for
-    the next view, which doubles the fusion time on CPU. Raising the mmap and trim thresholds to 1 GiB
+    the next view, which makes fusion on CPU much slower. Raising the mmap and trim thresholds to 1 GiB
     (for the rest of the process) keeps them. Returns whether glibc accepted it.
     """
     return _mallopt(_M_MMAP_THRESHOLD, 1 << 30) and _mallopt(_M_TRIM_THRESHOLD, 1 << 30)

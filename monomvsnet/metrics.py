@@ -1,6 +1,6 @@
 """Depth metrics and summary images of the final (stage-4, full-resolution) prediction.
 
-The trainer logs whatever these return; the names follow the authors' logs (facts §2.3):
+The trainer logs whatever these return; the names follow the authors' training logs:
 ``abs_depth_error`` and ``thres{2,4,8}mm_error`` on the winner-take-all depth, in the dataset's depth
 unit (millimetres for DTU and the synthetic scene).
 

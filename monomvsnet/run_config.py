@@ -53,7 +53,7 @@ class DataConfig:
 
 @dataclass
 class TrainConfig:
-    """Optimisation, schedule, precision and weights (defaults: the authors' DTU run, facts §3)."""
+    """Optimisation, schedule, precision and weights (defaults: the authors' DTU run, ``train_dtu.py``)."""
 
     seed: int = 0  # model init (same on every rank); data order, loss sampling (derived per rank)
     device: str = "auto"  # "auto" = CUDA when available, else CPU

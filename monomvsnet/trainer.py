@@ -111,8 +111,9 @@ SIGNAL_REPEAT_S = 2.0  # a second SIGINT/SIGTERM sooner than this is the same st
 def warmup_multistep(
     steps_per_epoch: int, milestones: Sequence[int], gamma: float, warmup_iters: int, warmup_factor: float
 ) -> Callable[[int], float]:
-    """LR factor of iteration ``it`` (facts §3): linear warm-up from ``warmup_factor`` to 1 over
-    ``warmup_iters`` iterations, times ``gamma`` per milestone epoch reached (``it >= epoch x steps``)."""
+    """LR factor of iteration ``it`` (the authors' WarmupMultiStepLR, stepped every iteration): linear
+    warm-up from ``warmup_factor`` to 1 over ``warmup_iters`` iterations, times ``gamma`` per milestone
+    epoch reached (``it >= epoch x steps``)."""
     steps = [m * steps_per_epoch for m in milestones]
 
     def factor(it: int) -> float:

@@ -3,12 +3,13 @@
     python scripts/benchmark_fusion.py [--height 832 --width 1152 --sources 10 --runs 5]
         [--method dynamic] [--device auto] [--threads N] [--photo-fraction 0.45] [--json out.json]
 
-The reference (NumPy + cv2, one process) takes 2.4 s per view at 1152x832 with 10 sources on the
-2-core development machine (evaluation_and_fusion.md 3.7). Timed: :func:`monomvsnet.fusion.fuse_view`
-plus lifting the surviving pixels to world points, with the inputs already on the device. The scene
-is a slanted, gently curved surface 500-800 mm from cameras on an arc, with 1 mm depth noise so that
-the masks are mixed; ``--photo-fraction`` is the share of pixels above the confidence threshold (only
-those are checked; 1.0 = the worst case). Like fusion.py, it sets OMP_WAIT_POLICY=PASSIVE unless set.
+The printed ratio is against the authors' fusion (NumPy + cv2, one process, test_dtu_dypcd.py of
+JianfeiJ/MonoMVSNet) at 1152x832 with 10 sources, timed on the 2-core development machine. Timed:
+:func:`monomvsnet.fusion.fuse_view` plus lifting the surviving pixels to world points, with the inputs
+already on the device. The scene is a slanted, gently curved surface 500-800 mm from cameras on an arc,
+with 1 mm depth noise so that the masks are mixed; ``--photo-fraction`` is the share of pixels above the
+confidence threshold (only those are checked; 1.0 = the worst case). Like fusion.py, it sets
+OMP_WAIT_POLICY=PASSIVE unless set, and keeps freed memory for reuse (monomvsnet.malloc).
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from monomvsnet.fusion import FusionConfig, fuse_view, resolve_device, rule_for_scan  # noqa: E402
 from monomvsnet.geometry import backproject, pixel_grid, projection_matrix  # noqa: E402
 from monomvsnet.malloc import keep_freed_memory  # noqa: E402
+
+# The authors' fusion of one such view (10 sources, 1152x832) on the 2-core development machine.
+REFERENCE_SECONDS = 2.4
 
 
 def synthetic_views(height: int, width: int, num_views: int, seed: int = 0):
@@ -135,7 +139,7 @@ def main() -> None:
         f"({result['threads']} threads), photo fraction {args.photo_fraction}: "
         f"{result['seconds_per_view']:.3f} s per reference view (runs: "
         + ", ".join(f"{t:.3f}" for t in result["all_seconds"])
-        + f"); reference 2.4 s -> {2.4 / result['seconds_per_view']:.1f}x"
+        + f"); reference {REFERENCE_SECONDS} s -> {REFERENCE_SECONDS / result['seconds_per_view']:.1f}x"
     )
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))

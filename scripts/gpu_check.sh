@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU measurements and checks of issues 5 and 7, as one short script (a few minutes on one GPU):
+# The GPU measurements (autocast, fusion) and the CUDA tests, as one short script (a few minutes on one GPU):
 #
 #   bash scripts/gpu_check.sh [OUT_DIR]        # default: $OUT, else ./gpu_check_out
 #

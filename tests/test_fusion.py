@@ -91,7 +91,7 @@ def plane_views(eps: float, conf: float, width: int = 64, height: int = 48):
 
 
 def naive_fuse(ref_depth, conf, ref_P, src, src_P, rule):
-    """Reference facts 5.2-5.4 written out per source and per level, in float64."""
+    """The authors' consistency check and level rules written out per source and per level, in float64."""
     h, w = ref_depth.shape
     v, u = torch.meshgrid(
         torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij"
@@ -203,7 +203,7 @@ def test_plane_known_answers(method, eps, conf, geo_expected, depth_expected):
 def test_batched_kernel_equals_explicit_levels(overrides, num_sources):
     """In float64, the batched kernel (packed per-level counts of first passing levels, source chunks,
     checking only the photometrically valid pixels) equals the per-source, per-level strict comparisons of
-    the facts."""
+    :func:`naive_fuse`."""
     rule = rule_for_scan(load_fusion_config(None, overrides, "unused"), "")
     views = random_views(num_sources)
     expected = naive_fuse(*views, rule)

@@ -1,4 +1,4 @@
-"""Tests for the training objective (monomvsnet/losses.py), against reference_facts.md section 2.1."""
+"""Tests for the training objective (monomvsnet/losses.py), against known answers of the authors' DTU loss."""
 
 import math
 

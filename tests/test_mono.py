@@ -51,7 +51,8 @@ def test_state_dict_matches_official_vits_checkpoint(vits):
 
 
 def test_parameter_counts_vits(vits):
-    """ViT-S model has 24,785,089 parameters: DINOv2 22,056,576 + DPT head 2,728,513 (facts §6)."""
+    """ViT-S model has 24,785,089 parameters: DINOv2 22,056,576 + DPT head 2,728,513 (the official
+    ``depth_anything_v2_vits.pth``)."""
     assert _count(vits.pretrained) == 22_056_576
     assert _count(vits.depth_head) == 2_728_513
     assert _count(vits) == 24_785_089

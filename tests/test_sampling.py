@@ -1,5 +1,5 @@
 """Tests for depth-hypothesis sampling (monomvsnet/sampling.py) and the stage cost/readout helpers
-(monomvsnet/models/stage.py), against reference_facts.md sections 1.7 and 1.8.
+(monomvsnet/models/stage.py), against known answers of the authors' hypothesis and cost-volume rules.
 
 Many cases use the depth range [1, 2] with D = 5: its inverse hypotheses 0.5, 0.625, 0.75, 0.875, 1
 are exact in float32, so ties and replaced values can be checked exactly.

@@ -1,8 +1,8 @@
-# BlendedMVS fine-tuning as the authors' train_bld.py (facts §3, §4.3): start from a DTU checkpoint (ours
-# or the authors' dtu_best.ckpt, which also holds the backbones), 9 views at 768x576, [0, 1] input
+# BlendedMVS fine-tuning as the authors' train_bld.py (JianfeiJ/MonoMVSNet): start from a DTU checkpoint
+# (ours or the authors' dtu_best.ckpt, which also holds the backbones), 9 views at 768x576, [0, 1] input
 # (input_norm none), lr halved after epochs 6, 8, 10 and 12, 16 epochs (the script's default; the paper
 # says 15), batch 4 per process, the same warm-up and optimiser. The authors' BlendedMVS loss has no RC
-# term (facts §2.2).
+# (relative consistency) term.
 #   python train.py --config configs/blendedmvs_ft.yaml data.train.fields.root=/path/to/low_res \
 #       train.init_from=outputs/train/dtu/checkpoints/best.pt
 #   torchrun --nproc_per_node=4 train.py --config configs/blendedmvs_ft.yaml ...   (same overrides)

@@ -1,7 +1,7 @@
-# DTU training as the authors' train_dtu.py (facts §3): Adam, lr 1e-3, coupled weight decay 1e-4,
-# 15 epochs, lr halved after epochs 10, 12 and 14, 500-iteration linear warm-up from lr/3 (stepped every
-# iteration), 5 views at 640x512, 8-8-4-4 hypotheses, batch 4 per process (the authors run 4 processes:
-# global batch 16). Validation on the test scans in the training layout, deterministic views.
+# DTU training as the authors' train_dtu.py (JianfeiJ/MonoMVSNet): Adam, lr 1e-3, coupled weight decay
+# 1e-4, 15 epochs, lr halved after epochs 10, 12 and 14, 500-iteration linear warm-up from lr/3 (stepped
+# every iteration), 5 views at 640x512, 8-8-4-4 hypotheses, batch 4 per process (the authors run 4
+# processes: global batch 16). Validation on the test scans in the training layout, deterministic views.
 #   python train.py --config configs/dtu.yaml data.train.fields.root=/path/to/dtu_training \
 #       train.mono_weights=/path/to/depth_anything_v2_vits.pth train.edge_weights=/path/to/TEED_model.pth
 #   torchrun --nproc_per_node=4 train.py --config configs/dtu.yaml ...   (same overrides)

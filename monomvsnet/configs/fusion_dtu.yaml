@@ -1,5 +1,5 @@
-# DTU dynamic fusion (reference test_dtu_dypcd.py; reference facts 5.3). The values below are the
-# FusionConfig defaults, written out so that the protocol can be read here.
+# DTU dynamic fusion as the authors' test_dtu_dypcd.py (JianfeiJ/MonoMVSNet), D2HC-RMVSNet style. The
+# values below are the FusionConfig defaults, written out so that the protocol can be read here.
 #   python fusion.py --config configs/fusion_dtu.yaml --input /path/to/outputs
 #   (pair.txt from the DTU test set instead of the copy in the outputs: pair_dir=/path/to/dtu_test)
 method: dynamic

@@ -1,5 +1,6 @@
-# DTU "normal" fusion (reference test_dtu_pcd.py; reference facts 5.4), used for the paper's Table 3
-# ablation: one fixed test per source, at least 2 consistent sources, no confidence override.
+# DTU "normal" fusion as the authors' test_dtu_pcd.py (JianfeiJ/MonoMVSNet), used for the ablation of
+# MonoMVSNet (ICCV 2025), Table 3: one fixed test per source, at least 2 consistent sources, no
+# confidence override.
 #   python fusion.py --config configs/fusion_dtu_normal.yaml --input /path/to/outputs
 method: normal
 ply_name: "mvsnet{scan_number:03d}_l3.ply"

@@ -1,4 +1,4 @@
-# Tanks and Temples dynamic fusion (reference test_dypcd_tnt_{inter,adv}.py; reference facts 5.5).
+# Tanks and Temples dynamic fusion as the authors' test_dypcd_tnt_{inter,adv}.py (JianfeiJ/MonoMVSNet).
 # Linear threshold law: level i = s .. fusion_view - 1 passes if dist < i * dist_base and
 # rel < i * rel_base; consistent if >= i sources pass level i for some i; no confidence override.
 # The authors note that their final tuned values were lost; this is the table their scripts ship.

@@ -10,7 +10,7 @@ Layout under ``root`` (the ``low_res`` folder)::
 Scenes have arbitrary metric scales, so each scan is normalised by f = ``depth_norm`` / d_min, then a
 train-mode random scale s is applied: translations, GT depth and the range (file d_min and d_max, the
 first and last numbers of the depth line) are multiplied by f * s. The reference takes d_min from the
-first camera file a worker happens to read for the scan (its f depends on read order, facts §7.18); we
+first camera file a worker happens to read for the scan (its f depends on read order); we
 take it from the camera of the smallest view id of the scan's pair.txt (view 0), so f is a property of
 the scan. Likewise the reference draws random views and scales in validation too; our "val" mode is
 deterministic (first sources, s = 1, no augmentation).

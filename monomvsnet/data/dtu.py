@@ -184,7 +184,7 @@ class DTUTestConfig(MVSDataConfig):
 
     Attributes:
         interval_scale: factor on the file's interval; d_max = d_min + (num_depth - 1) * interval * scale
-            (931.15 for DTU, see facts §7.12).
+            (DTU: d_min 425, interval 2.5, scale 1.06 give 931.15, 191 steps; training ranges take 192).
         num_depth: number of hypotheses of that range.
         max_h, max_w: images are resized to multiples of 64 under this size (:func:`dtu_test_size`).
     """

@@ -5,10 +5,10 @@ Run ``python -m monomvsnet.data.synthetic --out DIR [--seed 0] [--views 16] [--s
 :func:`render_scene`.
 
 Defaults: 16 views of 160x128 pixels (DTU's training-cam size, the DTU crop geometry at 1/4 scale), all
-four layouts, all 7 training lights: 264 files, 14.95 MB, about 4.5 s for the whole command on 2 cores.
-The network needs W and H divisible by 64: use ``--size 320x256`` for it (the demo does, with only
-``--layouts generic,dtu_eval``: 12.0 MB, about 6 s) and ``--size 640x512`` for DTU's full size.
-Measured sizes (MB = 10^6 bytes) of 16 views with all 7 lights, and whole-command times on 2 cores:
+four layouts, all 7 training lights: 264 files, 14.95 MB. The network needs W and H divisible by 64: use
+``--size 320x256`` for it (the demo does, with only ``--layouts generic,dtu_eval``: 12.0 MB) and
+``--size 640x512`` for DTU's full size (rendering times in the README). Output sizes (MB = 10^6 bytes)
+of 16 views with all 7 lights:
 
                      160x128  320x256  640x512
   generic/images        0.54     2.12     8.05   PNG, zlib level 9 (fine texture: ~1.6 B/pixel)
@@ -20,8 +20,6 @@ Measured sizes (MB = 10^6 bytes) of 16 views with all 7 lights, and whole-comman
   mesh.ply              0.34     0.34     0.34
   total                14.95    58.2    228.0    ~ 44 B x V x W x H + 0.34 MB, 1.6 B x V x W x H less
                                                  per light left out
-  time                 ~4.5 s    ~8 s    ~30 s   about 3 s of it is start-up (torch via the package,
-                                                 Open3D)
 
 The raw DTU-training depth is fixed by the DTU format (float32 PFM, twice the cropped size) and makes half
 of every total; leave ``dtu_training`` out where it is not needed.

@@ -6,7 +6,7 @@ Layout under ``root`` (data prepared by ET-MVSNet / MVSFormer++)::
     {split}/{scene}/cams_1/{vid:08d}_cam.txt   K for the image, depth line "d_min d_max"
     {split}/{scene}/new_pair.txt
 
-Size rules (facts §4.4), generalised to any image size:
+Size rules of the authors' ``tanks.py`` loader, generalised to any image size:
 
 * scenes in ``resize_scenes`` (Panther, Playground, Courtroom): one scale
   ``min(max_h / h, max_w / w)`` (only when the image exceeds the maximum), then each side floored to a

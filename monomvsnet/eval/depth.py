@@ -2,7 +2,7 @@
 
     python -m monomvsnet.eval.depth --pred OUT_DIR/scan1/depth_est --gt GT_DIR [--gt-name "{vid:08d}.pfm"]
 
-As the reference's training metrics (reference facts 2.3), with the trainer's code
+As the authors' training metrics, with the trainer's code
 (:func:`monomvsnet.metrics.depth_error_stats`): per image, over the pixels with GT depth > 0 (and the
 optional mask), ``mae`` = mean |d - d_gt|, ``e2``/``e4``/``e8`` = percentage of those pixels with
 |d - d_gt| > 2 / 4 / 8 mm; the dataset numbers are means over images.

@@ -1,6 +1,6 @@
 """DINOv2 vision transformer (patch 14, no register tokens), the encoder of Depth Anything V2.
 
-Written from the behavioural description in ``shared/reference/reference_facts.md`` §1.2 step 4a-f.
+Behaves as the DINOv2 encoder inside the authors' released code (GitHub JianfeiJ/MonoMVSNet).
 Sub-module names follow the official checkpoints (``pretrained.*`` in
 ``depth_anything_v2_vits.pth``), so the published weights load without remapping.
 

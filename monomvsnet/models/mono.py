@@ -1,6 +1,6 @@
 """Monocular branch: Depth Anything V2 (DINOv2 encoder + DPT head) and the MonoMVSNet prior.
 
-Written from ``shared/reference/reference_facts.md`` §1.2, §1.2b and §1.11 rows 1-9. Module names
+Behaves as the monocular branch of the authors' released code (GitHub JianfeiJ/MonoMVSNet). Module names
 match the official ``depth_anything_v2_{vits,vitb,vitl}.pth`` checkpoints (``pretrained.*``,
 ``depth_head.*``). The network itself is unchanged; what MonoMVSNet needs on top (returning the last
 block's tokens, resizing and min-max normalisation) lives in :func:`mono_prior`.
@@ -256,7 +256,7 @@ def normalize_min_max(x: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def mono_prior(model: DepthAnythingV2, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """MonoMVSNet's monocular prior of the reference image (reference_facts §1.2 steps 1-6).
+    """MonoMVSNet's monocular prior of the reference image (as the authors' released code computes it).
 
     The image is resized to the largest multiple of 14 not above its size (no resize to 518),
     passed through Depth Anything V2, and the depth is resized back and min-max normalised per
