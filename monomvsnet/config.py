@@ -17,6 +17,9 @@ MONO_FEATURE_VIEWS = ("reference", "all")
 CVPE_CAMERA_MODES = ("inverse", "legacy")
 EDGE_INPUTS = ("rgb255", "bgr_mean")
 
+# Image H and W must be multiples of this: stage 1 runs at 1/8 and its cost regulariser halves that 3 times.
+SIZE_MULTIPLE = 64
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -67,12 +70,12 @@ class ModelConfig:
     cvpe_heads: int = 8
 
     # --- Efficiency (results are identical) ------------------------------------------------
-    # Run the FPN decoder's two finest levels on this many images at a time. 0 = automatic: one image
-    # at a time without autograd for images of 256x256 pixels and more (inference: the full-resolution
-    # 64-channel maps of all views would otherwise dominate peak memory, 3.8 GB instead of 1.6 GB at
-    # 832x1152 with 5 views), all images at once with autograd (training keeps every image's maps for
-    # backward anyway). N >= 1 forces N images at a time (N >= B*V: all at once). Checkpoints that
-    # stored 0 (the former "all at once") get the automatic choice; the features are the same.
+    # Run the FPN decoder's two finest levels on this many images at a time. 0 = automatic: one image at
+    # a time without autograd for images of 256x256 pixels and more (inference: the full-resolution
+    # 64-channel maps of all views would otherwise dominate peak memory, more than twice as high), all
+    # images at once with autograd (training keeps every image's maps for backward anyway). N >= 1
+    # forces N images at a time (N >= B*V: all at once). Checkpoints that stored 0 (the former "all at
+    # once") get the automatic choice; the features are the same.
     fpn_decode_chunk: int = 0
 
     # --- Training statistics ---------------------------------------------------------------

@@ -72,7 +72,7 @@ from .config import ModelConfig
 from .config_io import MISSING, ConfigError, check_required, load_config, merge, parse_overrides, read_yaml
 from .config_io import save_yaml as save_config_yaml
 from .data.common import MVSDataset
-from .data.io import imwrite_atomic, write_cam_file, write_image, write_pfm
+from .data.io import CAM_NUM_DEPTH, imwrite_atomic, write_cam_file, write_image, write_pfm
 from .data.registry import DATASETS, build_dataset
 from .distributed import DistInfo, init_distributed
 from .errors import run_cli
@@ -86,9 +86,6 @@ logger = logging.getLogger(__name__)
 
 CONFIDENCE_MODES = ("final", "product")
 AUTOCAST_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
-# Number of hypotheses of the depth line written to the output cams (the MVSNet/DTU convention; for DTU
-# d_min 425 and d_max 931.15 it gives back the loader's 2.65 mm interval).
-CAM_NUM_DEPTH = 192
 # Pair file of a scan, per loader (fusion reads {output_dir}/{scan}/pair.txt).
 PAIR_FILES = {
     "dtu_test": lambda ds, scan: ds.root / scan / "pair.txt",
@@ -432,6 +429,7 @@ def write_view(
     write_pfm(folder / "depth_est" / f"{name}.pfm", depth)
     write_pfm(folder / "confidence" / f"{name}.pfm", confidence)
     d_min, d_max = (float(d) for d in depth_range)
+    # CAM_NUM_DEPTH steps from d_min end at d_max: a loader in DTU's "test" mode reads the range back.
     write_cam_file(
         folder / "cams" / f"{name}_cam.txt",
         E,
@@ -467,6 +465,10 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
     The views are written into a staging folder that replaces ``output_dir`` once the run has succeeded
     (module docstring); a failing run leaves ``output_dir`` as it was.
 
+    It leaves glibc's malloc policy to the caller: a process that infers many views may want to call
+    :func:`monomvsnet.malloc.fixed_mmap_threshold` once at start-up (``test.py`` does), for a peak
+    memory that does not creep from view to view.
+
     Returns:
         the timing summary that is also written to ``timing.json``.
 
@@ -474,7 +476,6 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
         ConfigError: among others, a non-empty ``output_dir`` without ``overwrite=true``.
     """
     cfg.validate()
-    fixed_mmap_threshold()  # a stable peak RSS over many views (monomvsnet.malloc)
     out_root = Path(cfg.output_dir)
     check_earlier_run(out_root, cfg.overwrite)  # every rank, before any of them writes
     if cfg.device == "cuda" and not torch.cuda.is_available():
@@ -674,5 +675,9 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-test") -> int:
-    """:func:`main` under the CLI error contract (:func:`monomvsnet.errors.run_cli`): the exit status."""
+    """:func:`main` under the CLI error contract (:func:`monomvsnet.errors.run_cli`): the exit status.
+
+    Fixes glibc's mmap threshold for the whole process first (:func:`monomvsnet.malloc.fixed_mmap_threshold`).
+    """
+    fixed_mmap_threshold()
     return run_cli(main, argv, prog=prog)

@@ -6,7 +6,7 @@ Layout under ``root`` (data prepared by ET-MVSNet / MVSFormer++)::
     {split}/{scene}/cams_1/{vid:08d}_cam.txt   K for the image, depth line "d_min d_max"
     {split}/{scene}/new_pair.txt
 
-Size rules (facts §4.4), generalised to any image size:
+Size rules of the authors' ``tanks.py`` loader, generalised to any image size:
 
 * scenes in ``resize_scenes`` (Panther, Playground, Courtroom): one scale
   ``min(max_h / h, max_w / w)`` (only when the image exceeds the maximum), then each side floored to a
@@ -25,6 +25,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ..config import SIZE_MULTIPLE
 from .common import (
     MVSDataConfig,
     MVSDataset,
@@ -46,7 +47,7 @@ from .io import read_cam_file, read_image
 
 
 def center_crop_to_multiple(
-    image: np.ndarray, K: np.ndarray, base: int = 64, path: PathLike | None = None
+    image: np.ndarray, K: np.ndarray, base: int = SIZE_MULTIPLE, path: PathLike | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Crop rule: each side cropped (centred) to its largest multiple of ``base``; K's principal point
     shifted by the offsets.
