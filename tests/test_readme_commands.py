@@ -488,6 +488,7 @@ NOT_RUN = {
     "bash scripts/run.sh test": "this test suite itself: CI runs it as .ci/run",
     'pip install -e ".[colmap]"': "installation (the dev extra that the tests run with includes pycolmap)",
     "bash scripts/gpu_check.sh OUT_DIR": "CUDA only",
+    'python -m pytest -q -m "not slow"': "a subset of this suite, which CI runs whole",
 }
 
 HANDLERS = [
@@ -528,7 +529,7 @@ def test_readme_commands_run_as_written(ws):
     done = set()
     for command in readme_commands():
         handler = handler_for(command)
-        if handler is None or command in done:
+        if handler is None or command in done or command in NOT_RUN:
             continue
         done.add(command)
         handler(ws, substitute(ws, command))
