@@ -54,7 +54,14 @@ from .atomic import (
     replace_dir,
     staging_dir_for,
 )
-from .data.io import CAM_NUM_DEPTH, image_file_problem, imwrite_atomic, write_cam_file, write_pair_file
+from .data.io import (
+    CAM_NUM_DEPTH,
+    MVSFormatError,
+    imread_checked,
+    imwrite_atomic,
+    write_cam_file,
+    write_pair_file,
+)
 from .errors import UserError, run_cli
 
 logger = logging.getLogger(__name__)
@@ -398,12 +405,10 @@ def _copy_image(src: Path, dst_stem: Path, size: tuple[int, int]) -> str:
     """Copy (JPEG/PNG) or convert (anything else, to PNG) one image; check its size against its camera."""
     if not src.is_file():
         raise ColmapError(f"image {src} (named in the model) not found")
-    pixels = cv2.imread(str(src), cv2.IMREAD_COLOR)
-    if pixels is None:
-        raise ColmapError(f"image {src} could not be decoded (corrupt or unsupported format)")
-    truncated = image_file_problem(src)
-    if truncated is not None:
-        raise ColmapError(f"image {src}: {truncated}")
+    try:
+        pixels = imread_checked(src, cv2.IMREAD_COLOR, "image", "the image (corrupt or unsupported format)")
+    except MVSFormatError as exc:
+        raise ColmapError(f"image {src}: {exc.problem}") from None
     if (pixels.shape[1], pixels.shape[0]) != tuple(size):
         raise ColmapError(
             f"image {src} is {pixels.shape[1]}x{pixels.shape[0]} but its camera is {size[0]}x{size[1]}: "

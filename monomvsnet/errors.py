@@ -100,13 +100,3 @@ def _quiet_opencv() -> None:
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     except (ImportError, AttributeError):
         pass
-
-
-def cli_entry(main: Callable[[list[str]], int | None], prog: str = "") -> Callable[[], None]:
-    """A console-script function (``[project.scripts]``) that exits with :func:`run_cli`'s status."""
-
-    def entry() -> None:
-        sys.exit(run_cli(main, prog=prog))
-
-    entry.__doc__ = main.__doc__
-    return entry

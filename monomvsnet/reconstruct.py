@@ -51,7 +51,7 @@ import cv2
 from .atomic import atomic_write_json, remove_dir, remove_stale_temporaries
 from .colmap import ConvertConfig, convert_model, import_pycolmap, undistort_model
 from .config_io import ConfigError
-from .data.io import image_file_problem
+from .data.io import MVSFormatError, imread_checked
 from .errors import UserError, run_cli
 from .malloc import fixed_mmap_threshold
 from .resources import preset_path, shipped_preset
@@ -154,11 +154,7 @@ def list_images(image_dir: str | os.PathLike) -> list[str]:
             f"supported are {', '.join(IMAGE_SUFFIXES)} (convert e.g. HEIC or RAW photos to JPEG first"
             + (f": {listed})" if unsupported else ")")
         )
-    bad = [
-        p.name
-        for p in images
-        if cv2.imread(str(p), cv2.IMREAD_REDUCED_GRAYSCALE_8) is None or image_file_problem(p) is not None
-    ]
+    bad = [p.name for p in images if not _decodes(p)]
     if bad:
         raise ReconstructError(
             f"{len(bad)} of {len(images)} image(s) in {folder} cannot be decoded (corrupt, truncated or not "
@@ -179,6 +175,15 @@ def list_images(image_dir: str | os.PathLike) -> list[str]:
             f"only {len(images)} image in {folder}: MVS needs at least 2 overlapping photos"
         )
     return [p.name for p in images]
+
+
+def _decodes(path: Path) -> bool:
+    """The image decodes and is complete (a reduced greyscale decode is enough to tell)."""
+    try:
+        imread_checked(path, cv2.IMREAD_REDUCED_GRAYSCALE_8, "image", "the image")
+    except MVSFormatError:
+        return False
+    return True
 
 
 class _Step:
