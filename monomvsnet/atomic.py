@@ -235,7 +235,9 @@ def staging_dir_for(dest: PathLike) -> Path:
     return dest.parent / f".{dest.name}.incomplete"
 
 
-def _aside_dir_for(dest: Path) -> Path:
+def aside_dir_for(dest: PathLike) -> Path:
+    """Where :func:`replace_dir` keeps the old ``dest`` between its two renames: ``.{name}.replaced``."""
+    dest = Path(dest)
     return dest.parent / f".{dest.name}.replaced"
 
 
@@ -247,7 +249,7 @@ def recover_interrupted_swap(dest: PathLike) -> None:
     deleted.
     """
     dest = Path(dest)
-    aside = _aside_dir_for(dest)
+    aside = aside_dir_for(dest)
     if not aside.exists():
         return
     if dest.exists():
@@ -275,7 +277,7 @@ def replace_dir(staging: PathLike, dest: PathLike) -> None:
     filesystem (siblings are).
     """
     staging, dest = Path(staging), Path(dest)
-    aside = _aside_dir_for(dest)
+    aside = aside_dir_for(dest)
     remove_dir(aside)
     if dest.exists() or dest.is_symlink():
         os.replace(dest, aside)

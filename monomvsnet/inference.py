@@ -60,6 +60,7 @@ from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
 from .atomic import (
+    aside_dir_for,
     atomic_copy,
     atomic_write_json,
     recover_interrupted_swap,
@@ -347,7 +348,7 @@ def check_earlier_run(path: Path, overwrite: bool) -> None:
     interrupted swap moved aside (:func:`monomvsnet.atomic.recover_interrupted_swap`) counts too.
     """
     target = output_target(path)
-    aside = target.parent / f".{target.name}.replaced"
+    aside = aside_dir_for(target)
     where = target if target.exists() else aside
     if not where.exists():
         return
