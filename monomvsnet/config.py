@@ -77,6 +77,10 @@ class ModelConfig:
     # forces N images at a time (N >= B*V: all at once). Checkpoints that stored 0 (the former "all at
     # once") get the automatic choice; the features are the same.
     fpn_decode_chunk: int = 0
+    # CPU, float32: the cost regularisers' 3-D convolutions through oneDNN, the (1, 3, 3) ones as 2-D
+    # convolutions over the depth slices (same maths, summation order differs by about 1e-6
+    # relative; 6-9x faster than PyTorch's batch-1 conv3d kernel). False: PyTorch's own dispatch.
+    fast_kernels: bool = True
 
     # --- Training statistics ---------------------------------------------------------------
     # True: in train mode (BatchNorm in training) run the FPN once per view (reference first, then

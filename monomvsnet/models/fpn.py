@@ -6,6 +6,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .kernels import use_onednn
+
 
 class ConvBnReLU(nn.Module):
     """Conv2d (no bias) -> BatchNorm2d -> ReLU; attribute names match the released checkpoint."""
@@ -31,11 +33,14 @@ class FPN4(nn.Module):
     """Encoder 1 -> 1/2 -> 1/4 -> 1/8 and a top-down decoder with outputs of 64/32/16/8 channels.
 
     The forward is split in two so that the monocular feature can be added to the coarsest
-    encoder map of chosen views between :meth:`encode` and :meth:`decode`.
+    encoder map of chosen views between :meth:`encode` and :meth:`decode`. ``fast``: on CPU in
+    float32 the maps between them are channels-last (:mod:`monomvsnet.models.kernels`); the decoded
+    features are returned in the standard layout either way.
     """
 
-    def __init__(self, base: int = 8) -> None:
+    def __init__(self, base: int = 8, fast: bool = True) -> None:
         super().__init__()
+        self.fast = fast
         self.conv0 = nn.Sequential(ConvBnReLU(3, base), ConvBnReLU(base, base))
         self.conv1 = _down_block(base, 2 * base)
         self.conv2 = _down_block(2 * base, 4 * base)
@@ -51,6 +56,8 @@ class FPN4(nn.Module):
 
     def encode(self, images: torch.Tensor) -> list[torch.Tensor]:
         """Encoder maps ``[conv0 (1/1), conv1 (1/2), conv2 (1/4), conv3 (1/8)]`` of ``[N, 3, H, W]``."""
+        if self.fast and use_onednn(images, self.conv0[0].conv.weight):
+            images = images.contiguous(memory_format=torch.channels_last)
         c0 = self.conv0(images)
         c1 = self.conv1(c0)
         c2 = self.conv2(c1)
@@ -70,16 +77,18 @@ class FPN4(nn.Module):
                 see ``ModelConfig.fpn_decode_chunk``.)
         """
         c0, c1, c2, t3 = enc
+        if _is_channels_last(c0):  # the monocular feature's sum may have left the coarsest map standard
+            t3 = t3.contiguous(memory_format=torch.channels_last)
         t2 = _lateral_add(self.inner1, c2, t3)
-        coarse = [self.out1(t3), self.out2(t2)]
+        coarse = [self.out1(t3).contiguous(), self.out2(t2).contiguous()]
         n = c0.shape[0]
         if 0 < chunk < n:
             parts = [
                 self._decode_fine(c0[i : i + chunk], c1[i : i + chunk], t2[i : i + chunk])
                 for i in range(0, n, chunk)
             ]
-            return coarse + [torch.cat(level) for level in zip(*parts)]
-        return coarse + self._decode_fine(c0, c1, t2)
+            return coarse + [torch.cat(level).contiguous() for level in zip(*parts)]
+        return coarse + [f.contiguous() for f in self._decode_fine(c0, c1, t2)]
 
     def _decode_fine(self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor) -> list[torch.Tensor]:
         t1 = _lateral_add(self.inner2, c1, t2)
@@ -121,21 +130,29 @@ def _lateral_add(inner: nn.Conv2d, fine: torch.Tensor, coarse: torch.Tensor) -> 
 def _conv3x3_rows(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
     """``conv(x)`` for a 3x3, stride-1, padding-1 conv; without autograd in row bands.
 
-    The convolution reorders its whole input into a blocked copy; on a full-resolution 64-channel map
-    that copy is as large as the map. Each band of output rows reads its input rows plus one halo row
-    on each side (zeros at the image border, as the padding gives): the same values.
+    The convolution reorders a standard-layout input into a blocked copy; on a full-resolution
+    64-channel map that copy is as large as the map. Each band of output rows is convolved from its
+    input rows plus one halo row on each side (with the conv's own zero padding at the image border;
+    the output rows of the halo are dropped): the same values.
     """
     H = x.shape[-2]
     rows = _band_rows(x.shape[1], x)
     if torch.is_grad_enabled() or H <= rows:
         return conv(x)
-    out = x.new_empty(x.shape[0], conv.out_channels, H, x.shape[-1])
+    layout = torch.channels_last if _is_channels_last(x) else torch.contiguous_format
+    out = torch.empty(
+        x.shape[0], conv.out_channels, H, x.shape[-1], dtype=x.dtype, device=x.device, memory_format=layout
+    )
     for r in range(0, H, rows):
         r1 = min(r + rows, H)
-        band = x[:, :, max(r - 1, 0) : r1 + 1]
-        band = F.pad(band, (0, 0, int(r == 0), int(r1 == H)))
-        out[:, :, r:r1] = F.conv2d(band, conv.weight, conv.bias, padding=(0, 1))
+        a = max(r - 1, 0)
+        band = conv(x[:, :, a : min(r1 + 1, H)])
+        out[:, :, r:r1] = band[:, :, r - a : r - a + r1 - r]
     return out
+
+
+def _is_channels_last(x: torch.Tensor) -> bool:
+    return x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
 
 
 def vit_down(cin: int, cout: int = 64) -> nn.Sequential:

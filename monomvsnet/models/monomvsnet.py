@@ -49,7 +49,7 @@ class MonoMVSNet(nn.Module):
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
         cfg = self.config = config or ModelConfig()
-        self.feature = FPN4(cfg.fpn_base_channels)
+        self.feature = FPN4(cfg.fpn_base_channels, cfg.fast_kernels)
         self.mono = DepthAnythingV2(cfg.mono_encoder) if cfg.needs_mono else None
         self.vit_down = vit_down(self.mono.embed_dim, cfg.stage_channels[0]) if cfg.use_mono_feature else None
         self.edge = TEED() if cfg.needs_edge else None
@@ -66,7 +66,9 @@ class MonoMVSNet(nn.Module):
             if cfg.use_attention
             else None
         )
-        self.reg = nn.ModuleList(CostRegularizer(g, cfg.reg_base_channels) for g in cfg.group_channels)
+        self.reg = nn.ModuleList(
+            CostRegularizer(g, cfg.reg_base_channels, cfg.fast_kernels) for g in cfg.group_channels
+        )
         for frozen in self.frozen_modules():
             frozen.requires_grad_(False)
             frozen.eval()

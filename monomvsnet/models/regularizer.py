@@ -1,4 +1,7 @@
-"""The per-stage cost regulariser: a small 3-D UNet that never downsamples the depth axis."""
+"""The per-stage cost regulariser: a small 3-D UNet that never downsamples the depth axis.
+
+Its convolutions go through :func:`monomvsnet.models.kernels.conv3d` (oneDNN on CPU).
+"""
 
 from __future__ import annotations
 
@@ -6,28 +9,46 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .kernels import conv3d
+
 
 class ConvBnReLU3D(nn.Module):
     """Conv3d (no bias) -> BatchNorm3d -> ReLU; names match the released checkpoint."""
 
-    def __init__(self, cin: int, cout: int, kernel, stride=1, padding=0) -> None:
+    def __init__(self, cin: int, cout: int, kernel, stride=1, padding=0, fast: bool = True) -> None:
         super().__init__()
         self.conv = nn.Conv3d(cin, cout, kernel, stride=stride, padding=padding, bias=False)
         self.bn = nn.BatchNorm3d(cout)
+        self.fast = fast
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(self.bn(self.conv(x)), inplace=True)
+        return F.relu(self.bn(conv3d(self.conv, x, self.fast)), inplace=True)
 
 
-def _up(cin: int, cout: int) -> nn.Sequential:
-    """Transposed conv that doubles H and W exactly, keeps D."""
-    return nn.Sequential(
-        nn.ConvTranspose3d(
-            cin, cout, (1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1), output_padding=(0, 1, 1), bias=False
-        ),
-        nn.BatchNorm3d(cout),
-        nn.ReLU(inplace=True),
-    )
+class UpBnReLU3D(nn.Sequential):
+    """ConvTranspose3d (1, 3, 3) that doubles H and W exactly and keeps D -> BatchNorm3d -> ReLU.
+
+    A Sequential, so that the parameter names are the released checkpoint's (``conv7.0.weight``, ...).
+    """
+
+    def __init__(self, cin: int, cout: int, fast: bool = True) -> None:
+        super().__init__(
+            nn.ConvTranspose3d(
+                cin,
+                cout,
+                (1, 3, 3),
+                stride=(1, 2, 2),
+                padding=(0, 1, 1),
+                output_padding=(0, 1, 1),
+                bias=False,
+            ),
+            nn.BatchNorm3d(cout),
+            nn.ReLU(inplace=True),
+        )
+        self.fast = fast
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self[2](self[1](conv3d(self[0], x, self.fast)))
 
 
 def _skip(skip: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
@@ -39,22 +60,24 @@ class CostRegularizer(nn.Module):
     """``[B, G, D, H, W]`` correlation volume -> ``[B, D, H, W]`` cost (logits over depth).
 
     Spatial strides are (1, 2, 2) and depth is mixed only by the full 3x3x3 convs, so H and W
-    must be divisible by 8. The reference calls this ``reg2d``.
+    must be divisible by 8. The reference calls this ``reg2d``. ``fast_kernels``: the CPU kernels of
+    the module docstring (False: PyTorch's own dispatch).
     """
 
-    def __init__(self, in_channels: int, base: int = 8) -> None:
+    def __init__(self, in_channels: int, base: int = 8, fast_kernels: bool = True) -> None:
         super().__init__()
         flat, flat_pad, down = (1, 3, 3), (0, 1, 1), (1, 2, 2)
-        self.conv0 = ConvBnReLU3D(in_channels, base, flat, padding=flat_pad)
-        self.conv1 = ConvBnReLU3D(base, 2 * base, flat, stride=down, padding=flat_pad)
-        self.conv2 = ConvBnReLU3D(2 * base, 2 * base, 3, padding=1)
-        self.conv3 = ConvBnReLU3D(2 * base, 4 * base, flat, stride=down, padding=flat_pad)
-        self.conv4 = ConvBnReLU3D(4 * base, 4 * base, 3, padding=1)
-        self.conv5 = ConvBnReLU3D(4 * base, 8 * base, flat, stride=down, padding=flat_pad)
-        self.conv6 = ConvBnReLU3D(8 * base, 8 * base, 3, padding=1)
-        self.conv7 = _up(8 * base, 4 * base)
-        self.conv9 = _up(4 * base, 2 * base)
-        self.conv11 = _up(2 * base, base)
+        f = fast_kernels
+        self.conv0 = ConvBnReLU3D(in_channels, base, flat, padding=flat_pad, fast=f)
+        self.conv1 = ConvBnReLU3D(base, 2 * base, flat, stride=down, padding=flat_pad, fast=f)
+        self.conv2 = ConvBnReLU3D(2 * base, 2 * base, 3, padding=1, fast=f)
+        self.conv3 = ConvBnReLU3D(2 * base, 4 * base, flat, stride=down, padding=flat_pad, fast=f)
+        self.conv4 = ConvBnReLU3D(4 * base, 4 * base, 3, padding=1, fast=f)
+        self.conv5 = ConvBnReLU3D(4 * base, 8 * base, flat, stride=down, padding=flat_pad, fast=f)
+        self.conv6 = ConvBnReLU3D(8 * base, 8 * base, 3, padding=1, fast=f)
+        self.conv7 = UpBnReLU3D(8 * base, 4 * base, fast=f)
+        self.conv9 = UpBnReLU3D(4 * base, 2 * base, fast=f)
+        self.conv11 = UpBnReLU3D(2 * base, base, fast=f)
         self.prob_conv = nn.Conv3d(base, 1, 1, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,68 @@
+"""CPU kernel choices: the same maths as the plain PyTorch call, on faster oneDNN paths.
+
+``ModelConfig.fast_kernels`` (default True) turns these on; False keeps PyTorch's own dispatch. They
+apply to float32 CPU tensors outside autocast; other devices and dtypes take the plain call.
+
+- 3-D convolutions (the cost regularisers). PyTorch sends a batch-1 3-D convolution with a 3x3x3
+  kernel to a slow reference kernel (its dispatch heuristic, written for 2-D maps, counts only
+  N*C*D*H elements), 6-9x slower than oneDNN's. The (1, 3, 3) convolutions and transposed
+  convolutions act on each depth slice alone, so they run as 2-D convolutions over the ``B*D``
+  slices of a channels-last volume (a view, no copy); the 3x3x3 ones call oneDNN directly.
+- 2-D maps in channels-last memory (the FPN): oneDNN convolves them without first reordering the
+  whole input into its blocked layout, about 2x faster on the full-resolution maps.
+
+The summation order differs from the plain call, by about 1e-6 relative.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def _cpu_autocast() -> bool:
+    try:
+        return torch.is_autocast_enabled("cpu")
+    except TypeError:  # torch < 2.4
+        return torch.is_autocast_cpu_enabled()
+
+
+def use_onednn(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """oneDNN serves float32 CPU tensors here; autocast and other devices keep PyTorch's dispatch."""
+    return (
+        x.device.type == "cpu"
+        and x.dtype == weight.dtype == torch.float32
+        and torch.backends.mkldnn.is_available()
+        and not _cpu_autocast()
+    )
+
+
+def conv3d(conv: nn.Conv3d | nn.ConvTranspose3d, x: torch.Tensor, fast: bool = True) -> torch.Tensor:
+    """``conv(x)`` for the bias-free 3-D (transposed) convolutions of :class:`CostRegularizer`.
+
+    Args:
+        conv: the module (its weight is used; its kernel is (1, k, k) or k x k x k).
+        x: ``[B, C, D, H, W]``.
+        fast: take the oneDNN path of the module docstring where it applies (CPU, float32).
+
+    Returns:
+        ``[B, C', D, H', W']``, channels-last in memory on the fast path.
+    """
+    if not (fast and use_onednn(x, conv.weight)):
+        return conv(x)
+    if conv.kernel_size[0] == 1 and conv.stride[0] == 1 and conv.padding[0] == 0:
+        B, C, D, H, W = x.shape
+        slices = x.contiguous(memory_format=torch.channels_last_3d).permute(0, 2, 1, 3, 4)
+        slices = slices.reshape(B * D, C, H, W)  # B*D,C,H,W channels-last: a view of the volume
+        w2 = conv.weight[:, :, 0]
+        if isinstance(conv, nn.ConvTranspose3d):
+            out_pad = conv.output_padding[1:]
+            y = F.conv_transpose2d(slices, w2, None, conv.stride[1:], conv.padding[1:], out_pad)
+        else:
+            y = F.conv2d(slices, w2, None, conv.stride[1:], conv.padding[1:])
+        return y.view(B, D, *y.shape[1:]).permute(0, 2, 1, 3, 4)
+    if isinstance(conv, nn.ConvTranspose3d):
+        return conv(x)
+    pad, stride, dil = list(conv.padding), list(conv.stride), list(conv.dilation)
+    return torch.ops.aten.mkldnn_convolution(x, conv.weight, None, pad, stride, dil, conv.groups)

@@ -1,0 +1,157 @@
+"""The fast CPU kernels (``ModelConfig.fast_kernels``) compute what PyTorch's plain calls compute.
+
+oneDNN 3-D convolutions, (1, 3, 3) convolutions folded into 2-D ones over the depth slices, and the
+channels-last FPN: forward, backward and BatchNorm statistics agree with the plain path to float
+rounding, the slow batch-1 conv3d kernel is really avoided, and 20 training steps of the synthetic
+config follow the plain path's loss curve.
+"""
+
+import pytest
+import torch
+import torch.nn as nn
+from conftest import cpu_run_overrides
+from torch.profiler import ProfilerActivity, profile
+
+from monomvsnet import ModelConfig, MonoMVSNet
+from monomvsnet.data.synthetic import render_scene
+from monomvsnet.models.fpn import FPN4
+from monomvsnet.models.kernels import conv3d
+from monomvsnet.models.regularizer import CostRegularizer
+from monomvsnet.trainer import main as train_main
+
+LAYERS = {
+    "flat conv": nn.Conv3d(8, 16, (1, 3, 3), padding=(0, 1, 1), bias=False),
+    "flat strided conv": nn.Conv3d(8, 16, (1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1), bias=False),
+    "3x3x3 conv": nn.Conv3d(8, 16, 3, padding=1, bias=False),
+    "flat transposed conv": nn.ConvTranspose3d(
+        8, 4, (1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1), output_padding=(0, 1, 1), bias=False
+    ),
+}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread(one_torch_thread):
+    """One torch thread (see conftest.one_torch_thread)."""
+
+
+def _close(a: torch.Tensor, b: torch.Tensor, rtol: float = 1e-5) -> bool:
+    return bool(((a - b).abs() <= rtol * b.abs().max() + 1e-7).all())
+
+
+@pytest.mark.parametrize("name", LAYERS)
+@pytest.mark.parametrize("batch", [1, 2])
+def test_conv3d_fast_path_matches_module(name, batch):
+    """Each layer kind of the regulariser: output, input gradient and weight gradient as the module's."""
+    torch.manual_seed(0)
+    layer = LAYERS[name]
+    x = torch.randn(batch, 8, 4, 16, 20, requires_grad=True)
+    x_plain = x.detach().clone().requires_grad_()
+    fast = conv3d(layer, x)
+    layer.zero_grad()
+    fast.square().sum().backward()
+    w_grad = layer.weight.grad.clone()
+    layer.zero_grad()
+    plain = layer(x_plain)
+    plain.square().sum().backward()
+    assert fast.shape == plain.shape and _close(fast, plain)
+    assert _close(x.grad, x_plain.grad) and _close(w_grad, layer.weight.grad)
+
+
+def test_conv3d_fast_path_keeps_plain_call_where_it_does_not_apply():
+    """float64 (and autocast, other devices) take the module's own call: the result is identical."""
+    layer = LAYERS["3x3x3 conv"].double()
+    x = torch.randn(1, 8, 4, 16, 20, dtype=torch.float64)
+    assert torch.equal(conv3d(layer, x), layer(x))
+    layer.float()
+
+
+def _kernel_names(fn) -> set[str]:
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    return {e.key for e in prof.key_averages()}
+
+
+def test_fast_regulariser_avoids_the_slow_batch1_conv3d_kernel():
+    """Batch 1: PyTorch's own dispatch runs the slow reference conv3d kernel (what the fast path exists
+    to avoid); the fast path runs none, and its output equals the plain one to rounding."""
+    torch.manual_seed(0)
+    fast = CostRegularizer(4, fast_kernels=True).eval()
+    plain = CostRegularizer(4, fast_kernels=False).eval()
+    plain.load_state_dict(fast.state_dict())
+    x = torch.randn(1, 4, 4, 32, 40)
+    with torch.inference_mode():
+        assert "aten::slow_conv3d_forward" in _kernel_names(lambda: plain(x))
+        names = _kernel_names(lambda: fast(x))
+        assert not {"aten::slow_conv3d_forward", "aten::slow_conv_transpose3d"} & names
+        assert _close(fast(x), plain(x))
+
+
+def test_fast_fpn_matches_plain_in_train_and_eval():
+    """Channels-last FPN: standard-layout features equal to rounding, and the same BatchNorm running
+    statistics after a train-mode call."""
+    torch.manual_seed(0)
+    fast, plain = FPN4(fast=True), FPN4(fast=False)
+    plain.load_state_dict(fast.state_dict())
+    x = torch.rand(2, 3, 64, 96)
+    for train in (True, False):
+        fast.train(train), plain.train(train)
+        a, b = fast.decode(fast.encode(x)), plain.decode(plain.encode(x))
+        assert all(f.is_contiguous() for f in a)
+        assert all(_close(f, g, 1e-4) for f, g in zip(a, b))
+    for name, buf in fast.state_dict().items():
+        if buf.dtype.is_floating_point:
+            assert _close(buf, plain.state_dict()[name], 1e-4), name
+
+
+def test_fast_network_inference_matches_plain():
+    """Whole network, eval: probability volumes equal to 1e-4; the WTA depth is the same hypothesis for
+    all but a few near-tie pixels (random weights give near-uniform probabilities)."""
+    torch.manual_seed(0)
+    fast = MonoMVSNet(ModelConfig(fast_kernels=True)).eval()
+    plain = MonoMVSNet(ModelConfig(fast_kernels=False)).eval()
+    plain.load_state_dict(fast.state_dict())
+    from test_model import make_inputs
+
+    inputs = make_inputs(1, 4, 128, 192, seed=3)
+    with torch.inference_mode():
+        a, b = fast(*inputs), plain(*inputs)
+    for s, t in zip(a["stages"], b["stages"]):
+        assert torch.allclose(s["prob_volume"], t["prob_volume"], atol=1e-4)
+    same = torch.isclose(a["depth"], b["depth"], rtol=1e-5)
+    assert same.float().mean() >= 0.995
+
+
+def _deviation(curve: list[float], ref: list[float]) -> float:
+    return max(abs(a - b) / abs(b) for a, b in zip(curve, ref))
+
+
+@pytest.mark.slow
+def test_twenty_training_steps_follow_the_plain_loss_curve(tmp_path):
+    """The synthetic config's training, 20 steps of batch 2: the fast kernels' loss curve stays as close
+    to the plain path's as the plain path's own curve does under a rounding-level change (the learning
+    rate times 1 + 1e-7).
+
+    Adam divides by the root of each gradient's second moment, so rounding in near-zero gradients
+    becomes lr-sized update differences and two curves drift apart by a few percent within 20 steps
+    (measured: fast vs plain at most 2.5 % per step, plain vs the perturbed plain 3.3 %). A kernel that
+    computed something else (a wrong padding, a dropped slice) moves the curve far more.
+    """
+    render_scene(tmp_path / "scene", seed=0, num_views=4, width=64, height=64, layouts=("dtu_training",))
+    scene = tmp_path / "scene" / "dtu_training"
+    runs = {
+        "fast": ["model.fast_kernels=true"],
+        "plain": ["model.fast_kernels=false"],
+        "plain, lr x (1 + 1e-7)": ["model.fast_kernels=false", "train.lr=1.0000001e-3"],
+    }
+    curves = {}
+    for name, extra in runs.items():
+        extra = ["train.max_steps=20", "train.batch_size=2", "data.val=null", "train.seed=0", *extra]
+        trainer = train_main(cpu_run_overrides(scene, tmp_path / name.replace(" ", "_"), *extra))
+        curves[name] = [r["total"] for r in trainer.history]
+    fast, plain, perturbed = curves.values()
+    assert len(fast) == len(plain) == 20
+    yardstick = _deviation(perturbed, plain)
+    assert yardstick > 0  # the perturbation reaches the curve
+    assert _deviation(fast, plain) <= max(2 * yardstick, 0.01), curves
+    for curve in (fast, plain):  # both trained
+        assert sum(curve[-5:]) < 0.9 * sum(curve[:5])
