@@ -20,15 +20,14 @@ from __future__ import annotations
 
 import argparse
 import logging
-import shutil
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_copy, atomic_write_json
-from .data.io import read_pfm, write_pfm
+from .atomic import atomic_write_json
+from .data.io import read_pfm
 from .data.synthetic import render_scene
 from .errors import run_cli
 from .eval.depth import evaluate_folder
@@ -36,6 +35,7 @@ from .eval.dtu import evaluate_scan
 from .fusion import fuse_scan, load_fusion_config
 from .inference import load_inference_config, run_inference
 from .malloc import fixed_mmap_threshold
+from .outputs import ScanOutputs, copy_cams_and_images, write_maps
 from .resources import shipped_preset
 
 logger = logging.getLogger("monomvsnet.demo")
@@ -72,20 +72,18 @@ def write_plane_baseline(scene: Path, depth_dir: Path, out_dir: Path) -> None:
     """Depth maps of the naive baseline, in the inference output layout, ready for the same fusion.
 
     Each view's depth is a fronto-parallel plane at its median GT depth, with confidence 1; cams,
-    images and pair.txt are those the network's run wrote.
+    images and pair.txt are those the network's run wrote (``depth_dir``, a scan folder of
+    :mod:`monomvsnet.outputs`).
     """
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for name in ("cams", "images"):
-        shutil.copytree(depth_dir / name, out_dir / name, dirs_exist_ok=True, copy_function=atomic_copy)
-    atomic_copy(depth_dir / "pair.txt", out_dir / "pair.txt")
-    (out_dir / "depth_est").mkdir(exist_ok=True)
-    (out_dir / "confidence").mkdir(exist_ok=True)
-    for pfm in sorted((depth_dir / "depth_est").glob("*.pfm")):
-        gt = read_pfm(scene / "depths" / pfm.name)
-        shape = read_pfm(pfm).shape
+    network, baseline = ScanOutputs(depth_dir), ScanOutputs(out_dir)
+    baseline.make_dirs()
+    views = network.view_ids()
+    copy_cams_and_images(network, baseline, views)
+    for view in views:
+        gt = read_pfm(scene / "depths" / f"{view:08d}.pfm")
+        shape = read_pfm(network.depth(view)).shape
         plane = np.full(shape, np.median(gt[gt > 0]), dtype=np.float32)
-        write_pfm(out_dir / "depth_est" / pfm.name, plane)
-        write_pfm(out_dir / "confidence" / pfm.name, np.ones(shape, dtype=np.float32))
+        write_maps(baseline, view, plane, np.ones(shape, dtype=np.float32))
 
 
 def depth_errors(depth_dir: Path, scene: Path) -> dict:
@@ -182,7 +180,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
         for name, ply in (("monomvsnet", fused.ply), ("baseline_median_plane", baseline_ply))
     }
     timings["evaluation"] = time.perf_counter() - t
-    results["monomvsnet"].update(depth_errors(out / "depth" / scene.name / "depth_est", scene))
+    results["monomvsnet"].update(depth_errors(ScanOutputs(out / "depth" / scene.name).depth_dir, scene))
 
     metrics = {
         "weights": f"trained {steps} steps on this scene, random frozen Depth Anything V2 / TEED",

@@ -1,13 +1,10 @@
 """Depth-map fusion: geometrically consistent reference depths lifted into one coloured cloud per scan.
 
 A separate stage after inference, re-runnable on its outputs (``python fusion.py --config
-configs/fusion_dtu.yaml --input OUT_DIR [KEY=VALUE ...]``). Input, per scan (written by test.py)::
-
-    OUT_DIR/{scan}/depth_est/{id:08d}.pfm     final depth (processed resolution)
-    OUT_DIR/{scan}/confidence/{id:08d}.pfm    its confidence
-    OUT_DIR/{scan}/cams/{id:08d}_cam.txt      E (world-to-camera) and K of that resolution
-    OUT_DIR/{scan}/images/{id:08d}.jpg        the reference image at that resolution (point colours)
-    OUT_DIR/{scan}/pair.txt                   or {pair_dir}/{scan}/{pair_name}
+configs/fusion_dtu.yaml --input OUT_DIR [KEY=VALUE ...]``). Input: the scan folders ``OUT_DIR/{scan}`` that
+test.py writes (:mod:`monomvsnet.outputs`: per view the final depth and its confidence at the processed
+resolution, E (world-to-camera) and K of that resolution, the reference image for the point colours),
+and per scan ``OUT_DIR/{scan}/pair.txt`` or ``{pair_dir}/{scan}/{pair_name}``.
 
 Output: ``{output}/{ply_name}`` per scan (binary PLY, float32 xyz + uint8 rgb, vertices in pair-file
 order of the references and row-major within a view) and, with ``save_masks``,
@@ -81,7 +78,7 @@ from tqdm import tqdm
 
 from .atomic import remove_stale_temporaries
 from .config_io import ConfigError, check_required, load_config, merge
-from .data.io import check_depth_values, imwrite_atomic, read_cam_file, read_image, read_pair_file, read_pfm
+from .data.io import imwrite_atomic, read_pair_file
 from .errors import UserError, run_cli
 from .eval.pointcloud import write_ply
 from .geometry import (
@@ -92,6 +89,15 @@ from .geometry import (
     relative_projection,
 )
 from .malloc import keep_freed_memory
+from .outputs import (
+    PAIR_NAME,
+    ScanOutputs,
+    is_scan_dir,
+    read_cam,
+    read_confidence,
+    read_depth,
+    read_view_image,
+)
 from .resources import preset_path
 
 logger = logging.getLogger(__name__)
@@ -169,7 +175,7 @@ class FusionConfig:
     normal: NormalFusionConfig = field(default_factory=NormalFusionConfig)
     scenes: dict = field(default_factory=dict)
     pair_dir: str | None = None  # read {pair_dir}/{scan}/{pair_name}; null = {input}/{scan}/{pair_name}
-    pair_name: str = "pair.txt"
+    pair_name: str = PAIR_NAME
     # Keys: scan (the folder name) and scan_number (its digits, for DTU's mvsnet001_l3.ply).
     ply_name: str = "mvsnet{scan_number:03d}_l3.ply"
     save_masks: bool = False
@@ -526,10 +532,10 @@ def resolve_device(name: str) -> torch.device:
 
 
 def find_scans(input_dir: Path) -> list[str]:
-    """Sorted names of the folders of ``input_dir`` that hold a ``depth_est/`` folder."""
+    """Sorted names of the scan folders of ``input_dir`` (:func:`monomvsnet.outputs.is_scan_dir`)."""
     if not input_dir.is_dir():
         raise FusionError(f"input folder not found: {input_dir}")
-    scans = sorted(p.name for p in input_dir.iterdir() if (p / "depth_est").is_dir())
+    scans = sorted(p.name for p in input_dir.iterdir() if is_scan_dir(p))
     if not scans:
         raise FusionError(f"no scan folder with a depth_est/ folder under {input_dir}")
     return scans
@@ -556,16 +562,7 @@ def ply_name_for(template: str, scan: str) -> str:
         ) from exc
 
 
-def _scan_files(scan_dir: Path, vid: int) -> dict[str, Path]:
-    return {
-        "depth": scan_dir / "depth_est" / f"{vid:08d}.pfm",
-        "confidence": scan_dir / "confidence" / f"{vid:08d}.pfm",
-        "cam": scan_dir / "cams" / f"{vid:08d}_cam.txt",
-        "image": scan_dir / "images" / f"{vid:08d}.jpg",
-    }
-
-
-def _check_inputs(scan: str, pair_path: Path, pairs: list, scan_dir: Path) -> None:
+def _check_inputs(scan: str, pair_path: Path, pairs: list, scan_dir: ScanOutputs) -> None:
     """Fail before any work if a file that the pair list needs is missing (name the first one)."""
     refs = [r for r, _ in pairs]
     needed = {
@@ -573,23 +570,14 @@ def _check_inputs(scan: str, pair_path: Path, pairs: list, scan_dir: Path) -> No
     }
     for ref, srcs in pairs:
         needed |= {(s, kind, f"source of reference view {ref}") for s in srcs for kind in ("depth", "cam")}
-    missing = sorted(
-        (v, kind, why) for v, kind, why in needed if not _scan_files(scan_dir, v)[kind].is_file()
-    )
+    missing = sorted((v, kind, why) for v, kind, why in needed if not scan_dir.path(kind, v).is_file())
     if missing:
         v, kind, why = missing[0]
         raise FusionError(
             f"scan {scan}: {kind} of view {v} ({why} in {pair_path}) not found: "
-            f"{_scan_files(scan_dir, v)[kind]}"
+            f"{scan_dir.path(kind, v)}"
             + (f" (and {len(missing) - 1} more missing files)" if len(missing) > 1 else "")
         )
-
-
-def _read_depth(path: Path) -> np.ndarray:
-    """A predicted depth map, checked (finite or NaN, >= 0), NaN read as 0."""
-    depth = read_pfm(path)
-    check_depth_values(depth, path, "depth", allow_nan=True)
-    return np.nan_to_num(depth, nan=0.0)
 
 
 def _write_mask(path: Path, mask: np.ndarray) -> None:
@@ -632,7 +620,7 @@ def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None)
     """Fuse one scan; an earlier PLY that this run cannot replace is reported, not deleted."""
     start = time.perf_counter()
     device = device or resolve_device(cfg.device)
-    scan_dir = Path(cfg.input) / scan
+    scan_dir = ScanOutputs(Path(cfg.input) / scan)
     out_dir = Path(cfg.output or cfg.input)
     pair_path = (Path(cfg.pair_dir) if cfg.pair_dir else Path(cfg.input)) / scan / cfg.pair_name
     if not pair_path.is_file():
@@ -651,13 +639,13 @@ def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None)
     # Every depth map and camera of the scan is read once (the reference re-reads them per pair).
     views = sorted({v for r, s in pairs for v in (r, *s)})
     row = {v: k for k, v in enumerate(views)}
-    depth_list = [_read_depth(_scan_files(scan_dir, v)["depth"]) for v in views]
+    depth_list = [read_depth(scan_dir, v) for v in views]
     shapes = {d.shape for d in depth_list}
     if len(shapes) != 1 or len(next(iter(shapes))) != 2:
         raise FusionError(f"scan {scan}: depth maps must be single-channel and of one size, found {shapes}")
     depths = torch.from_numpy(np.stack(depth_list))  # V,H,W on the CPU; sources move per batch
     del depth_list
-    cams = [read_cam_file(_scan_files(scan_dir, v)["cam"]) for v in views]
+    cams = [read_cam(scan_dir, v) for v in views]
     K = torch.tensor(np.stack([c.intrinsic for c in cams]), dtype=torch.float64)
     E = torch.tensor(np.stack([c.extrinsic for c in cams]), dtype=torch.float64)
     P = projection_matrix(K, E)
@@ -667,14 +655,12 @@ def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None)
     # "with": the bar is closed before an error propagates, so the error line is the last one.
     with tqdm(pairs, desc=f"fusion {scan}", unit="view") as bar:
         for ref, srcs in bar:
-            files = _scan_files(scan_dir, ref)
-            conf = read_pfm(files["confidence"])
-            check_depth_values(conf, files["confidence"], "confidence")
-            image = read_image(files["image"])
+            conf = read_confidence(scan_dir, ref)
+            image = read_view_image(scan_dir, ref)
             if conf.shape != (H, W) or image.shape[:2] != (H, W):
                 raise FusionError(
                     f"scan {scan} view {ref}: confidence {conf.shape} / image {image.shape[:2]} do not match "
-                    f"the depth size {(H, W)} ({files['confidence']}, {files['image']})"
+                    f"the depth size {(H, W)} ({scan_dir.confidence(ref)}, {scan_dir.image(ref)})"
                 )
             r = row[ref]
             idx = torch.tensor([row[s] for s in srcs], dtype=torch.long)

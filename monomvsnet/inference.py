@@ -4,17 +4,10 @@
         checkpoint=/path/to/dtu_best.ckpt output_dir=outputs/dtu
     monomvsnet-test --config dtu_test dataset.root=/path/to/dtu_test ...   # installed package
 
-Output layout under ``output_dir`` (what depth-map fusion reads; fusion needs nothing else)::
+Output layout under ``output_dir`` (what depth-map fusion reads; fusion needs nothing else): one folder
+per scan in the layout of :mod:`monomvsnet.outputs` (depth, confidence, cams and images per reference
+view, the scan's pair file), and::
 
-    {scan}/depth_est/{ref:08d}.pfm     final (stage-4) WTA depth, float32, processed full resolution
-    {scan}/depth_est/{ref:08d}.png     colour map (viridis, min-max over depth > 0)
-    {scan}/confidence/{ref:08d}.pfm    confidence (see ``confidence``), float32, same size
-    {scan}/confidence/{ref:08d}.png    colour map (viridis, min-max)
-    {scan}/cams/{ref:08d}_cam.txt      E (world-to-camera) and K of the processed image, exactly the
-                                       float32 values the network saw; depth line
-                                       "d_min interval 192 d_max" of the range it searched
-    {scan}/images/{ref:08d}.jpg        the processed reference image (fusion colours), JPEG quality 95
-    {scan}/pair.txt                    byte copy of the dataset's pair file
     config.yaml                        the resolved run config, with the model config actually built
     timing.json                        seconds per view, peak memory, device
 
@@ -73,21 +66,20 @@ from .config import ModelConfig
 from .config_io import MISSING, ConfigError, check_required, load_config, merge, parse_overrides, read_yaml
 from .config_io import save_yaml as save_config_yaml
 from .data.common import MVSDataset
-from .data.io import CAM_NUM_DEPTH, imwrite_atomic, write_cam_file, write_image, write_pfm
 from .data.registry import DATASETS, build_dataset
 from .distributed import DistInfo, init_distributed
 from .errors import run_cli
 from .malloc import fixed_mmap_threshold
 from .models.monomvsnet import MonoMVSNet
 from .models.weights import check_and_load_state_dict
+from .outputs import ScanOutputs, write_view
 from .resources import preset_path
-from .visualize import colorize
 
 logger = logging.getLogger(__name__)
 
 CONFIDENCE_MODES = ("final", "product")
 AUTOCAST_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
-# Pair file of a scan, per loader (fusion reads {output_dir}/{scan}/pair.txt).
+# Pair file of a scan, per loader (copied to the scan's ScanOutputs.pair, which fusion reads).
 PAIR_FILES = {
     "dtu_test": lambda ds, scan: ds.root / scan / "pair.txt",
     "tanks": lambda ds, scan: ds.root / scan / ds.config.pair_name,
@@ -407,45 +399,6 @@ def final_confidence(out: dict, mode: str) -> torch.Tensor:
     return product
 
 
-def write_view(
-    folder: Path,
-    ref: int,
-    depth: np.ndarray,
-    confidence: np.ndarray,
-    image: np.ndarray,
-    K: np.ndarray,
-    E: np.ndarray,
-    depth_range: tuple[float, float],
-    png: bool = True,
-) -> None:
-    """Write one reference view's files (module docstring) under ``folder`` = ``{output_dir}/{scan}``.
-
-    Args:
-        depth, confidence: [H, W] float32.
-        image: [H, W, 3] uint8 RGB, the processed reference image.
-        K, E: [3, 3] and [4, 4] of the processed image.
-        depth_range: (d_min, d_max) the network searched.
-    """
-    name = f"{ref:08d}"
-    write_pfm(folder / "depth_est" / f"{name}.pfm", depth)
-    write_pfm(folder / "confidence" / f"{name}.pfm", confidence)
-    d_min, d_max = (float(d) for d in depth_range)
-    # CAM_NUM_DEPTH steps from d_min end at d_max: a loader in DTU's "test" mode reads the range back.
-    write_cam_file(
-        folder / "cams" / f"{name}_cam.txt",
-        E,
-        K,
-        depth_min=d_min,
-        depth_interval=(d_max - d_min) / (CAM_NUM_DEPTH - 1),
-        num_depth=CAM_NUM_DEPTH,
-        depth_max=d_max,
-    )
-    write_image(folder / "images" / f"{name}.jpg", image)
-    if png:
-        imwrite_atomic(folder / "depth_est" / f"{name}.png", colorize(depth, depth > 0))
-        imwrite_atomic(folder / "confidence" / f"{name}.png", colorize(confidence))
-
-
 def to_uint8_image(x: torch.Tensor) -> np.ndarray:
     """[3, H, W] float in [0, 1] -> [H, W, 3] uint8, rounded (the loaders' images come from uint8 exactly)."""
     return (x.float().clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).cpu().numpy()
@@ -522,15 +475,14 @@ def _run(
     if ranks.rank == 0:
         for scan in scans:
             (out_root / scan).mkdir(exist_ok=True)
-            atomic_copy(PAIR_FILES[cfg.dataset.name](dataset, scan), out_root / scan / "pair.txt")
+            atomic_copy(PAIR_FILES[cfg.dataset.name](dataset, scan), ScanOutputs(out_root / scan).pair)
 
     batches: list[tuple[int, str, int, float]] = []  # (rank, scan, views, forward seconds)
     for scan in scans:
         assigned = range(ranks.rank, len(dataset.metas), ranks.world_size)  # every world_size-th sample
         indices = [i for i in assigned if dataset.metas[i][0] == scan]
-        folder = out_root / scan
-        for sub in ("depth_est", "confidence", "cams", "images"):
-            (folder / sub).mkdir(parents=True, exist_ok=True)
+        folder = ScanOutputs(out_root / scan)
+        folder.make_dirs()
         loader = DataLoader(
             Subset(dataset, indices),
             cfg.batch_size,
@@ -582,7 +534,7 @@ def _infer_batch(
     device: torch.device,
     dtype: torch.dtype | None,
     mode: str,
-    folder: Path,
+    folder: ScanOutputs,
     cfg: InferenceConfig,
 ) -> float:
     """Run one batch, write its views, return the forward time in seconds."""

@@ -18,7 +18,7 @@ from conftest import random_views, record_mallopt
 
 from monomvsnet.config_io import ConfigError
 from monomvsnet.data import synthetic
-from monomvsnet.data.io import read_cam_file, read_image, read_pfm, write_image, write_pfm
+from monomvsnet.data.io import read_cam_file, read_image, read_pfm, write_image
 from monomvsnet.eval.dtu import evaluate_scan
 from monomvsnet.fusion import (
     DynamicFusionConfig,
@@ -36,6 +36,7 @@ from monomvsnet.fusion import (
     run_fusion,
 )
 from monomvsnet.geometry import projection_matrix
+from monomvsnet.outputs import ScanOutputs, write_maps
 
 REPO = Path(__file__).resolve().parents[1]
 W, H, V = 160, 128, 16
@@ -58,20 +59,16 @@ def _one_thread():
 def write_inputs(scene: Path, out: Path, scan: str = "scan1", sigma: float = 0.0, views=range(V)) -> Path:
     """The test.py output layout from the renderer's generic GT: depth (+ N(0, sigma) mm), confidence 1."""
     rng = np.random.default_rng(0)
-    root = out / scan
-    for name in ("depth_est", "confidence", "cams", "images"):
-        (root / name).mkdir(parents=True, exist_ok=True)
+    layout = ScanOutputs(out / scan)
+    layout.make_dirs()
     for v in views:
         depth = read_pfm(scene / "generic" / "depths" / f"{v:08d}.pfm")
         noisy = np.where(depth > 0, depth + sigma * rng.standard_normal(depth.shape), 0).astype(np.float32)
-        write_pfm(root / "depth_est" / f"{v:08d}.pfm", noisy)
-        write_pfm(root / "confidence" / f"{v:08d}.pfm", np.ones_like(depth))
-        shutil.copy(scene / "generic" / "cams" / f"{v:08d}_cam.txt", root / "cams" / f"{v:08d}_cam.txt")
-        write_image(
-            root / "images" / f"{v:08d}.jpg", read_image(scene / "generic" / "images" / f"{v:08d}.png")
-        )
-    shutil.copy(scene / "generic" / "pair.txt", root / "pair.txt")
-    return root
+        write_maps(layout, v, noisy, np.ones_like(depth))
+        shutil.copy(scene / "generic" / "cams" / f"{v:08d}_cam.txt", layout.cam(v))
+        write_image(layout.image(v), read_image(scene / "generic" / "images" / f"{v:08d}.png"))
+    shutil.copy(scene / "generic" / "pair.txt", layout.pair)
+    return layout.root
 
 
 def plane_views(eps: float, conf: float, width: int = 64, height: int = 48):
