@@ -225,6 +225,19 @@ def remove_stale_temporaries(
 # ---------------------------------------------------------------------------------------- whole folders
 
 
+def ensure_writable_dir(folder: PathLike) -> None:
+    """Create ``folder`` (and its parents) if needed and prove that a file can be written in it, before
+    a command spends time on work it could not save.
+
+    Raises:
+        OSError: the folder cannot be created or written (the caller words the error for its setting).
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryFile(dir=folder):
+        pass
+
+
 def staging_dir_for(dest: PathLike) -> Path:
     """The sibling folder in which a replacement of folder ``dest`` is built: ``.{name}.incomplete``.
 

@@ -65,7 +65,6 @@ import math
 import os
 import re
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -76,7 +75,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from .atomic import remove_stale_temporaries
+from .atomic import ensure_writable_dir, remove_stale_temporaries
 from .config_io import ConfigError, check_required, load_config, merge
 from .data.io import imwrite_atomic, read_pair_file
 from .errors import UserError, run_cli
@@ -544,9 +543,7 @@ def find_scans(input_dir: Path) -> list[str]:
 def check_writable(folder: Path) -> None:
     """Create ``folder`` if needed and prove that a file can be written there."""
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=folder):
-            pass
+        ensure_writable_dir(folder)
     except OSError as exc:
         raise FusionError(f"output folder {folder} is not writable: {exc}") from exc
 

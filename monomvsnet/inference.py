@@ -37,8 +37,6 @@ import argparse
 import dataclasses
 import logging
 import os
-import resource
-import tempfile
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field
@@ -56,6 +54,7 @@ from .atomic import (
     aside_dir_for,
     atomic_copy,
     atomic_write_json,
+    ensure_writable_dir,
     recover_interrupted_swap,
     remove_dir,
     replace_dir,
@@ -69,7 +68,7 @@ from .data.common import MVSDataset
 from .data.registry import DATASETS, build_dataset
 from .distributed import DistInfo, init_distributed
 from .errors import run_cli
-from .malloc import fixed_mmap_threshold
+from .malloc import fixed_mmap_threshold, peak_memory_gb
 from .models.monomvsnet import MonoMVSNet
 from .models.weights import check_and_load_state_dict
 from .outputs import ScanOutputs, write_view
@@ -369,9 +368,7 @@ def check_output_dir(path: Path) -> Path:
         if staging.exists():
             remove_dir(staging)
             logger.warning("removed %s, the unfinished output of an interrupted run", staging)
-        staging.mkdir()
-        with tempfile.NamedTemporaryFile(dir=staging, prefix=".write_test_"):
-            pass
+        ensure_writable_dir(staging)
     except OSError as exc:
         raise ConfigError(
             f"output_dir={path}: not a writable folder ({exc.strerror or exc}; the run is written to "
@@ -405,12 +402,6 @@ def to_uint8_image(x: torch.Tensor) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ running
-
-
-def _peak_memory_gb(device: torch.device) -> float:
-    if device.type == "cuda":
-        return torch.cuda.max_memory_allocated(device) / 2**30
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
 
 
 def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = None) -> dict:
@@ -500,7 +491,7 @@ def _run(
             views, seconds = sum(n for n, _ in mine), sum(sec for _, sec in mine)
             logger.info("%s: %d views, %.3f s per view (this process)", scan, views, seconds / views)
 
-    peaks = [_peak_memory_gb(device)]
+    peaks = [peak_memory_gb(device)[0]]
     if ranks.world_size > 1:
         gathered: list[Any] = [None] * ranks.world_size
         dist.all_gather_object(gathered, (batches, peaks[0]))
@@ -600,7 +591,7 @@ def timing_summary(
         "seconds_per_view_all": sum(b[3] for b in batches) / max(views, 1),
         "peak_memory_gb": round(max(peaks), 4),
         "peak_memory_gb_per_rank": [round(p, 4) for p in peaks],
-        "peak_memory_kind": "cuda_max_memory_allocated" if device.type == "cuda" else "process_max_rss",
+        "peak_memory_kind": peak_memory_gb(device)[1],
         "scans": scans,
     }
 

@@ -9,11 +9,19 @@ of inference creeps up from view to view (figures in the README, "Speed and memo
 The settings hold for the whole process, so the library never calls these functions itself: the entry
 points do (test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks), one policy per
 process. Both functions are no-ops without glibc (other platforms, musl).
+
+:func:`peak_memory_gb` is the one peak-memory measure that inference's timing.json and the benchmarks
+report.
 """
 
 from __future__ import annotations
 
 import ctypes
+import resource
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
@@ -43,3 +51,19 @@ def keep_freed_memory() -> bool:
     (for the rest of the process) keeps them. Returns whether glibc accepted it.
     """
     return _mallopt(_M_MMAP_THRESHOLD, 1 << 30) and _mallopt(_M_TRIM_THRESHOLD, 1 << 30)
+
+
+def peak_memory_gb(device: torch.device) -> tuple[float, str]:
+    """The peak memory of this process on ``device`` so far, in GiB, and what was measured.
+
+    Returns:
+        ``(gib, kind)``: on CUDA the caching allocator's peak, kind "cuda_max_memory_allocated" (since
+        the last ``torch.cuda.reset_peak_memory_stats``); elsewhere the process's maximum resident set
+        size, kind "process_max_rss".
+    """
+    if device.type == "cuda":
+        # Imported here: this module is imported before torch by the entry points that configure it.
+        import torch
+
+        return torch.cuda.max_memory_allocated(device) / 2**30, "cuda_max_memory_allocated"
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, "process_max_rss"  # KiB on Linux

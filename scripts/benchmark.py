@@ -31,7 +31,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -45,7 +44,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
-from monomvsnet.malloc import fixed_mmap_threshold, keep_freed_memory  # noqa: E402
+from monomvsnet.malloc import fixed_mmap_threshold, keep_freed_memory, peak_memory_gb  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -157,12 +156,6 @@ def load_average() -> list[float]:
         return []
 
 
-def peak_memory_gb(device: torch.device) -> float:
-    if device.type == "cuda":
-        return torch.cuda.max_memory_allocated(device) / 2**30
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
-
-
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--height", type=int, default=832)
@@ -219,7 +212,7 @@ def main(argv=None) -> dict:
             if i >= args.warmup:
                 times.append(time.perf_counter() - t)
                 mono_times.append(yardstick.times.get("depth_anything", 0.0))
-    peak = peak_memory_gb(device)  # before the float32 comparison run
+    peak, peak_kind = peak_memory_gb(device)  # before the float32 comparison run
     if dtype is not None:
         # What autocast costs in accuracy: the final depth against a float32 run on the same inputs.
         with torch.inference_mode():
@@ -252,7 +245,7 @@ def main(argv=None) -> dict:
         "seconds_per_view_max": max(times),
         "runs": len(times),
         "peak_memory_gb": round(peak, 3),
-        "peak_memory_kind": "cuda_max_allocated" if device.type == "cuda" else "process_peak_rss",
+        "peak_memory_kind": peak_kind,
         "depth_anything_seconds_median": mono_s,
         "seconds_per_view_per_depth_anything": statistics.median(times) / mono_s if mono_s else None,
         "seconds_without_depth_anything_median": statistics.median(t - m for t, m in zip(times, mono_times)),

@@ -36,7 +36,7 @@ def test_benchmark_reports_time_memory_breakdown_and_fusion(bench_script, tmp_pa
     result = bench_script.main([*argv, "--fusion", "--fusion-sources", "2", "--json", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
     assert result["scene"] == "synthetic" and result["seconds_per_view_median"] > 0
-    assert result["peak_memory_kind"] == "process_peak_rss" and result["peak_memory_gb"] > 0.1
+    assert result["peak_memory_kind"] == "process_max_rss" and result["peak_memory_gb"] > 0.1
     assert {"depth_anything", "fpn_encoder", "cvpe_attention", "regularizer_stage4"} <= set(
         result["breakdown_seconds_last_run"]
     )
