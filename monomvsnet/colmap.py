@@ -54,6 +54,7 @@ from .atomic import (
     replace_dir,
     staging_dir_for,
 )
+from .data.common import view_selection_score
 from .data.io import (
     CAM_NUM_DEPTH,
     MVSFormatError,
@@ -99,13 +100,15 @@ class ConvertConfig:
     """Parameters of the COLMAP -> MVSNet conversion (see the module docstring for the rules).
 
     Attributes:
-        num_depth: hypotheses declared on the cam files' depth line (MVSNet's 192).
+        num_depth: hypotheses declared on the cam files' depth line
+            (:data:`~monomvsnet.data.io.CAM_NUM_DEPTH`).
         depth_percentiles: (low, high) percentiles of a view's sparse-point depths, in [0, 100].
         near_margin: depth_min = (1 - near_margin) * low percentile.
         far_margin: depth_max = (1 + far_margin) * high percentile.
         min_view_points: below this many observed points a view falls back to all points in front of it.
         num_sources: source views kept per reference in pair.txt.
-        theta0, sigma1, sigma2: MVSNet view-selection score parameters (degrees).
+        theta0, sigma1, sigma2: MVSNet view-selection score parameters (degrees,
+            :func:`monomvsnet.data.common.view_selection_score`).
         overwrite: replace a non-empty output folder (as a whole, once the conversion has succeeded);
             without it such a folder is an error.
     """
@@ -350,14 +353,10 @@ def view_selection_scores(scene: SparseScene, cfg: ConvertConfig) -> np.ndarray:
         X = scene.points[pts[first]]  # N,3
         a, b = np.triu_indices(length, 1)
         va, vb = track[:, a], track[:, b]  # N,L(L-1)/2
-        ra = centres[va] - X[:, None]
-        rb = centres[vb] - X[:, None]
-        cos = np.sum(ra * rb, -1) / (np.linalg.norm(ra, axis=-1) * np.linalg.norm(rb, axis=-1))
-        theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-        sigma = np.where(theta <= cfg.theta0, cfg.sigma1, cfg.sigma2)
-        np.add.at(
-            scores, (va.ravel(), vb.ravel()), np.exp(-((theta - cfg.theta0) ** 2) / (2 * sigma**2)).ravel()
-        )
+        weight = view_selection_score(
+            X[:, None], centres[va], centres[vb], cfg.theta0, cfg.sigma1, cfg.sigma2
+        )  # N,L(L-1)/2
+        np.add.at(scores, (va.ravel(), vb.ravel()), weight.ravel())
     scores = scores + scores.T
     np.fill_diagonal(scores, 0.0)
     return scores

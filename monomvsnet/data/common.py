@@ -207,6 +207,35 @@ def fit_sources(
     return out
 
 
+def view_selection_score(
+    points: np.ndarray,
+    centre_a: np.ndarray,
+    centre_b: np.ndarray,
+    theta0: float = 5.0,
+    sigma1: float = 1.0,
+    sigma2: float = 10.0,
+) -> np.ndarray:
+    """MVSNet's view-selection weight G(theta) of points seen by two cameras (Yao et al., ECCV 2018, Eq. 7).
+
+    ``theta`` is the triangulation angle (degrees) at each point between the rays to the two camera
+    centres; ``G = exp(-(theta - theta0)^2 / (2 sigma^2))`` with ``sigma = sigma1`` for ``theta <= theta0``
+    and ``sigma2`` above. A pair's score is the sum of G over the points both views see.
+
+    Args:
+        points: ``[..., 3]`` world points.
+        centre_a, centre_b: camera centres, broadcastable to ``points``.
+        theta0, sigma1, sigma2: the score's parameters (degrees; MVSNet's values by default).
+
+    Returns:
+        ``[...]`` the weight of each point.
+    """
+    ray_a, ray_b = centre_a - points, centre_b - points
+    cos = np.sum(ray_a * ray_b, -1) / (np.linalg.norm(ray_a, axis=-1) * np.linalg.norm(ray_b, axis=-1))
+    theta = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    sigma = np.where(theta <= theta0, sigma1, sigma2)
+    return np.exp(-((theta - theta0) ** 2) / (2 * sigma**2))
+
+
 def choose_sources(srcs: Sequence[int], count: int, rng: np.random.Generator | None) -> list[int]:
     """``count`` sources: the first ones (``rng`` None) or a random subset in drawn order."""
     if rng is None:
@@ -219,8 +248,8 @@ def choose_views(
     ref: int,
     srcs: Sequence[int],
     num_views: int,
-    scale_range: Sequence[float],
-    rng: np.random.Generator | None,
+    scale_range: Sequence[float] = (1.0, 1.0),
+    rng: np.random.Generator | None = None,
 ) -> tuple[list[int], float]:
     """Views of a sample and its scene scale: the reference and its first ``num_views - 1`` sources
     with scale 1 (``rng`` None: val/test), else a random subset of the sources and ``s ~ U(scale_range)``."""

@@ -52,7 +52,7 @@ which anti-aliases and keeps the pixel-centre convention.
 Outputs under DIR (V views, vid = 0..V-1):
   generic/                        MVSNet scene layout
     images/{vid:08d}.png          RGB, light 3 (gain 1.0)
-    cams/{vid:08d}_cam.txt        E, K (full image), "depth_min depth_interval 192 depth_max"
+    cams/{vid:08d}_cam.txt        E, K (full image), "depth_min depth_interval N depth_max", N = CAM_NUM_DEPTH
     depths/{vid:08d}.pfm          GT depth, 0 where no surface
     masks/{vid:08d}.png           greyscale, 255 where depth > 0
     pair.txt                      per view the min(10, V-1) best sources (MVSNet angle score)
@@ -84,7 +84,8 @@ Outputs under DIR (V views, vid = 0..V-1):
 chosen. PNGs are written with zlib level 9 (the images are fine texture and compress little: ~1.6 B/px).
 
 Depth ranges: per view, depth_min = floor(0.95 min GT), depth_max = ceil(1.05 max GT) and
-depth_interval = (depth_max - depth_min) / 191, so the 192 hypotheses d_min + k interval end at depth_max.
+depth_interval = (depth_max - depth_min) / (N - 1), so the N hypotheses d_min + k interval end at depth_max
+(N = :data:`~monomvsnet.data.io.CAM_NUM_DEPTH`, MVSNet's 192).
 """
 
 from __future__ import annotations
@@ -104,11 +105,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import open3d as o3d
-import plyfile
 import scipy.io
 from scipy import ndimage
 
-from monomvsnet.atomic import atomic_open, atomic_write_bytes, atomic_write_json
+from monomvsnet.atomic import atomic_write_bytes, atomic_write_json
+from monomvsnet.data.common import view_selection_score
 from monomvsnet.data.io import (
     CAM_NUM_DEPTH,
     imwrite_atomic,
@@ -118,6 +119,7 @@ from monomvsnet.data.io import (
     write_pfm,
 )
 from monomvsnet.errors import run_cli
+from monomvsnet.eval.pointcloud import write_ply
 
 logger = logging.getLogger(__name__)
 
@@ -477,11 +479,7 @@ def _pair_scores(depths: np.ndarray, K: np.ndarray, extrinsics: np.ndarray, stri
             d_j = np.zeros_like(z)
             d_j[inside] = depths[j][v[inside], u[inside]]
             seen = inside & (np.abs(d_j - z) < 0.01 * z)
-            a, b = centres[i] - X[seen], centres[j] - X[seen]
-            cos = np.sum(a * b, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
-            theta = np.rad2deg(np.arccos(np.clip(cos, -1.0, 1.0)))
-            sigma = np.where(theta <= 5.0, 1.0, 10.0)  # MVSNet: theta0 = 5, sigma1 = 1, sigma2 = 10
-            scores[i, j] = np.exp(-((theta - 5.0) ** 2) / (2 * sigma**2)).sum()
+            scores[i, j] = view_selection_score(X[seen], centres[i], centres[j]).sum()
     return scores + scores.T
 
 
@@ -523,20 +521,6 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     else:
         pixels = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR)
     imwrite_atomic(path, pixels, _PNG_PARAMS)
-
-
-def _write_ply(
-    path: Path, vertices: np.ndarray, triangles: np.ndarray | None = None, labels: np.ndarray | None = None
-) -> None:
-    vert = np.empty(len(vertices), [("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
-    vert["x"], vert["y"], vert["z"] = vertices.T
-    elements = [plyfile.PlyElement.describe(vert, "vertex")]
-    if triangles is not None:
-        face = np.empty(len(triangles), [("vertex_indices", "<i4", (3,)), ("object", "u1")])
-        face["vertex_indices"], face["object"] = triangles, labels
-        elements.append(plyfile.PlyElement.describe(face, "face", len_types={"vertex_indices": "u1"}))
-    with atomic_open(path, "wb") as f:
-        plyfile.PlyData(elements, text=False, byte_order="<").write(f)
 
 
 def _depth_range(depth: np.ndarray) -> list:
@@ -624,7 +608,7 @@ def render_scene(
 
     Returns:
         The contents of ``scene.json``: seed, sizes (image, raw), intrinsics (image, raw, training),
-        extrinsics [V][4][4], per-view ``depth_ranges`` [depth_min, depth_interval, 192, depth_max],
+        extrinsics [V][4][4], per-view ``depth_ranges`` [depth_min, depth_interval, CAM_NUM_DEPTH, depth_max],
         ``pairs`` (source ids per view), objects, ``layouts``, ``lights``, ``gt_voxel_mm``,
         ``num_gt_points`` (None without "dtu_eval") and ``files`` = {path: sha256} of the files written.
 
@@ -707,12 +691,17 @@ def render_scene(
         points = np.concatenate([backproject(d, K, E) for d, E in zip(depths, extrinsics)])
         gt = _voxel_dedup(points, gt_voxel)
         num_gt_points = len(gt)
-        _write_ply(out(root / "dtu_eval/Points/stl/stl001_total.ply"), gt)
+        write_ply(out(root / "dtu_eval/Points/stl/stl001_total.ply"), gt)
         _write_mat(out(root / "dtu_eval/ObsMask/ObsMask1_10.mat"), _obs_mask(gt))
         _write_mat(out(root / "dtu_eval/ObsMask/Plane1.mat"), {"P": np.array(PLANE).reshape(4, 1)})
         mesh = scene_mesh(scene.objects)
         labels = np.concatenate([np.full(len(o.triangles), i) for i, o in enumerate(scene.objects)])
-        _write_ply(out(root / "mesh.ply"), np.asarray(mesh.vertices), np.asarray(mesh.triangles), labels)
+        write_ply(
+            out(root / "mesh.ply"),
+            np.asarray(mesh.vertices),
+            faces=np.asarray(mesh.triangles),
+            face_labels=labels,
+        )
 
     K_raw, raw_width, raw_height = raw_camera(K, width, height)
     info = {

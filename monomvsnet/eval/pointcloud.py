@@ -24,8 +24,15 @@ _PLY_SIZES = {
 }  # fmt: skip
 
 
-def write_ply(path: PathLike, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:
-    """Write a binary little-endian PLY with float32 ``x, y, z`` and optional uint8 ``red, green, blue``.
+def write_ply(
+    path: PathLike,
+    xyz: np.ndarray,
+    rgb: np.ndarray | None = None,
+    faces: np.ndarray | None = None,
+    face_labels: np.ndarray | None = None,
+) -> None:
+    """Write a binary little-endian PLY with float32 ``x, y, z`` and optional uint8 ``red, green, blue``,
+    optionally with triangles.
 
     The file is written next to its destination and renamed into place
     (:func:`monomvsnet.atomic.atomic_open`), so an interrupted run never leaves a truncated PLY behind
@@ -35,6 +42,9 @@ def write_ply(path: PathLike, xyz: np.ndarray, rgb: np.ndarray | None = None) ->
         path: destination file; its folder must exist.
         xyz: [N, 3] coordinates (cast to float32).
         rgb: [N, 3] uint8 colours, or None for a cloud without colour.
+        faces: [F, 3] vertex indices of triangles (int32 ``vertex_indices`` lists with a uint8 count), or
+            None for a point cloud.
+        face_labels: [F] per-triangle label, stored as the uint8 face property ``object``; needs ``faces``.
     """
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
@@ -51,10 +61,30 @@ def write_ply(path: PathLike, xyz: np.ndarray, rgb: np.ndarray | None = None) ->
     if rgb is not None:
         for k, name in enumerate(("red", "green", "blue")):
             vertex[name] = rgb[:, k]
-    path = Path(path)
-    ply = plyfile.PlyData([plyfile.PlyElement.describe(vertex, "vertex")], text=False, byte_order="<")
-    with atomic_open(path, "wb") as f:
+    elements = [plyfile.PlyElement.describe(vertex, "vertex")]
+    if faces is not None:
+        elements.append(_face_element(path, np.asarray(faces), face_labels))
+    elif face_labels is not None:
+        raise ValueError(f"write_ply({path}): face_labels without faces")
+    ply = plyfile.PlyData(elements, text=False, byte_order="<")
+    with atomic_open(Path(path), "wb") as f:
         ply.write(f)
+
+
+def _face_element(path: PathLike, faces: np.ndarray, labels: np.ndarray | None) -> plyfile.PlyElement:
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"write_ply({path}): faces must be [F, 3], got {faces.shape}")
+    fields = [("vertex_indices", "<i4", (3,))]
+    if labels is not None:
+        labels = np.asarray(labels)
+        if labels.shape != (len(faces),):
+            raise ValueError(f"write_ply({path}): face_labels must be [{len(faces)}], got {labels.shape}")
+        fields.append(("object", "u1"))
+    face = np.empty(len(faces), fields)
+    face["vertex_indices"] = faces
+    if labels is not None:
+        face["object"] = labels
+    return plyfile.PlyElement.describe(face, "face", len_types={"vertex_indices": "u1"})
 
 
 def _ply_header(path: Path) -> tuple[str, list[tuple[str, int, int | None]], int]:
