@@ -17,7 +17,7 @@ from monomvsnet import colmap
 from monomvsnet.colmap import ColmapError, ConvertConfig, SparseScene, convert_model
 from monomvsnet.data import synthetic
 from monomvsnet.data.generic import GenericConfig, GenericDataset
-from monomvsnet.data.io import read_cam_file, read_pair_file, read_pfm
+from monomvsnet.data.io import CAM_NUM_DEPTH, read_cam_file, read_pair_file, read_pfm
 from monomvsnet.reconstruct import ReconstructConfig, ReconstructError, list_images, main, reconstruct
 
 pycolmap = pytest.importorskip(
@@ -226,8 +226,8 @@ def test_text_model_gives_back_gt_cams(gt_dir, tmp_path, model):
         np.testing.assert_allclose(cam.intrinsic, K, atol=1e-6, rtol=0)
         np.testing.assert_allclose(cam.extrinsic[:3, :3], E[:3, :3], atol=1e-12, rtol=0)
         np.testing.assert_array_equal(cam.extrinsic[:3, 3], E[:3, 3])
-        assert cam.num_depth == 192
-        assert cam.depth_interval == pytest.approx((cam.depth_max - cam.depth_min) / 191)
+        assert cam.num_depth == CAM_NUM_DEPTH
+        assert cam.depth_interval == pytest.approx((cam.depth_max - cam.depth_min) / (CAM_NUM_DEPTH - 1))
         assert _depth_coverage(gt_dir, out / "cams" / f"{vid:08d}_cam.txt", vid) >= 0.99
         assert (out / "images" / f"{vid:08d}.png").read_bytes() == (
             gt_dir / "images" / f"{vid:08d}.png"

@@ -11,7 +11,7 @@ import scipy.io
 from scipy.spatial import cKDTree
 
 from monomvsnet.data import synthetic
-from monomvsnet.data.io import read_cam_file, read_image, read_pair_file, read_pfm
+from monomvsnet.data.io import CAM_NUM_DEPTH, read_cam_file, read_image, read_pair_file, read_pfm
 
 W, H, V, SEED = 160, 128, 16, 0
 
@@ -89,8 +89,8 @@ def test_cameras_and_depth_ranges(scene_dir):
         valid = depth[depth > 0]
         assert valid.size > 0.5 * depth.size
         assert cam.depth_min < valid.min() and valid.max() < cam.depth_max
-        assert cam.num_depth == 192
-        assert cam.depth_min + 191 * cam.depth_interval == pytest.approx(cam.depth_max)
+        assert cam.num_depth == CAM_NUM_DEPTH
+        assert cam.depth_min + (CAM_NUM_DEPTH - 1) * cam.depth_interval == pytest.approx(cam.depth_max)
         assert 400 < cam.depth_min and cam.depth_max < 1100, "DTU-like depth range (425..935 mm)"
 
 

@@ -224,7 +224,7 @@ class DTUTestDataset(MVSDataset):
     def load(self, meta, rng: np.random.Generator | None) -> dict:
         cfg = self.config
         scan, ref, srcs = meta
-        views = [ref, *srcs[: cfg.num_views - 1]]
+        views, _ = choose_views(ref, srcs, cfg.num_views)
         cam_paths = [self.root / scan / "cams" / f"{vid:08d}_cam.txt" for vid in views]
         images, Ks, Es = [], [], []
         for i, vid in enumerate(views):

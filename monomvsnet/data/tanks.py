@@ -32,6 +32,7 @@ from .common import (
     PathLike,
     check_network_size,
     check_same_size,
+    choose_views,
     depth_range_of,
     fit_size,
     fit_sources,
@@ -121,7 +122,7 @@ class TanksDataset(MVSDataset):
     def load(self, meta, rng: np.random.Generator | None) -> dict:
         cfg = self.config
         scene, ref, srcs = meta
-        views = [ref, *srcs[: cfg.num_views - 1]]
+        views, _ = choose_views(ref, srcs, cfg.num_views)
         folder = self.root / scene
         images, paths, Ks, Es = [], [], [], []
         for i, vid in enumerate(views):
