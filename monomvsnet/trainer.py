@@ -391,22 +391,25 @@ class Trainer:
             "training %d of %d parameters on %s: %d steps/epoch of %s, amp %s",
             *(trained, total, world, self.steps_per_epoch, batch, self.amp_dtype or "off"),
         )
-        while self.epoch < t.epochs and self.step < max_steps:
-            self._run_epoch(max_steps)
+        # One bar over the whole run (to max_steps or the last epoch), so that its remaining time is the
+        # run's; the description names the epoch.
+        total = min(max_steps, t.epochs * self.steps_per_epoch)
+        show = self.dist.is_main and self.cfg.log.progress
+        bar = tqdm(total=total, initial=self.step, unit="step", disable=not show)
+        with bar, logging_redirect_tqdm():  # log lines above the bar; closed before an error propagates
+            while self.epoch < t.epochs and self.step < max_steps:
+                self._run_epoch(bar, max_steps)
         if self.writer is not None:
             self.writer.flush()
 
-    def _run_epoch(self, max_steps: float) -> None:
+    def _run_epoch(self, bar: tqdm, max_steps: float) -> None:
         cfg, bs = self.cfg, self.cfg.train.batch_size
         if hasattr(self.train_set, "set_epoch"):
             self.train_set.set_epoch(self.epoch)
         self.sampler.set_epoch(self.epoch, start=self.step_in_epoch * bs)
         self.net.train()
-        show = self.dist.is_main and cfg.log.progress
-        desc = f"epoch {self.epoch + 1}/{cfg.train.epochs}"
-        bar = tqdm(total=self.steps_per_epoch, initial=self.step_in_epoch, desc=desc, disable=not show)
-        with bar, logging_redirect_tqdm():  # log lines above the bar; closed before an error propagates
-            self._run_steps(bar, max_steps)
+        bar.set_description(f"epoch {self.epoch + 1}/{cfg.train.epochs}")
+        self._run_steps(bar, max_steps)
 
     def _run_steps(self, bar: tqdm, max_steps: float) -> None:
         cfg = self.cfg

@@ -328,3 +328,14 @@ def test_depth_error_metrics_known_answer():
     m = depth_error_metrics(depth, gt, mask)
     assert m["abs_depth_error"].item() == pytest.approx(4.5)
     assert [m[f"thres{t}mm_error"].item() for t in (2, 4, 8)] == [0.75, 0.5, 0.25]
+
+
+def test_progress_bar_spans_the_whole_run(scene, tmp_path, capsys):
+    """One bar over the run's steps (max_steps here; else every epoch's), so that its remaining time is
+    the run's, not one epoch's; its description names the epoch."""
+    argv = overrides(scene, tmp_path, "log.progress=true", "train.epochs=2", "train.max_steps=6")
+    argv.append("data.val=null")
+    train_main(argv)
+    err = capsys.readouterr().err
+    assert "6/6" in err and "epoch 2/2" in err
+    assert "4/4" not in err  # not a bar per 4-step epoch
