@@ -170,6 +170,9 @@ def main(argv=None) -> dict:
     p.add_argument("--train-step", action="store_true", help="also time forward+backward at batch 2")
     p.add_argument("--ndepths", default="8,8,4,4")
     p.add_argument("--fpn-decode-chunk", type=int, default=0, help="ModelConfig.fpn_decode_chunk")
+    p.add_argument(
+        "--plain-kernels", action="store_true", help="ModelConfig.fast_kernels=false (PyTorch's own dispatch)"
+    )
     p.add_argument("--checkpoint", help="trained weights (ours or the authors'); default: random weights")
     p.add_argument("--scene", choices=("synthetic", "random"), default="synthetic", help="input images")
     p.add_argument("--fusion", action="store_true", help="also time dynamic fusion per reference view")
@@ -182,11 +185,16 @@ def main(argv=None) -> dict:
     fixed_mmap_threshold()  # as test.py does
     device = torch.device(args.device)
     cfg = ModelConfig(
-        ndepths=tuple(int(d) for d in args.ndepths.split(",")), fpn_decode_chunk=args.fpn_decode_chunk
+        ndepths=tuple(int(d) for d in args.ndepths.split(",")),
+        fpn_decode_chunk=args.fpn_decode_chunk,
+        fast_kernels=not args.plain_kernels,
     )
     torch.manual_seed(0)
     if args.checkpoint:
         model = MonoMVSNet.from_checkpoint(args.checkpoint, map_location="cpu").to(device).eval()
+        for module in model.modules():  # the kernel choice is not a weight: the flag wins over the stored one
+            if hasattr(module, "fast"):
+                module.fast = not args.plain_kernels
     else:
         model = MonoMVSNet(cfg).to(device).eval()
     timer = ModuleTimer(model, device) if args.breakdown else None
@@ -200,17 +208,18 @@ def main(argv=None) -> dict:
     autocast = torch.autocast(device.type, dtype=dtype) if dtype is not None else nullcontext()
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    times, mono_times = [], []
+    times, mono_times, cpu_times = [], [], []
     load_before = load_average()
     with torch.inference_mode(), autocast:
         for i in range(args.warmup + args.runs):
             yardstick.times.clear()
             sync(device)
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), time.process_time()
             out = model(*inputs)
             sync(device)
             if i >= args.warmup:
                 times.append(time.perf_counter() - t)
+                cpu_times.append(time.process_time() - cpu)
                 mono_times.append(yardstick.times.get("depth_anything", 0.0))
     peak, peak_kind = peak_memory_gb(device)  # before the float32 comparison run
     if dtype is not None:
@@ -243,6 +252,9 @@ def main(argv=None) -> dict:
         "seconds_per_view_median": statistics.median(times),
         "seconds_per_view_min": min(times),
         "seconds_per_view_max": max(times),
+        # CPU time of all the process's threads: on a shared machine less disturbed than the wall time
+        "cpu_seconds_per_view_median": statistics.median(cpu_times),
+        "fast_kernels": not args.plain_kernels,
         "runs": len(times),
         "peak_memory_gb": round(peak, 3),
         "peak_memory_kind": peak_kind,
