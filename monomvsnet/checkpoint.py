@@ -1,16 +1,51 @@
-"""Whole-model checkpoints: ours (``{model, config, ...}``) and the authors' (``{model, epoch, ...}``)."""
+"""Whole-model checkpoints, ours (``{model, config, ...}``) and the authors' (``{model, epoch, ...}``),
+and :func:`build_model`, the one way the project builds a network from a config and its weights.
+
+    model = build_model(weights=WeightsSection(checkpoint="dtu_best.ckpt")).eval()  # its stored config
+    model = build_model(ModelConfig(), WeightsSection(mono="dav2_vits.pth", edge="TEED_model.pth"))
+"""
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Collection
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from .atomic import atomic_open
 from .config import ModelConfig
+from .config_io import ConfigError, merge
 from .errors import CheckpointError
-from .models.weights import load_torch_file, state_dict_from
+from .models.monomvsnet import MonoMVSNet
+from .models.weights import check_and_load_state_dict, load_torch_file, state_dict_from
+
+if TYPE_CHECKING:
+    from .sections import WeightsSection
+
+logger = logging.getLogger(__name__)
+
+# Model fields that change the state dict; named in the error for a checkpoint that does not fit.
+ARCHITECTURE_FIELDS = (
+    "group_channels",
+    "mono_encoder",
+    "use_mono_feature",
+    "use_attention",
+    "use_cvpe",
+    "mono_sampling",
+    "edge_guide",
+    "return_mono_depth",
+)
+RANDOM_WEIGHTS_WARNING = (
+    "RANDOM WEIGHTS (weights.random=true): the network is UNTRAINED, its depth maps are meaningless. "
+    "Use weights.checkpoint=/path/to/model.ckpt for real results."
+)
+RANDOM_BACKBONES_WARNING = (
+    "weights.random=true: Depth Anything V2 and TEED have RANDOM frozen weights. The monocular "
+    "features, the monocular depth prior, the edge mask and the RC loss are meaningless; use this for "
+    "tests and the CPU demo only."
+)
 
 
 def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], ModelConfig | None]:
@@ -54,3 +89,128 @@ def save_model_checkpoint(model: torch.nn.Module, path: str | Path, **extra: Any
     payload = {"model": model.state_dict(), "config": {"model": model.config.to_dict()}}
     payload.update(extra)
     atomic_torch_save(payload, path)
+
+
+def _backbones(model_cfg: ModelConfig) -> list[tuple[str, str, str]]:
+    """(attribute, weights field, official file name) of each frozen backbone ``model_cfg`` builds."""
+    out = []
+    if model_cfg.needs_mono:
+        out.append(("mono", "mono", f"depth_anything_v2_{model_cfg.mono_encoder}.pth"))
+    if model_cfg.needs_edge:
+        out.append(("edge", "edge", "TEED_model.pth"))
+    return out
+
+
+def build_model(
+    model_cfg: ModelConfig | None = None,
+    weights: WeightsSection | None = None,
+    *,
+    seed: int = 0,
+    model_keys: Collection[str] | None = None,
+    need_checkpoint: bool = False,
+) -> MonoMVSNet:
+    """The network of ``model_cfg`` (on the CPU, in train mode) with the weights ``weights`` names.
+
+    The parameters are initialised from ``seed`` (the same on every rank), then the checkpoint is
+    loaded (ours or the authors' format, :func:`read_checkpoint`), then the backbone files ``mono`` and
+    ``edge`` over it. A frozen backbone that neither the checkpoint nor a file provides stays random
+    only with ``weights.random=true``.
+
+    Args:
+        model_cfg: the network's config; None: the config the checkpoint stores (ours), else the
+            released one (``ModelConfig()``).
+        weights: the weights section; None: random weights and no warning (the caller loads a full
+            state itself, e.g. a resumed training run).
+        seed: torch seed of the initial weights.
+        model_keys: for a checkpoint that stores its model config (ours): None builds ``model_cfg``
+            as given; a collection of field names builds the stored config with those fields of
+            ``model_cfg`` over it (an empty one: the stored config as it is). A checkpoint without
+            a config (the authors') always builds ``model_cfg``, with a warning.
+        need_checkpoint: the trained network must come from ``weights.checkpoint`` (inference); without
+            one only ``weights.random=true`` builds it (untrained, warned loudly). False (training): the
+            trained part may start from random weights.
+
+    Raises:
+        ConfigError: no weights where they are needed (naming the ``weights.*`` key to set), or a
+            checkpoint that does not fit the model (listing the mismatching keys and the model fields).
+        CheckpointError: an unreadable checkpoint or weight file.
+    """
+    if model_cfg is None:
+        model_cfg, model_keys = ModelConfig(), ()
+    state = None
+    if weights is not None and weights.checkpoint is not None:
+        state, stored = read_checkpoint(weights.checkpoint)
+        if stored is None:
+            logger.warning(
+                "%s carries no model config (authors' format): using the configured model. The released "
+                "checkpoints were most likely trained with the pre-fix CVPE camera matrix: set "
+                "model.cvpe_camera=legacy (ModelConfig(cvpe_camera='legacy')) to reproduce them.",
+                weights.checkpoint,
+            )
+        elif model_keys is not None:
+            model_cfg = merge(stored, {k: getattr(model_cfg, k) for k in model_keys})
+    if weights is not None:
+        if need_checkpoint and state is None and not weights.random:
+            raise ConfigError(
+                "no weights: set weights.checkpoint=/path/to/model.ckpt (ours, or the authors' "
+                "dtu_best.ckpt / bld_best.ckpt), or weights.random=true for an untrained smoke run",
+                "weights.checkpoint",
+            )
+        random_backbones = []
+        for attr, key, file in _backbones(model_cfg):
+            in_checkpoint = state is not None and any(k.startswith(attr + ".") for k in state)
+            if in_checkpoint or getattr(weights, key) is not None:
+                continue
+            if not weights.random:
+                where = (
+                    f"{weights.checkpoint} holds no '{attr}.*' weights" if state is not None else "required"
+                )
+                raise ConfigError(
+                    f"weights.{key}: {where}: set weights.{key}=/path/to/{file}"
+                    + ("" if state is not None else ", or weights.checkpoint, or weights.random=true"),
+                    f"weights.{key}",
+                )
+            random_backbones.append(attr)
+
+    torch.manual_seed(seed)
+    model = MonoMVSNet(model_cfg)
+    if weights is None:
+        return model
+    if state is not None:
+        _load_state(model, state, weights.checkpoint)
+    for attr, key, _ in (("mono", "mono", ""), ("edge", "edge", "")):
+        path = getattr(weights, key)
+        if path is None:
+            continue
+        if getattr(model, attr) is None:
+            logger.warning(
+                "weights.%s=%s is not loaded: this model configuration builds no %s network", key, path, attr
+            )
+        elif attr == "mono":
+            model.load_mono_weights(path)
+        else:
+            model.load_edge_weights(path)
+    if weights.random and need_checkpoint and state is None:
+        logger.warning("\n%s\n  %s\n%s", "!" * 100, RANDOM_WEIGHTS_WARNING, "!" * 100)
+    elif random_backbones:
+        logger.warning(RANDOM_BACKBONES_WARNING)
+    return model
+
+
+def _load_state(model: MonoMVSNet, state: dict[str, torch.Tensor], source: str) -> None:
+    """Load a checkpoint; a frozen backbone it lacks keeps its place-holder (a file or random fills it)."""
+    for attr in ("mono", "edge"):
+        part = getattr(model, attr)
+        if part is not None and not any(k.startswith(attr + ".") for k in state):
+            state = {**state, **{f"{attr}.{k}": v for k, v in part.state_dict().items()}}
+    try:
+        check_and_load_state_dict(model, state, str(source))
+    except ValueError as exc:
+        current = ", ".join(f"{k}={getattr(model.config, k)}" for k in ARCHITECTURE_FIELDS)
+        raise ConfigError(
+            f"{exc}\nThe checkpoint was trained with another model configuration than the one built "
+            f"({current}). Set the model.* fields it was trained with (e.g. model.group_channels=[8,8,4,4]) "
+            "in the YAML or on the command line; our checkpoints store theirs, the authors' use the "
+            "released defaults.",
+            "model",
+        ) from None

@@ -10,15 +10,17 @@ override values are parsed as YAML, so ``true``/``false`` switch booleans both w
 gives a list. A string value ``"???"`` marks a required field; :func:`check_required` reports every
 one still unset.
 
-Merging is per leaf: ``data.train.fields.root=X`` sets one key and keeps every other key that the
-defaults or the YAML gave ``data.train.fields``; a nested dataclass section is always merged field by
-field. A free-form ``dict`` field is replaced as a whole only by an explicit mapping value on the
-command line (``data.train.fields={root: X, scans: [scan1]}``).
+Merging is per leaf: ``data.train.root=X`` sets one key and keeps every other key that the defaults or
+the YAML gave ``data.train``; a nested dataclass section is always merged field by field. A free-form
+``dict`` field (or a section's "extra" keys, :func:`extra_field`) is replaced as a whole only by an
+explicit mapping value on the command line (``data.train={root: X, scans: [scan1]}``). Renamed keys are
+still read, moved to their new names with a warning (:func:`upgrade_keys`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import types
 import typing
 from pathlib import Path
@@ -29,12 +31,28 @@ import yaml
 from .atomic import atomic_write_text
 from .errors import UserError
 
+logger = logging.getLogger(__name__)
+
 T = TypeVar("T")
 MISSING = "???"
 
 
 class ConfigError(UserError, ValueError):
-    """A configuration problem; the message names the dotted key (and the file, if any)."""
+    """A configuration problem; the message names the dotted key (and the file, if any).
+
+    Attributes:
+        key: the key at fault as data, so that a caller can place it without reading the message: a
+            full dotted key (``data.train.scans``) where the raiser knows it, a loader's own field name
+            (``num_views``) when a loader raises it; None when no single key is at fault.
+    """
+
+    def __init__(self, message: str, key: str | None = None) -> None:
+        super().__init__(message)
+        self.key = key
+
+    def __reduce__(self):
+        # Survives the trip out of a DataLoader worker (pickling calls cls(*args) by default).
+        return (type(self), (str(self), self.key))
 
 
 class Replace(dict):
@@ -61,22 +79,22 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
                 return _coerce(value, arg, key)
             except ConfigError:
                 continue
-        raise ConfigError(f"{key}: {value!r} does not match {_type_name(tp)}")
+        raise ConfigError(f"{key}: {value!r} does not match {_type_name(tp)}", key)
     if dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
         if not isinstance(value, dict):
-            raise ConfigError(f"{key}: expected a mapping for section {tp.__name__}, got {value!r}")
+            raise ConfigError(f"{key}: expected a mapping for section {tp.__name__}, got {value!r}", key)
         return merge(tp(), value, key)
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{key}: expected a list, got {value!r}")
+            raise ConfigError(f"{key}: expected a list, got {value!r}", key)
         args = typing.get_args(tp)
         if origin is tuple and args and (len(args) != 2 or args[1] is not Ellipsis):
             # tuple[float, float]: a fixed length, one type per position.
             if len(value) != len(args):
                 raise ConfigError(
-                    f"{key}: expected a list of {len(args)} values, got {len(value)}: {value!r}"
+                    f"{key}: expected a list of {len(args)} values, got {len(value)}: {value!r}", key
                 )
             return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
         item = args[0] if args else Any
@@ -84,15 +102,15 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         return tuple(items) if origin is tuple else items
     if origin is dict or tp is dict:
         if not isinstance(value, dict):
-            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+            raise ConfigError(f"{key}: expected a mapping, got {value!r}", key)
         return _plain(value)
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+            raise ConfigError(f"{key}: expected true or false, got {value!r}", key)
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+            raise ConfigError(f"{key}: expected an integer, got {value!r}", key)
         return value
     if tp is float:
         if isinstance(value, str):
@@ -102,29 +120,50 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
             except ValueError:
                 pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
+            raise ConfigError(f"{key}: expected a number, got {value!r}", key)
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
+            raise ConfigError(f"{key}: expected a string, got {value!r}", key)
         return value
     if isinstance(tp, type) and not isinstance(value, tp):
-        raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}")
+        raise ConfigError(f"{key}: expected {_type_name(tp)}, got {value!r}", key)
     return value
+
+
+def extra_field(cls: Any) -> str | None:
+    """The name of dataclass ``cls``'s "extra" field (``metadata={"extra": True}``, a dict), if any.
+
+    Such a section takes keys beyond its declared fields and keeps them in that dict; YAML and
+    :func:`to_dict` write them flat beside the declared fields (a dataset section's loader fields).
+    Their types are checked by the section's owner, which knows what they are.
+    """
+    for f in dataclasses.fields(cls):
+        if f.metadata.get("extra"):
+            return f.name
+    return None
 
 
 def merge(instance: T, values: dict[str, Any], prefix: str = "") -> T:
     """A copy of dataclass ``instance`` with ``values`` (nested dicts) merged in, type-checked."""
     hints = typing.get_type_hints(type(instance))
-    fields = {f.name for f in dataclasses.fields(instance) if f.init}
+    extra = extra_field(type(instance))
+    fields = {f.name for f in dataclasses.fields(instance) if f.init and f.name != extra}
     unknown = sorted(set(values) - fields)
-    if unknown:
+    if unknown and extra is None:
         where = f"{prefix}." if prefix else ""
         raise ConfigError(
             f"unknown config key(s) {[where + k for k in unknown]}; valid keys of "
-            f"{prefix or 'the config'}: {sorted(fields)}"
+            f"{prefix or 'the config'}: {sorted(fields)}",
+            where + unknown[0],
         )
-    changes = {}
+    changes: dict[str, Any] = {}
+    if extra is not None:
+        given = {k: values[k] for k in unknown}
+        # A mapping given as one value replaces the extra keys as a whole; dotted keys merge.
+        base = {} if isinstance(values, Replace) else getattr(instance, extra)
+        changes[extra] = merge_dicts(base, given)
+        values = {k: v for k, v in values.items() if k in fields}
     for name, value in values.items():
         key = f"{prefix}.{name}" if prefix else name
         current = getattr(instance, name)
@@ -136,6 +175,12 @@ def merge(instance: T, values: dict[str, Any], prefix: str = "") -> T:
             changes[name] = _coerce(value, hints[name], key)
     try:
         return dataclasses.replace(instance, **changes)
+    except ConfigError as exc:
+        # A section's own check (__post_init__) names its field as data: place it under the prefix.
+        if exc.key is None:
+            raise ConfigError(f"{prefix or 'config'}: {exc}") from exc
+        key = f"{prefix}.{exc.key}" if prefix else exc.key
+        raise ConfigError(f"{key}: {exc}", key) from exc
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{prefix or 'config'}: {exc}") from exc
 
@@ -200,36 +245,126 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def _node(tree: dict[str, Any], parts: list[str], create: bool) -> dict[str, Any] | None:
+    """The mapping at ``parts`` in the nested ``tree`` (created on the way if ``create``), else None."""
+    node = tree
+    for part in parts:
+        child = node.get(part)
+        if not isinstance(child, dict):
+            if not create or child is not None:
+                return None
+            child = node[part] = {}
+        node = child
+    return node
+
+
+def _copy(value: Any) -> Any:
+    if isinstance(value, dict):
+        return type(value)({k: _copy(v) for k, v in value.items()})
+    return value
+
+
+def upgrade_keys(values: dict[str, Any], renamed: dict[str, str], source: str = "") -> dict[str, Any]:
+    """``values`` (one source: a YAML file or the overrides) with its deprecated keys moved to their new ones.
+
+    Args:
+        values: nested mapping as :func:`read_yaml` or :func:`parse_overrides` return it.
+        renamed: old dotted key -> new dotted key; ``"a.fields.*": "a.*"`` moves every key under
+            ``a.fields`` up into ``a`` (``a.fields={...}``, a mapping given as one value, becomes
+            ``a={...}``).
+        source: where the values come from, for the messages (``configs/x.yaml``, ``override``).
+
+    Logs one warning line per deprecated key, naming its new key.
+
+    Raises:
+        ConfigError: an old key and its new key both given in this source.
+    """
+    out = _copy(values)
+    where = f" ({source})" if source else ""
+
+    def both(old: str, new: str) -> ConfigError:
+        return ConfigError(
+            f"{old} and {new} are both given{where}: {old} is the old name of {new}; keep {new}", new
+        )
+
+    def move(old: str, new: str, target: dict[str, Any], name: str, value: Any) -> None:
+        if name in target:
+            raise both(old, new)
+        target[name] = value
+        logger.warning("config key %s%s is deprecated: use %s", old, where, new)
+
+    for old, new in renamed.items():
+        contents = old.endswith(".*")
+        old_parts = old.removesuffix(".*").split(".")
+        new_parts = new.removesuffix(".*").split(".")
+        parent = _node(out, old_parts[:-1], create=False)
+        if parent is None or old_parts[-1] not in parent:
+            continue
+        value = parent.pop(old_parts[-1])
+        old_key, new_key = ".".join(old_parts), ".".join(new_parts)
+        if not contents:
+            target = _node(out, new_parts[:-1], create=True)
+            if target is None:
+                raise ConfigError(f"{old_key}{where}: cannot move it to {new_key}", new_key)
+            move(old_key, new_key, target, new_parts[-1], value)
+            continue
+        if value is None:
+            continue
+        if not isinstance(value, dict):
+            raise ConfigError(f"{old_key}{where}: expected a mapping, got {value!r}", old_key)
+        target = _node(out, new_parts, create=True)
+        if target is None:
+            raise ConfigError(f"{old_key}{where}: cannot move its keys to {new_key}", new_key)
+        if isinstance(value, Replace):  # old.fields={...}: the new section replaced as a whole
+            holder = _node(out, new_parts[:-1], create=False)
+            clash = sorted(set(value) & set(target))
+            if clash:
+                raise both(f"{old_key}.{clash[0]}", f"{new_key}.{clash[0]}")
+            holder[new_parts[-1]] = Replace({**target, **value})
+            logger.warning("config key %s%s is deprecated: use %s", old_key, where, new_key)
+            continue
+        for name, item in value.items():
+            move(f"{old_key}.{name}", f"{new_key}.{name}", target, name, item)
+    return out
+
+
 def load_config(cls: type[T], path: str | Path | None = None, overrides: list[str] | None = None) -> T:
-    """Defaults of ``cls``, then the YAML file, then the dotted overrides."""
+    """Defaults of ``cls``, then the YAML file, then the dotted overrides.
+
+    Keys that ``cls.RENAMED`` (old dotted key -> new, if the class has one) lists as renamed are moved
+    to their new names in each source, with a warning (:func:`upgrade_keys`).
+    """
     cfg = cls()
+    renamed = getattr(cls, "RENAMED", {})
     if path is not None:
         try:
-            cfg = merge(cfg, read_yaml(path))
+            cfg = merge(cfg, upgrade_keys(read_yaml(path), renamed, str(path)))
         except ConfigError as exc:
-            raise ConfigError(f"{path}: {exc}") from exc
+            raise ConfigError(f"{path}: {exc}", exc.key) from exc
     if overrides:
-        cfg = merge(cfg, parse_overrides(list(overrides)))
+        cfg = merge(cfg, upgrade_keys(parse_overrides(list(overrides)), renamed, "command line"))
     return cfg
 
 
 def check_required(cfg: Any, prefix: str = "") -> None:
-    """Raise ConfigError listing every field still set to ``"???"``."""
-    missing = list(_missing(cfg, prefix))
+    """Raise ConfigError listing every field still set to ``"???"`` (:func:`missing_keys`)."""
+    missing = missing_keys(cfg, prefix)
     if missing:
         raise ConfigError(
-            f"required config value(s) not set: {missing} (set them in the YAML or as KEY=VALUE)"
+            f"required config value(s) not set: {missing} (set them in the YAML or as KEY=VALUE)", missing[0]
         )
 
 
-def _missing(cfg: Any, prefix: str):
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        key = f"{prefix}.{f.name}" if prefix else f.name
-        if isinstance(value, str) and value == MISSING:
-            yield key
-        elif dataclasses.is_dataclass(value):
-            yield from _missing(value, key)
+def missing_keys(cfg: Any, prefix: str = "") -> list[str]:
+    """Dotted keys still set to ``"???"``, as the YAML writes them (a section's extra keys flat in it)."""
+    tree = to_dict(cfg) if dataclasses.is_dataclass(cfg) else cfg
+    if not isinstance(tree, dict):
+        return []
+    out = []
+    for name, value in tree.items():
+        key = f"{prefix}.{name}" if prefix else name
+        out += [key] if isinstance(value, str) and value == MISSING else missing_keys(value, key)
+    return out
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -237,7 +372,9 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 
     def plain(v):
         if dataclasses.is_dataclass(v):
-            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+            extra = extra_field(type(v))
+            out = {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v) if f.name != extra}
+            return out | (plain(getattr(v, extra)) if extra else {})
         if isinstance(v, (list, tuple)):
             return [plain(x) for x in v]
         if isinstance(v, dict):

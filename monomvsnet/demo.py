@@ -19,10 +19,12 @@ it is not a measure of the method's accuracy on real data.
 from __future__ import annotations
 
 import argparse
+import inspect
 import logging
 import shutil
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -37,34 +39,35 @@ from .fusion import fuse_scan, load_fusion_config
 from .inference import load_inference_config, run_inference
 from .malloc import fixed_mmap_threshold
 from .resources import shipped_preset
+from .sections import DatasetSection
 
 logger = logging.getLogger("monomvsnet.demo")
 
 SCENE_SIZE = (320, 256)  # W, H: multiples of 64, a few seconds per training step on 2 cores
 SCENE_VIEWS = 16
 GT_SCAN = 1  # the renderer writes the DTU-evaluation files as scan 1
-# The DTU dynamic fusion (configs/fusion_dtu.yaml) for both clouds, network and baseline.
-FUSION_OVERRIDES: tuple[str, ...] = ()
 LR = 2e-3  # a single small scene: a higher rate than DTU's 1e-3 overfits it within the time budget
 
 
 def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
     """Train on the scene's generic layout (train mode, DTU-style colour jitter); return the last checkpoint.
 
-    No validation pass (it would cost as much as the training on this scene): the last step is used.
+    The run is the shipped ``synthetic`` preset with the scene as its data. No validation pass (it would
+    cost as much as the training on this scene): the last step is used.
     """
-    from .trainer import list_checkpoints
-    from .trainer import main as train_main
+    from .run_config import check_run_config, load_run_config
+    from .trainer import list_checkpoints, train
 
-    fields = f"{{root: '{scene}', num_views: 3, mode: train, augment: dtu}}"
-    train_main(
-        [
-            "--config", str(shipped_preset("synthetic")),
-            "data.train.name=generic", f"data.train.fields={fields}", "data.val=null", "data.num_workers=0",
-            f"train.max_steps={steps}", "train.epochs=1000", "train.milestones=[1000]", f"train.lr={LR}",
-            f"train.seed={seed}", f"log.run_dir='{run_dir}'", "log.overwrite=true",
-        ]
-    )  # fmt: skip
+    cfg = load_run_config(shipped_preset("synthetic"))
+    data = DatasetSection("generic", {"root": str(scene), "num_views": 3, "mode": "train", "augment": "dtu"})
+    cfg = replace(
+        cfg,
+        data=replace(cfg.data, train=data, val=None, num_workers=0),
+        train=replace(cfg.train, max_steps=steps, epochs=1000, milestones=(1000,), lr=LR, seed=seed),
+        log=replace(cfg.log, run_dir=str(run_dir), overwrite=True),
+    )
+    check_run_config(cfg)
+    train(cfg)
     return list_checkpoints(run_dir)[-1]
 
 
@@ -145,25 +148,23 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
 
     logger.info("[3/5] inferring depth for all %d views", SCENE_VIEWS)
     t = time.perf_counter()
-    cfg, explicit = load_inference_config(
-        shipped_preset("generic_test"),
-        [
-            f"dataset.root='{scene}'",
-            f"checkpoint='{checkpoint}'",
-            f"output_dir='{out / 'depth'}'",
-            "dataset.num_views=5",
-            "overwrite=true",  # the demo's own folder: a rerun replaces it
-        ],
+    cfg, explicit = load_inference_config(shipped_preset("generic_test"), check=False)
+    cfg = replace(
+        cfg,
+        dataset=cfg.dataset.replace(root=str(scene), num_views=5),
+        weights=replace(cfg.weights, checkpoint=str(checkpoint)),
+        output_dir=str(out / "depth"),
+        overwrite=True,  # the demo's own folder: a rerun replaces it
     )
     run_inference(cfg, explicit)
     timings["inference"] = time.perf_counter() - t
 
     logger.info("[4/5] fusing the depth maps")
     t = time.perf_counter()
-    fusion_cfg = load_fusion_config(
-        shipped_preset("fusion_dtu"),
-        [f"output='{out}'", "ply_name=points.ply", *FUSION_OVERRIDES],
-        input_dir=str(out / "depth"),
+    fusion_cfg = replace(
+        load_fusion_config(shipped_preset("fusion_dtu"), input_dir=str(out / "depth")),
+        output=str(out),
+        ply_name="points.ply",
     )
     fused = fuse_scan(fusion_cfg, scene.name)
     timings["fusion"] = time.perf_counter() - t
@@ -171,11 +172,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
     logger.info("[5/5] DTU-protocol evaluation against the rendered ground truth")
     t = time.perf_counter()
     write_plane_baseline(scene, out / "depth" / scene.name, out / "baseline" / scene.name)
-    baseline_cfg = load_fusion_config(
-        shipped_preset("fusion_dtu"),
-        [f"output='{out}'", "ply_name=baseline_median_plane.ply", *FUSION_OVERRIDES],
-        input_dir=str(out / "baseline"),
-    )
+    baseline_cfg = replace(fusion_cfg, input=str(out / "baseline"), ply_name="baseline_median_plane.ply")
     baseline_ply = fuse_scan(baseline_cfg, scene.name).ply
     results = {
         name: score_cloud(name, ply, gt_dir, seed)
@@ -246,10 +243,16 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str]) -> None:
+    defaults = inspect.signature(run_demo).parameters
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--steps", type=int, default=200, help="training steps (about 2 s each on 2 cores)")
+    parser.add_argument("--seed", type=int, default=defaults["seed"].default)
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=defaults["steps"].default,
+        help="training steps (about 2 s each on 2 cores)",
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     print(summary(run_demo(args.out.resolve(), args.seed, args.steps)))  # noqa: T201

@@ -63,6 +63,7 @@ Known, intended deviations from the reference (NumPy + cv2.remap):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import os
@@ -80,7 +81,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from .atomic import remove_stale_temporaries
-from .config_io import ConfigError, check_required, load_config, merge
+from .config_io import ConfigError, check_required, load_config, merge, parse_overrides
 from .data.io import check_depth_values, imwrite_atomic, read_cam_file, read_image, read_pair_file, read_pfm
 from .errors import UserError, run_cli
 from .eval.pointcloud import write_ply
@@ -261,8 +262,11 @@ def load_fusion_config(
     ``path`` is a YAML file or a shipped preset (``fusion_dtu``, ``configs/fusion_dtu.yaml``: see
     :func:`monomvsnet.resources.preset_path`).
     """
-    extra = ([f"input={input_dir}"] if input_dir is not None else []) + list(overrides or [])
-    cfg = load_config(FusionConfig, preset_path(path) if path is not None else None, extra)
+    cfg = load_config(FusionConfig, preset_path(path) if path is not None else None)
+    if input_dir is not None:
+        cfg = dataclasses.replace(cfg, input=os.fspath(input_dir))
+    if overrides:
+        cfg = merge(cfg, parse_overrides(list(overrides)))
     check_required(cfg)
     for scan in cfg.scenes:
         rule_for_scan(cfg, scan)

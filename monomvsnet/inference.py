@@ -1,7 +1,7 @@
 """Depth inference over a test set: the library behind ``test.py`` and ``monomvsnet-test``.
 
     python test.py --config configs/dtu_test.yaml dataset.root=/path/to/dtu_test \\
-        checkpoint=/path/to/dtu_best.ckpt output_dir=outputs/dtu
+        weights.checkpoint=/path/to/dtu_best.ckpt output_dir=outputs/dtu
     monomvsnet-test --config dtu_test dataset.root=/path/to/dtu_test ...   # installed package
 
 Output layout under ``output_dir`` (what depth-map fusion reads; fusion needs nothing else)::
@@ -35,7 +35,7 @@ CUDA, gloo on CPU) and writes its own files into the same staging folder (its na
 ``output_dir``, so every rank knows it); rank 0 prepares it before and moves it into place after a
 barrier, so the output equals a single-process run. Floating-point
 results depend, at the last bit, on the CPU thread count and on the batch composition (the kernels
-split their reductions differently); give ``num_threads`` to compare runs bit for bit.
+split their reductions differently); give ``compute.threads`` to compare runs bit for bit.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -68,19 +68,19 @@ from .atomic import (
     replace_dir,
     staging_dir_for,
 )
-from .checkpoint import read_checkpoint
+from .checkpoint import build_model
 from .config import ModelConfig
-from .config_io import MISSING, ConfigError, check_required, load_config, merge, parse_overrides, read_yaml
+from .config_io import MISSING, ConfigError, check_required, load_config, parse_overrides, read_yaml
 from .config_io import save_yaml as save_config_yaml
-from .data.common import MVSDataset
+from .data.common import MVSDataConfig, MVSDataset
 from .data.io import CAM_NUM_DEPTH, imwrite_atomic, write_cam_file, write_image, write_pfm
-from .data.registry import DATASETS, build_dataset
+from .data.registry import DATASETS
 from .distributed import DistInfo, init_distributed
 from .errors import run_cli
 from .malloc import fixed_mmap_threshold
 from .models.monomvsnet import MonoMVSNet
-from .models.weights import check_and_load_state_dict
 from .resources import preset_path
+from .sections import ComputeSection, DatasetSection, WeightsSection, dataset_config, loader_error
 from .visualize import colorize
 
 logger = logging.getLogger(__name__)
@@ -94,42 +94,21 @@ PAIR_FILES = {
     "blendedmvs": lambda ds, scan: ds.root / scan / "cams" / "pair.txt",
     "generic": lambda ds, scan: ds.folders[scan] / "pair.txt",
 }
-# Model fields that change the state dict; named in the error for a checkpoint that does not fit.
-ARCHITECTURE_FIELDS = (
-    "group_channels",
-    "mono_encoder",
-    "use_mono_feature",
-    "use_attention",
-    "use_cvpe",
-    "mono_sampling",
-    "edge_guide",
-    "return_mono_depth",
-)
+# Old key -> new key (still read, with a warning): the sections shared with training.
+RENAMED = {
+    "checkpoint": "weights.checkpoint",
+    "random_weights": "weights.random",
+    "mono_weights": "weights.mono",
+    "edge_weights": "weights.edge",
+    "device": "compute.device",
+    "autocast": "compute.autocast",
+    "num_threads": "compute.threads",
+    "dataset.options.*": "dataset.*",
+}
 
 
-@dataclass
-class InferenceDataConfig:
-    """The test set: a loader of :data:`monomvsnet.data.registry.DATASETS` and its fields.
-
-    Attributes:
-        name: "dtu_test", "tanks", "blendedmvs" (its validation mode) or "generic".
-        root: dataset folder (see the loader's docstring for the layout).
-        scans: scan names or a list file (a relative path is tried from the working directory, then as
-            a split list shipped in the package, ``datasets/dtu/test.txt``: see
-            :func:`monomvsnet.resources.split_list`); None for a generic ``root`` that is itself the scene.
-        num_views: reference + sources.
-        max_h, max_w, split: loader fields, passed only when set (None = the loader's default).
-        options: any other field of the loader's config, e.g. ``{pad_sources: true}``.
-    """
-
-    name: str = MISSING
-    root: str = MISSING
-    scans: list[str] | str | None = None
-    num_views: int = 5
-    max_h: int | None = None
-    max_w: int | None = None
-    split: str | None = None
-    options: dict = field(default_factory=dict)
+def _default_dataset() -> DatasetSection:
+    return DatasetSection(MISSING, {"root": MISSING})
 
 
 @dataclass
@@ -137,11 +116,18 @@ class InferenceConfig:
     """A test run (``test.py``); YAML presets in ``configs/`` override these defaults.
 
     Attributes:
+        dataset: the test set: ``name`` ("dtu_test", "tanks", "blendedmvs" in its validation mode, or
+            "generic") and that loader's fields beside it (``root``, ``scans``, ``num_views``, ``max_h``,
+            ...; unset ones take the loader's default, ``mode`` its deterministic one: "test", or "val"
+            where it has none). A relative ``scans`` list file is tried from the working directory, then
+            as a split list shipped in the package (:func:`monomvsnet.resources.split_list`).
         output_dir: where the layout of the module docstring is written.
-        checkpoint: our checkpoint or the authors' ``dtu_best.ckpt``/``bld_best.ckpt``.
-        random_weights: run untrained weights (tests, demos); exclusive with ``checkpoint``.
-        mono_weights, edge_weights: ``depth_anything_v2_vits.pth`` / ``TEED_model.pth``; needed when the
-            checkpoint lacks those parts (or with random weights), and override the checkpoint's.
+        weights: ``checkpoint`` (ours or the authors' ``dtu_best.ckpt``/``bld_best.ckpt``), or ``random``
+            for untrained weights (tests, demos); ``mono`` / ``edge`` load ``depth_anything_v2_vits.pth``
+            / ``TEED_model.pth``, needed when the checkpoint lacks those parts, and override the
+            checkpoint's (:class:`~monomvsnet.sections.WeightsSection`).
+        compute: ``device``, ``autocast`` (CUDA only; outputs are written as float32) and CPU ``threads``
+            (:class:`~monomvsnet.sections.ComputeSection`).
         seed: seed of the random weights (every rank builds the same ones).
         model: network fields. With a checkpoint that stores its config (ours), the fields set in the
             YAML or on the command line override the stored ones and the rest come from the checkpoint;
@@ -150,29 +136,23 @@ class InferenceConfig:
         confidence_final_scenes: scans that use "final" whatever ``confidence`` says.
         batch_size: reference views per forward pass.
         num_workers: DataLoader worker processes.
-        device: "auto" (CUDA when available), "cpu" or "cuda".
-        autocast: "none", "bf16" or "fp16" (CUDA only; outputs are written as float32).
-        num_threads: torch CPU threads (0 = torch's default).
         write_png: also write the colour-mapped PNGs.
         overwrite: replace the earlier run in a non-empty ``output_dir`` (as a whole, once this run has
             succeeded); without it such a folder is an error.
     """
 
-    dataset: InferenceDataConfig = field(default_factory=InferenceDataConfig)
+    RENAMED: ClassVar[dict[str, str]] = RENAMED
+
+    dataset: DatasetSection = field(default_factory=_default_dataset)
     output_dir: str = MISSING
-    checkpoint: str | None = None
-    random_weights: bool = False
-    mono_weights: str | None = None
-    edge_weights: str | None = None
+    weights: WeightsSection = field(default_factory=WeightsSection)
+    compute: ComputeSection = field(default_factory=ComputeSection)
     seed: int = 0
     model: ModelConfig = field(default_factory=ModelConfig)
     confidence: str = "final"
     confidence_final_scenes: list[str] = field(default_factory=list)
     batch_size: int = 1
     num_workers: int = 2
-    device: str = "auto"
-    autocast: str = "none"
-    num_threads: int = 0
     write_png: bool = True
     overwrite: bool = False
 
@@ -180,31 +160,37 @@ class InferenceConfig:
         """Raise ConfigError for a missing required field or an impossible value."""
         check_required(self)
         if self.confidence not in CONFIDENCE_MODES:
-            raise ConfigError(f"confidence={self.confidence!r}; expected one of {CONFIDENCE_MODES}")
-        if self.autocast not in AUTOCAST_DTYPES:
-            raise ConfigError(f"autocast={self.autocast!r}; expected one of {tuple(AUTOCAST_DTYPES)}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ConfigError(f"device={self.device!r}; expected auto, cpu or cuda")
-        if self.batch_size < 1 or self.num_workers < 0 or self.num_threads < 0:
-            raise ConfigError("batch_size must be >= 1, num_workers and num_threads >= 0")
-        if self.dataset.name not in PAIR_FILES:
-            raise ConfigError(f"dataset.name={self.dataset.name!r}; test sets: {sorted(PAIR_FILES)}")
-        if self.checkpoint is not None and self.random_weights:
-            raise ConfigError("checkpoint and random_weights=true exclude each other")
-        if self.checkpoint is None and not self.random_weights:
             raise ConfigError(
-                "no weights: set checkpoint=/path/to/model.ckpt (ours, or the authors' dtu_best.ckpt / "
-                "bld_best.ckpt), or random_weights=true for an untrained smoke run"
+                f"confidence={self.confidence!r}; expected one of {CONFIDENCE_MODES}", "confidence"
+            )
+        self.compute.validate("compute")
+        if self.batch_size < 1 or self.num_workers < 0:
+            raise ConfigError("batch_size must be >= 1, num_workers >= 0")
+        if self.dataset.name not in PAIR_FILES:
+            raise ConfigError(
+                f"dataset.name={self.dataset.name!r}; test sets: {sorted(PAIR_FILES)}", "dataset.name"
+            )
+        test_dataset_config(self.dataset)
+        if self.weights.checkpoint is not None and self.weights.random:
+            raise ConfigError(
+                "weights.checkpoint and weights.random=true exclude each other", "weights.random"
+            )
+        if self.weights.checkpoint is None and not self.weights.random:
+            raise ConfigError(
+                "no weights: set weights.checkpoint=/path/to/model.ckpt (ours, or the authors' "
+                "dtu_best.ckpt / bld_best.ckpt), or weights.random=true for an untrained smoke run",
+                "weights.checkpoint",
             )
 
 
 def load_inference_config(
-    path: str | Path | None, overrides: list[str] | None = None
+    path: str | Path | None, overrides: list[str] | None = None, check: bool = True
 ) -> tuple[InferenceConfig, set[str]]:
     """The run config (defaults < YAML < overrides) and the model fields that the YAML or the overrides set.
 
     ``path`` is a YAML file or a shipped preset (``dtu_test``, ``configs/dtu_test.yaml``: see
-    :func:`monomvsnet.resources.preset_path`).
+    :func:`monomvsnet.resources.preset_path`). With ``check=False`` the config is returned unchecked,
+    for a caller that completes it (``dataclasses.replace``); :func:`run_inference` checks it.
 
     Raises:
         ConfigError: unknown keys, wrong types, or the problems :meth:`InferenceConfig.validate` finds.
@@ -213,118 +199,52 @@ def load_inference_config(
     cfg = load_config(InferenceConfig, path, overrides)
     explicit = set(read_yaml(path).get("model") or {}) if path is not None else set()
     explicit |= set(parse_overrides(list(overrides or [])).get("model") or {})
-    cfg.validate()
+    if check:
+        cfg.validate()
+    elif cfg.dataset.name in DATASETS:  # the loader fields, as soon as the loader is known
+        dataset_config(cfg.dataset, "dataset", required=False)
     return cfg, explicit
 
 
 # ------------------------------------------------------------------------------------------ model
 
 
-def build_model(cfg: InferenceConfig, explicit_model_keys: set[str] | None = None) -> MonoMVSNet:
-    """The network in eval mode, on the CPU, with the weights the config names.
-
-    Args:
-        cfg: the run config.
-        explicit_model_keys: model fields to take from ``cfg.model`` over a checkpoint's stored config;
-            None: the fields where ``cfg.model`` differs from the defaults.
-
-    Raises:
-        ConfigError: a checkpoint that does not fit the model (listing the mismatching keys, with the
-            model fields to set), or a checkpoint without backbone weights and no file for them.
-    """
-    model_cfg, state = cfg.model, None
-    if cfg.checkpoint is not None:
-        state, stored = read_checkpoint(cfg.checkpoint)
-        if stored is not None:
-            if explicit_model_keys is None:
-                defaults = ModelConfig()
-                explicit_model_keys = {
-                    f.name
-                    for f in dataclasses.fields(ModelConfig)
-                    if getattr(cfg.model, f.name) != getattr(defaults, f.name)
-                }
-            model_cfg = merge(stored, {k: getattr(cfg.model, k) for k in explicit_model_keys})
-        else:
-            logger.warning(
-                "%s carries no model config (authors' format): using the config's model section. The "
-                "released checkpoints were most likely trained with model.cvpe_camera=legacy.",
-                cfg.checkpoint,
-            )
-    if state is not None:
-        _check_backbones(state, model_cfg, cfg)
-    torch.manual_seed(cfg.seed)
-    model = MonoMVSNet(model_cfg)
-    if state is None:
-        logger.warning(
-            "\n%s\n  RANDOM WEIGHTS (random_weights=true): the network is UNTRAINED, its depth maps are "
-            "meaningless.\n  Use checkpoint=/path/to/model.ckpt for real results.\n%s",
-            "!" * 100,
-            "!" * 100,
-        )
-    else:
-        _load_checkpoint_state(model, state, cfg)
-    if cfg.mono_weights is not None:
-        model.load_mono_weights(cfg.mono_weights)
-    if cfg.edge_weights is not None:
-        model.load_edge_weights(cfg.edge_weights)
-    return model.eval()
-
-
-BACKBONES = (  # (attribute, run-config field, official file name)
-    ("mono", "mono_weights", "depth_anything_v2_vits.pth"),
-    ("edge", "edge_weights", "TEED_model.pth"),
-)
-
-
-def _check_backbones(state: dict[str, torch.Tensor], model_cfg: ModelConfig, cfg: InferenceConfig) -> None:
-    """Fail before building the model if a frozen backbone is in neither the checkpoint nor a file."""
-    needed = {"mono": model_cfg.needs_mono, "edge": model_cfg.needs_edge}
-    for attr, option, file in BACKBONES:
-        has = any(k.startswith(attr + ".") for k in state)
-        if needed[attr] and not has and getattr(cfg, option) is None:
-            raise ConfigError(f"{cfg.checkpoint} holds no '{attr}.*' weights: set {option}=/path/to/{file}")
-
-
-def _load_checkpoint_state(model: MonoMVSNet, state: dict[str, torch.Tensor], cfg: InferenceConfig) -> None:
-    """Load a checkpoint; a frozen backbone it lacks keeps its place-holder until its file is loaded."""
-    for attr, _, _ in BACKBONES:
-        part = getattr(model, attr)
-        if part is not None and not any(k.startswith(attr + ".") for k in state):
-            state = {**state, **{f"{attr}.{k}": v for k, v in part.state_dict().items()}}
-    try:
-        check_and_load_state_dict(model, state, str(cfg.checkpoint))
-    except ValueError as exc:
-        current = ", ".join(f"{k}={getattr(model.config, k)}" for k in ARCHITECTURE_FIELDS)
-        raise ConfigError(
-            f"{exc}\nThe checkpoint was trained with another model configuration than the one built "
-            f"({current}). Set the model.* fields it was trained with (e.g. model.group_channels=[8,8,4,4]) "
-            "in the YAML or on the command line; our checkpoints store theirs, the authors' use the "
-            "released defaults."
-        ) from None
+def model_keys(cfg: InferenceConfig, explicit_model_keys: set[str] | None = None) -> set[str]:
+    """The model fields to take from ``cfg.model`` over a checkpoint's stored config: ``explicit_model_keys``
+    (what the YAML or the overrides set, :func:`load_inference_config`), or, if None, the fields where
+    ``cfg.model`` differs from the defaults."""
+    if explicit_model_keys is not None:
+        return set(explicit_model_keys)
+    defaults = ModelConfig()
+    return {
+        f.name
+        for f in dataclasses.fields(ModelConfig)
+        if getattr(cfg.model, f.name) != getattr(defaults, f.name)
+    }
 
 
 # ------------------------------------------------------------------------------------------ data
 
 
-def build_test_dataset(cfg: InferenceDataConfig) -> MVSDataset:
-    """The loader of ``cfg.name`` in its deterministic mode ("test", or "val" where it has none)."""
-    fields: dict[str, Any] = {
-        "root": cfg.root,
-        "scans": cfg.scans,  # a list file: the loader's read_scan_list finds it (resources.split_list)
-        "num_views": cfg.num_views,
-    }
-    for name in ("max_h", "max_w", "split"):
-        if getattr(cfg, name) is not None:
-            fields[name] = getattr(cfg, name)
-    fields.update(cfg.options)
-    modes = DATASETS[cfg.name].config_class.MODES
-    fields.setdefault("mode", "test" if "test" in modes else "val")
+def test_dataset_config(section: DatasetSection) -> tuple[str, MVSDataConfig]:
+    """The loader name and typed config of a test set, ``mode`` defaulting to the loader's deterministic
+    one ("test", or "val" where it has none).
+
+    Raises:
+        ConfigError: an unknown, wrongly typed or missing field, naming its key (``dataset.scnas``).
+    """
+    modes = DATASETS[section.name].config_class.MODES if section.name in DATASETS else ()
+    defaults = {"mode": "test" if "test" in modes else "val"}
+    return dataset_config(section, "dataset", defaults=defaults)
+
+
+def build_test_dataset(section: DatasetSection) -> MVSDataset:
+    """The loader of ``section`` (:func:`test_dataset_config`); its complaint names the config key."""
+    name, ds_cfg = test_dataset_config(section)
     try:
-        return build_dataset(cfg.name, **fields)
-    except ValueError as exc:
-        if str(exc).startswith("unknown "):  # a field the loader does not have
-            raise ConfigError(f"dataset.options ({cfg.name}): {exc}") from None
-        raise
+        return DATASETS[name](ds_cfg)
+    except ConfigError as exc:
+        raise loader_error(exc, "dataset", name) from None
 
 
 def scan_order(dataset: MVSDataset) -> list[str]:
@@ -479,17 +399,15 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
     cfg.validate()
     out_root = Path(cfg.output_dir)
     check_earlier_run(out_root, cfg.overwrite)  # every rank, before any of them writes
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("device=cuda but CUDA is not available")
     rank = int(os.environ.get("RANK", "0"))
     staging = check_output_dir(out_root) if rank == 0 else staging_dir_for(output_target(out_root))
-    ranks = init_distributed(cfg.device)
+    ranks = init_distributed(cfg.compute.device)
     if ranks.world_size > 1:
         dist.barrier()  # the staging folder is ready
     device = ranks.device
     threads = torch.get_num_threads()
-    if cfg.num_threads:
-        torch.set_num_threads(cfg.num_threads)
+    if cfg.compute.threads:
+        torch.set_num_threads(cfg.compute.threads)
     try:
         return _run(cfg, explicit_model_keys, staging, ranks, device, output_target(out_root))
     except BaseException:
@@ -509,15 +427,17 @@ def _run(
     final_dir: Path,
 ) -> dict:
     """Write every view into ``out_root`` (the staging folder), then move it to ``final_dir``."""
-    dtype = AUTOCAST_DTYPES[cfg.autocast]
+    dtype = AUTOCAST_DTYPES[cfg.compute.autocast]
     if dtype is not None and device.type != "cuda":
-        logger.warning("autocast=%s is for CUDA; running float32 on the CPU", cfg.autocast)
+        logger.warning("compute.autocast=%s is for CUDA; running float32 on the CPU", cfg.compute.autocast)
         dtype = None
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
 
     dataset = build_test_dataset(cfg.dataset)
-    model = build_model(cfg, explicit_model_keys).to(device)
+    keys = model_keys(cfg, explicit_model_keys)
+    model = build_model(cfg.model, cfg.weights, seed=cfg.seed, model_keys=keys, need_checkpoint=True)
+    model = model.eval().to(device)
     scans = scan_order(dataset)
     if ranks.rank == 0:
         for scan in scans:
@@ -641,8 +561,8 @@ def timing_summary(
         "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
         "world_size": world,
         "batch_size": cfg.batch_size,
-        "autocast": cfg.autocast if device.type == "cuda" else "none",
-        "weights": "random" if cfg.random_weights else str(cfg.checkpoint),
+        "autocast": cfg.compute.autocast if device.type == "cuda" else "none",
+        "weights": "random" if cfg.weights.random else str(cfg.weights.checkpoint),
         "views": views,
         "seconds_per_view": sum(b[3] for b in later) / max(sum(b[2] for b in later), 1),
         "seconds_per_view_all": sum(b[3] for b in batches) / max(views, 1),

@@ -38,7 +38,7 @@ in OUT_DIR are left alone. Every file is written atomically (:mod:`monomvsnet.at
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import logging
 import os
 import sys
@@ -55,6 +55,7 @@ from .data.io import MVSFormatError, imread_checked
 from .errors import UserError, run_cli
 from .malloc import fixed_mmap_threshold
 from .resources import preset_path, shipped_preset
+from .sections import WeightsSection
 
 logger = logging.getLogger(__name__)
 
@@ -95,8 +96,8 @@ class ReconstructConfig:
         until: last output to produce: "sfm", "scene", "depth" or "ply".
         overwrite: replace this command's earlier outputs in OUT_DIR (else they are an error).
         convert: conversion parameters.
-        checkpoint, mono_weights, edge_weights: MonoMVSNet checkpoint and backbone weights (as test.py).
-        random_weights: run the untrained network instead of a checkpoint (smoke tests only).
+        weights: MonoMVSNet checkpoint and backbone weights, or ``random`` for the untrained network
+            (smoke tests only): the inference run's ``weights`` section (as test.py's).
         inference_config: YAML file or shipped preset name of the inference run; None: the shipped
             ``generic_test`` preset (``configs/generic_test.yaml``; the defaults of InferenceConfig where
             it is not there).
@@ -114,10 +115,7 @@ class ReconstructConfig:
     until: str = "ply"
     overwrite: bool = False
     convert: ConvertConfig = field(default_factory=ConvertConfig)
-    checkpoint: str | None = None
-    mono_weights: str | None = None
-    edge_weights: str | None = None
-    random_weights: bool = False
+    weights: WeightsSection = field(default_factory=WeightsSection)
     inference_config: str | None = None
     inference_overrides: list[str] = field(default_factory=list)
     fusion_config: str | None = None
@@ -322,11 +320,6 @@ def _prepare_out_dir(out_dir: Path, overwrite: bool) -> Path | None:
     return previous
 
 
-def _yaml_string(value: str | os.PathLike) -> str:
-    # A JSON string is a YAML double-quoted scalar: paths with spaces, colons or '#' stay one string.
-    return json.dumps(os.fspath(value))
-
-
 def _preset(given: str | None, name: str, flag: str) -> str:
     """The YAML preset to use: ``given`` (a file or a shipped preset's name), else the shipped ``NAME``."""
     try:
@@ -336,26 +329,27 @@ def _preset(given: str | None, name: str, flag: str) -> str:
 
 
 def inference_config(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig):
-    """Step 7's inference config and its explicit model keys (every override checked, nothing run)."""
+    """Step 7's inference config and its explicit model keys (every override checked, nothing run).
+
+    The preset and the ``--infer`` overrides, then the scene, the output folder and the weights given to
+    this command (a weight the command does not give keeps the preset's or override's).
+    """
     from .inference import load_inference_config
 
     preset = _preset(cfg.inference_config, "generic_test.yaml", "--inference-config")
-    weights = [f"random_weights={'true' if cfg.random_weights else 'false'}"]
-    for key in ("checkpoint", "mono_weights", "edge_weights"):
-        if getattr(cfg, key):
-            weights.append(f"{key}={_yaml_string(getattr(cfg, key))}")
-    overrides = [
-        *cfg.inference_overrides,
-        *weights,
-        "dataset.name=generic",
-        f"dataset.root={_yaml_string(scene_dir)}",
-        "dataset.scans=null",
-        f"output_dir={_yaml_string(depth_dir)}",
-    ]
     try:
-        return load_inference_config(preset, overrides)
+        icfg, explicit = load_inference_config(preset, cfg.inference_overrides, check=False)
+        given = {k: v for k, v in dataclasses.asdict(cfg.weights).items() if v and k != "random"}
+        icfg = dataclasses.replace(
+            icfg,
+            weights=dataclasses.replace(icfg.weights, random=cfg.weights.random, **given),
+            dataset=icfg.dataset.replace(name="generic", root=str(scene_dir), scans=None),
+            output_dir=str(depth_dir),
+        )
+        icfg.validate()
     except ConfigError as exc:
-        raise ConfigError(f"--infer / --inference-config: {exc}") from exc
+        raise ConfigError(f"--infer / --inference-config: {exc}", exc.key) from exc
+    return icfg, explicit
 
 
 def fusion_config(depth_dir: Path, out_dir: Path, cfg: ReconstructConfig):
@@ -363,11 +357,11 @@ def fusion_config(depth_dir: Path, out_dir: Path, cfg: ReconstructConfig):
     from .fusion import load_fusion_config
 
     preset = _preset(cfg.fusion_config, "fusion_tnt.yaml", "--fusion-config")
-    overrides = [*cfg.fusion_overrides, f"output={_yaml_string(out_dir)}", "ply_name=points.ply"]
     try:
-        return load_fusion_config(preset, overrides, input_dir=_yaml_string(depth_dir))
+        fcfg = load_fusion_config(preset, cfg.fusion_overrides, input_dir=str(depth_dir))
     except ConfigError as exc:
-        raise ConfigError(f"--fuse / --fusion-config: {exc}") from exc
+        raise ConfigError(f"--fuse / --fusion-config: {exc}", exc.key) from exc
+    return dataclasses.replace(fcfg, output=str(out_dir), ply_name="points.ply")
 
 
 def run_depth(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig) -> dict:
@@ -405,13 +399,17 @@ def reconstruct(image_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: R
         ReconstructError, ColmapError: with what went wrong and what to try.
     """
     image_dir, out_dir = Path(image_dir), Path(out_dir)
-    if cfg.until in ("depth", "ply") and not (cfg.checkpoint or cfg.random_weights):
+    w = cfg.weights
+    if cfg.until in ("depth", "ply") and not (w.checkpoint or w.random):
         raise ReconstructError(
             "MonoMVSNet needs weights: pass --checkpoint (or stop earlier with --until sfm or --until scene)"
         )
     # Every weight file, --infer / --fuse override and preset is checked before SfM, which takes minutes.
-    for flag, path in (("--checkpoint", cfg.checkpoint), ("--mono-weights", cfg.mono_weights),
-                       ("--edge-weights", cfg.edge_weights)):  # fmt: skip
+    for flag, path in (
+        ("--checkpoint", w.checkpoint),
+        ("--mono-weights", w.mono),
+        ("--edge-weights", w.edge),
+    ):
         if path and cfg.until in ("depth", "ply") and not Path(path).is_file():
             raise ReconstructError(f"{flag} {path}: file not found")
     if cfg.until in ("depth", "ply"):
@@ -497,8 +495,10 @@ def _main(argv: list[str]) -> int:
     )
     parser.add_argument("--fusion-config", help="fusion YAML or preset name (default fusion_tnt)")
     parser.add_argument("--fuse", action="append", default=[], metavar="KEY=VALUE", help="fusion override")
-    parser.add_argument("--until", choices=STOPS, default="ply", help="last output to produce")
-    parser.add_argument("--matcher", choices=MATCHERS, default="exhaustive")
+    parser.add_argument(
+        "--until", choices=STOPS, default=ReconstructConfig.until, help="last output to produce"
+    )
+    parser.add_argument("--matcher", choices=MATCHERS, default=ReconstructConfig.matcher)
     parser.add_argument("--camera-model", default=ReconstructConfig.camera_model, help="COLMAP camera model")
     parser.add_argument("--single-camera", action="store_true", help="all photos from one camera and zoom")
     parser.add_argument(
@@ -507,7 +507,7 @@ def _main(argv: list[str]) -> int:
         default=ReconstructConfig.max_image_size,
         help="longest side of the MVS images (0: keep the full size)",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=ReconstructConfig.seed)
     parser.add_argument("--overwrite", action="store_true", help="replace earlier outputs in OUT")
     parser.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
     args = parser.parse_args(argv)
@@ -520,10 +520,7 @@ def _main(argv: list[str]) -> int:
         seed=args.seed,
         until=args.until,
         overwrite=args.overwrite,
-        checkpoint=args.checkpoint,
-        mono_weights=args.mono_weights,
-        edge_weights=args.edge_weights,
-        random_weights=args.random_weights,
+        weights=WeightsSection(args.checkpoint, args.mono_weights, args.edge_weights, args.random_weights),
         inference_config=args.inference_config,
         inference_overrides=args.infer,
         fusion_config=args.fusion_config,

@@ -3,39 +3,40 @@
     cfg = load_run_config("configs/dtu.yaml", ["train.lr=5e-4", "model.use_cvpe=false"])
     check_run_config(cfg)               # required keys, choices, files and folders, by dotted key
 
-A run is ``RunConfig{model, loss, data, train, log}``: ``model``/``loss`` are the network's and the
-objective's own dataclasses (:mod:`monomvsnet.config`), the other three live here. YAML files in
-``configs/`` hold overrides of these defaults only; :mod:`monomvsnet.config_io` does the merging and
-rejects unknown keys and wrong types, naming the dotted key.
+A run is ``RunConfig{model, loss, data, weights, compute, train, log}``: ``model``/``loss`` are the
+network's and the objective's own dataclasses (:mod:`monomvsnet.config`), ``data.train``/``data.val``,
+``weights`` and ``compute`` the sections that inference shares (:mod:`monomvsnet.sections`), the rest
+lives here. YAML files in ``configs/`` hold overrides of these defaults only; :mod:`monomvsnet.config_io`
+does the merging and rejects unknown keys and wrong types, naming the dotted key. The keys renamed when
+the sections were shared (:data:`RENAMED`) are still read, with a warning naming the new key.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from .config import LossConfig, ModelConfig
-from .config_io import MISSING, ConfigError, check_required, load_config, merge
+from .config_io import MISSING, ConfigError, load_config, missing_keys
 from .data.common import MVSDataConfig
-from .data.registry import DATASETS
 from .resources import preset_path, split_list
+from .sections import ComputeSection, DatasetSection, WeightsSection
+from .sections import dataset_config as section_config
 
-AMP_MODES = ("none", "bf16", "fp16")
-DEVICES = ("auto", "cpu", "cuda")
 BEST_MODES = ("min", "max")
-
-
-@dataclass
-class DatasetSection:
-    """One dataset: a :data:`monomvsnet.data.registry.DATASETS` name and that loader's config fields."""
-
-    name: str = ""  # required for data.train; data.val defaults to the train name
-    # Fields of the loader's config dataclass (root, scans, num_views, mode, ...), type-checked
-    # against it by :func:`dataset_config`.
-    fields: dict[str, Any] = field(default_factory=dict)
+# Old key -> new key (still read, with a warning): the sections shared with inference.
+RENAMED = {
+    "data.train.fields.*": "data.train.*",
+    "data.val.fields.*": "data.val.*",
+    "train.amp": "compute.autocast",
+    "train.device": "compute.device",
+    "train.init_from": "weights.checkpoint",
+    "train.mono_weights": "weights.mono",
+    "train.edge_weights": "weights.edge",
+    "train.random_backbones": "weights.random",
+}
 
 
 @dataclass
@@ -43,7 +44,7 @@ class DataConfig:
     """Training and (optional) validation data.
 
     ``val`` inherits everything from ``train``: its ``name`` defaults to the train name and its
-    ``fields`` override the train fields, so a dataset root is written once.
+    loader fields override the train fields, so a dataset root is written once.
     """
 
     train: DatasetSection = field(default_factory=DatasetSection)
@@ -53,10 +54,9 @@ class DataConfig:
 
 @dataclass
 class TrainConfig:
-    """Optimisation, schedule, precision and weights (defaults: the authors' DTU run, ``train_dtu.py``)."""
+    """Optimisation and schedule (defaults: the authors' DTU run, ``train_dtu.py``)."""
 
     seed: int = 0  # model init (same on every rank); data order, loss sampling (derived per rank)
-    device: str = "auto"  # "auto" = CUDA when available, else CPU
     epochs: int = 15
     max_steps: int | None = None  # stop early after this many optimiser steps (the schedule is unchanged)
     batch_size: int = 4  # per process; the global batch is batch_size x world size
@@ -71,18 +71,8 @@ class TrainConfig:
     warmup_iters: int = 500
     warmup_factor: float = 1.0 / 3.0
     grad_clip: float = 0.0  # max global gradient norm; 0 = no clipping (the authors do not clip)
-    # Mixed precision on CUDA: "bf16" (autocast) or "fp16" (autocast + GradScaler). On the CPU a
-    # request is logged as a warning and the run uses float32.
-    amp: str = "none"
     # A step whose loss or gradient is NaN/inf is skipped; this many in a row stop the run.
     max_nonfinite_steps: int = 5
-    # Start from a whole-model checkpoint (ours or the authors' dtu_best.ckpt); it holds the
-    # backbones too, so the two weight files below are then optional.
-    init_from: str | None = None
-    mono_weights: str | None = None  # depth_anything_v2_vit{s,b,l}.pth
-    edge_weights: str | None = None  # TEED_model.pth
-    # Tests and the CPU demo only: train with random frozen backbones (warned loudly).
-    random_backbones: bool = False
 
 
 @dataclass
@@ -106,9 +96,15 @@ class LogConfig:
 
 @dataclass
 class RunConfig:
+    """A training run; ``weights`` initialise the network, ``compute`` says where and how it runs."""
+
+    RENAMED: ClassVar[dict[str, str]] = RENAMED
+
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     data: DataConfig = field(default_factory=DataConfig)
+    weights: WeightsSection = field(default_factory=WeightsSection)
+    compute: ComputeSection = field(default_factory=ComputeSection)
     train: TrainConfig = field(default_factory=TrainConfig)
     log: LogConfig = field(default_factory=LogConfig)
 
@@ -119,36 +115,24 @@ def load_run_config(path: str | Path | None, overrides: list[str] | None = None)
     ``path`` is a YAML file or a shipped preset (``dtu``, ``configs/dtu.yaml``: see
     :func:`monomvsnet.resources.preset_path`).
     """
-    return load_config(RunConfig, preset_path(path) if path is not None else None, overrides)
+    cfg = load_config(RunConfig, preset_path(path) if path is not None else None, overrides)
+    for split in ("train", "val"):  # loader fields type-checked as soon as the loader is known
+        section = getattr(cfg.data, split)
+        if section is not None and (section.name or cfg.data.train.name) not in ("", MISSING):
+            dataset_config(cfg.data, split, required=False)
+    return cfg
 
 
-def dataset_config(cfg: DataConfig, split: str) -> tuple[str, MVSDataConfig]:
-    """The loader name and its typed config of split ``"train"`` or ``"val"``.
+def dataset_config(cfg: DataConfig, split: str, required: bool = True) -> tuple[str, MVSDataConfig]:
+    """The loader name and its typed config of split ``"train"`` or ``"val"`` (val inherits train's).
 
     Raises:
         ConfigError: unknown dataset name, unknown or wrongly typed field, missing required field,
-            each naming the dotted key (``data.train.fields.num_views``).
+            each naming the dotted key (``data.train.num_views``).
     """
-    section = cfg.train if split == "train" else cfg.val
-    prefix = f"data.{split}"
-    name = section.name
-    fields = dict(section.fields)
-    if split == "val":
-        name = name or cfg.train.name
-        fields = {**cfg.train.fields, **fields}
-    if not name:
-        raise ConfigError(f"{prefix}.name: required (one of {sorted(DATASETS)})")
-    if name not in DATASETS:
-        raise ConfigError(f"{prefix}.name: unknown dataset {name!r}; choose one of {sorted(DATASETS)}")
-    config_class = DATASETS[name].config_class
-    placeholders = {
-        f.name: MISSING
-        for f in dataclasses.fields(config_class)
-        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
-    }
-    ds_cfg = merge(config_class(**placeholders), fields, f"{prefix}.fields")
-    check_required(ds_cfg, f"{prefix}.fields")
-    return name, ds_cfg
+    if split == "train":
+        return section_config(cfg.train, "data.train", required=required)
+    return section_config(cfg.val, "data.val", base=cfg.train, required=required)
 
 
 PREVIOUS_RUN = ".previous-run"  # where log.overwrite=true keeps the earlier run until the first checkpoint
@@ -195,24 +179,11 @@ def _positive(cfg: Any, names: tuple[str, ...], prefix: str, minimum: int = 1) -
 
 def _need_file(path: str | None, key: str, what: str) -> None:
     if path is None or path == MISSING:
-        raise ConfigError(f"{key}: required ({what}); set it, or train.init_from, or train.random_backbones")
+        raise ConfigError(
+            f"{key}: required ({what}); set it, or weights.checkpoint, or weights.random=true", key
+        )
     if not os.path.isfile(path):
-        raise ConfigError(f"{key}: file not found: {path} ({what})")
-
-
-def missing_keys(obj: Any, prefix: str = "") -> list[str]:
-    """Dotted keys still set to ``"???"``, inside dataclasses and free-form dicts (dataset fields)."""
-    if dataclasses.is_dataclass(obj):
-        items = [(f.name, getattr(obj, f.name)) for f in dataclasses.fields(obj)]
-    elif isinstance(obj, dict):
-        items = list(obj.items())
-    else:
-        return []
-    out = []
-    for name, value in items:
-        key = f"{prefix}.{name}" if prefix else name
-        out += [key] if isinstance(value, str) and value == MISSING else missing_keys(value, key)
-    return out
+        raise ConfigError(f"{key}: file not found: {path} ({what})", key)
 
 
 def check_run_config(cfg: RunConfig, resuming: bool = False) -> None:
@@ -229,9 +200,8 @@ def check_run_config(cfg: RunConfig, resuming: bool = False) -> None:
     missing = missing_keys(cfg)
     if missing:
         raise ConfigError(f"required config value(s) not set: {missing} (set them in the YAML or as K=V)")
-    t, log = cfg.train, cfg.log
-    _choice(t.amp, AMP_MODES, "train.amp")
-    _choice(t.device, DEVICES, "train.device")
+    t, log, w = cfg.train, cfg.log, cfg.weights
+    cfg.compute.validate("compute")
     _choice(log.best_mode, BEST_MODES, "log.best_mode")
     _positive(t, ("epochs", "batch_size", "max_nonfinite_steps"), "train")
     _positive(log, ("summary_every", "keep_last"), "log")
@@ -244,39 +214,37 @@ def check_run_config(cfg: RunConfig, resuming: bool = False) -> None:
         raise ConfigError("train: need lr > 0, weight_decay >= 0, grad_clip >= 0, 0 < warmup_factor <= 1")
     if list(t.milestones) != sorted(t.milestones):
         raise ConfigError(f"train.milestones={list(t.milestones)} must be increasing")
-    if t.device == "cuda":
-        import torch
-
-        if not torch.cuda.is_available():
-            raise ConfigError("train.device='cuda' but CUDA is not available (use auto or cpu)")
     check_run_dir(log, resuming)
 
     # Weight files first: a wrong path must fail before any data is touched. A resumed run takes
     # every weight from its own checkpoint.
     if not resuming:
-        if t.init_from is not None and not os.path.isfile(t.init_from):
-            raise ConfigError(f"train.init_from: file not found: {t.init_from}")
-        if not (t.random_backbones or t.init_from):
+        if w.checkpoint is not None and not os.path.isfile(w.checkpoint):
+            raise ConfigError(f"weights.checkpoint: file not found: {w.checkpoint}", "weights.checkpoint")
+        if not (w.random or w.checkpoint):
             if cfg.model.needs_mono:
                 what = f"depth_anything_v2_{cfg.model.mono_encoder}.pth"
-                _need_file(t.mono_weights, "train.mono_weights", what)
+                _need_file(w.mono, "weights.mono", what)
             if cfg.model.needs_edge:
-                _need_file(t.edge_weights, "train.edge_weights", "TEED_model.pth")
-        for key in ("mono_weights", "edge_weights"):
-            path = getattr(t, key)
-            if path is not None and t.random_backbones:
-                raise ConfigError(f"train.{key} is set but train.random_backbones=true; choose one")
+                _need_file(w.edge, "weights.edge", "TEED_model.pth")
+        for key in ("mono", "edge"):
+            path = getattr(w, key)
+            if path is not None and w.random:
+                raise ConfigError(
+                    f"weights.{key} is set but weights.random=true; choose one", f"weights.{key}"
+                )
             if path is not None and not os.path.isfile(path):
-                raise ConfigError(f"train.{key}: file not found: {path}")
+                raise ConfigError(f"weights.{key}: file not found: {path}", f"weights.{key}")
 
     splits = ["train"] + (["val"] if cfg.data.val is not None else [])
     for split in splits:
         _, ds_cfg = dataset_config(cfg.data, split)
         if not os.path.isdir(ds_cfg.root):
-            raise ConfigError(f"data.{split}.fields.root: dataset folder not found: {ds_cfg.root}")
+            key = f"data.{split}.root"
+            raise ConfigError(f"{key}: dataset folder not found: {ds_cfg.root}", key)
         scans = ds_cfg.scans
         if isinstance(scans, str):  # a list file: as given, else a shipped split list
             try:
                 split_list(scans)
             except ConfigError as exc:
-                raise ConfigError(f"data.{split}.fields.scans: {exc}") from None
+                raise ConfigError(f"data.{split}.scans: {exc}", f"data.{split}.scans") from None

@@ -1,7 +1,7 @@
 """One dataset-agnostic trainer: epochs of steps, DDP through torchrun, AMP, TensorBoard, exact resume.
 
-    python train.py --config configs/dtu.yaml data.train.fields.root=/path/to/dtu_training ...
-    monomvsnet-train --config dtu data.train.fields.root=/path/to/dtu_training ...   # installed package
+    python train.py --config configs/dtu.yaml data.train.root=/path/to/dtu_training ...
+    monomvsnet-train --config dtu data.train.root=/path/to/dtu_training ...   # installed package
     torchrun --nproc_per_node=4 train.py --config configs/dtu.yaml ...
     python train.py --resume outputs/train/dtu
 
@@ -69,7 +69,7 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from .atomic import remove_dir, remove_stale_temporaries
-from .checkpoint import atomic_torch_save, read_checkpoint
+from .checkpoint import RANDOM_BACKBONES_WARNING, atomic_torch_save, build_model
 from .config_io import ConfigError, save_yaml, to_dict
 from .data.registry import DATASETS
 from .distributed import (
@@ -86,10 +86,9 @@ from .distributed import (
     restore_rng_state,
     seed_process,
 )
-from .errors import CheckpointError, one_line, run_cli
+from .errors import CheckpointError, UserError, one_line, run_cli
 from .losses import MonoMVSLoss
 from .metrics import mvs_metrics, mvs_visuals
-from .models.monomvsnet import MonoMVSNet
 from .models.weights import check_and_load_state_dict, load_torch_file
 from .run_config import (
     PREVIOUS_RUN,
@@ -100,6 +99,7 @@ from .run_config import (
     earlier_run,
     load_run_config,
 )
+from .sections import loader_error
 
 logger = logging.getLogger(__name__)
 
@@ -187,9 +187,9 @@ class Trainer:
             else self.model
         )
 
-        amp = t.amp
+        amp = cfg.compute.autocast
         if amp != "none" and self.device.type != "cuda":
-            logger.warning("train.amp=%s needs CUDA; training on %s in float32", amp, self.device)
+            logger.warning("compute.autocast=%s needs CUDA; training on %s in float32", amp, self.device)
             amp = "none"
         self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=amp == "fp16")
@@ -283,7 +283,7 @@ class Trainer:
         folder.mkdir(parents=True, exist_ok=True)
         save_yaml(self.cfg, run / "config.yaml")
         self.writer = SummaryWriter(str(run / "tb"))
-        if self.cfg.train.random_backbones:
+        if self.cfg.weights.random:
             self.writer.add_text("warnings/random_backbones", RANDOM_BACKBONES_WARNING, 0)
 
     def _move_previous_run_aside(self) -> None:
@@ -652,13 +652,6 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
-RANDOM_BACKBONES_WARNING = (
-    "train.random_backbones=true: Depth Anything V2 and TEED have RANDOM frozen weights. The monocular "
-    "features, the monocular depth prior, the edge mask and the RC loss are meaningless; use this for "
-    "tests and the CPU demo only."
-)
-
-
 # ---------------------------------------------------------------------------- wiring the MVS pieces
 def build_datasets(cfg: RunConfig) -> tuple[Dataset, Dataset | None]:
     """The train and (if configured) validation loaders; a loader's complaint names its config key."""
@@ -670,35 +663,16 @@ def build_datasets(cfg: RunConfig) -> tuple[Dataset, Dataset | None]:
         name, ds_cfg = dataset_config(cfg.data, split)
         try:
             out.append(DATASETS[name](ds_cfg))
-        except (ValueError, OSError) as exc:
-            key = "num_views" if re.search(r"num_views|source", str(exc)) else ""
-            raise ConfigError(f"data.{split}.fields{'.' + key if key else ''} ({name}): {exc}") from exc
+        except (UserError, ValueError, OSError) as exc:
+            raise loader_error(exc, f"data.{split}", name) from exc
     return out[0], out[1]
-
-
-def build_model(cfg: RunConfig, resuming: bool = False) -> MonoMVSNet:
-    """The network, initialised from ``train.seed`` (same on every rank), ``init_from`` and the weights."""
-    t = cfg.train
-    torch.manual_seed(t.seed)
-    model = MonoMVSNet(cfg.model)
-    if resuming:  # the run's checkpoint holds every weight
-        return model
-    if t.init_from:
-        state, _ = read_checkpoint(t.init_from)
-        check_and_load_state_dict(model, state, t.init_from)
-    if t.mono_weights and model.mono is not None:
-        model.load_mono_weights(t.mono_weights)
-    if t.edge_weights and model.edge is not None:
-        model.load_edge_weights(t.edge_weights)
-    if t.random_backbones:
-        logger.warning(RANDOM_BACKBONES_WARNING)
-    return model
 
 
 def build_trainer(
     cfg: RunConfig, checkpoint: str | Path | None = None, dist: DistInfo | None = None
 ) -> Trainer:
-    """Process group, datasets, model, loss and :class:`Trainer`; resumed from ``checkpoint`` if given.
+    """Process group, datasets, model (:func:`monomvsnet.checkpoint.build_model`), loss and
+    :class:`Trainer`; resumed from ``checkpoint`` if given.
 
     Nothing is written: with ``checkpoint``, the model of ``cfg`` (the run's config.yaml with the
     overrides) has loaded the checkpoint when this returns, so a mismatch fails with the run untouched.
@@ -707,9 +681,11 @@ def build_trainer(
     Raises:
         CheckpointError: no readable checkpoint, or one that does not fit the configured model.
     """
-    dist = dist or init_distributed(cfg.train.device)
+    dist = dist or init_distributed(cfg.compute.device)
     train_set, val_set = build_datasets(cfg)
-    model = build_model(cfg, resuming=checkpoint is not None)
+    # Initialised from train.seed (the same on every rank) and the weights; a resumed run's checkpoint
+    # loads every weight below.
+    model = build_model(cfg.model, None if checkpoint is not None else cfg.weights, seed=cfg.train.seed)
     loss = MonoMVSLoss(cfg.loss, generator=torch.Generator(device=dist.device))
     visuals = partial(mvs_visuals, error_max=cfg.log.error_vis_max)
     trainer = Trainer(cfg, model, loss, train_set, val_set, mvs_metrics, visuals, MODEL_INPUTS, dist)
@@ -819,7 +795,14 @@ def cli_main(argv: Sequence[str] | None = None, prog: str = "monomvsnet-train") 
 
 def main(argv: Sequence[str] | None = None) -> Trainer:
     """``train.py``: check the configuration, build everything, train (errors are raised)."""
-    cfg, checkpoint = prepare(argv)
+    return train(*prepare(argv))
+
+
+def train(cfg: RunConfig, checkpoint: str | Path | None = None) -> Trainer:
+    """Build everything of a checked configuration (:func:`check_run_config`) and train; resume from
+    ``checkpoint`` if given. Sets torch's CPU thread count when ``compute.threads`` asks for one."""
+    if cfg.compute.threads:
+        torch.set_num_threads(cfg.compute.threads)
     trainer = build_trainer(cfg, checkpoint)
     try:
         trainer.fit()

@@ -45,7 +45,9 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
+from monomvsnet.checkpoint import build_model  # noqa: E402
 from monomvsnet.malloc import fixed_mmap_threshold, keep_freed_memory  # noqa: E402
+from monomvsnet.sections import WeightsSection  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -191,11 +193,10 @@ def main(argv=None) -> dict:
     cfg = ModelConfig(
         ndepths=tuple(int(d) for d in args.ndepths.split(",")), fpn_decode_chunk=args.fpn_decode_chunk
     )
-    torch.manual_seed(0)
-    if args.checkpoint:
-        model = MonoMVSNet.from_checkpoint(args.checkpoint, map_location="cpu").to(device).eval()
-    else:
-        model = MonoMVSNet(cfg).to(device).eval()
+    # A checkpoint builds the model config it stores (ours) or the released one (the authors').
+    weights = WeightsSection(checkpoint=args.checkpoint) if args.checkpoint else None
+    model = build_model(None if args.checkpoint else cfg, weights, seed=0)
+    model = model.to(device).eval()
     timer = ModuleTimer(model, device) if args.breakdown else None
     # The yardstick: Depth Anything V2's forward alone, timed in every run (hooks cost microseconds).
     yardstick = timer or ModuleTimer.only(model, device, "depth_anything")

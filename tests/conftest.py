@@ -77,13 +77,13 @@ def random_views(num_sources: int = 6, width: int = 48, height: int = 40, seed: 
 def cpu_run_overrides(scene, run_dir, *extra: str) -> list[str]:
     """A CPU-sized run: 3 views, lights [0] (4 samples), random backbones, no workers or progress bar."""
     return [
-        "data.train.name=dtu_train",
-        f"data.train.fields={{root: '{scene}', scans: [scan1], num_views: 3, lights: [0], mode: train}}",
-        "data.val={fields: {mode: val}}",
+        f"data.train={{name: dtu_train, root: '{scene}', scans: [scan1], num_views: 3, lights: [0], "
+        "mode: train}",
+        "data.val={mode: val}",
         "data.num_workers=0",
         f"log.run_dir='{run_dir}'",
         "log.progress=false",
-        "train.random_backbones=true",
+        "weights.random=true",
         "train.batch_size=1",
         "train.warmup_iters=2",
         *extra,

@@ -78,7 +78,7 @@ def cases(f) -> list[tuple[str, list[str], tuple[str, ...]]]:
         "train.py",
         "--config",
         "configs/synthetic.yaml",
-        f"data.train.fields.root={dtu}",
+        f"data.train.root={dtu}",
         f"log.run_dir={f['root'] / 'run'}",
         "data.num_workers=0",
         "log.progress=false",
@@ -95,14 +95,18 @@ def cases(f) -> list[tuple[str, list[str], tuple[str, ...]]]:
         ("train missing config", ["train.py", "--config", "nope.yaml"], ("nope.yaml",)),
         (
             "train bad checkpoint",
-            [*train, f"train.init_from={garbage}", "train.random_backbones=false"],
+            [*train, f"weights.checkpoint={garbage}", "weights.random=false"],
             (garbage, "not a readable PyTorch checkpoint"),
         ),
         ("train bad tuple", [*train, "train.betas=[1,2,3]"], ("train.betas",)),
         ("train resume missing", ["train.py", "--resume", str(f["root"] / "no_run")], ("no_run",)),
-        ("test unknown key", [*infer, "random_weights=true", "dataset.nope=1"], ("dataset.nope",)),
-        ("test missing checkpoint", [*infer, "checkpoint=/no/such/model.ckpt"], ("/no/such/model.ckpt",)),
-        ("test bad checkpoint", [*infer, f"checkpoint={garbage}"], (garbage,)),
+        ("test unknown key", [*infer, "weights.random=true", "dataset.nope=1"], ("dataset.nope",)),
+        (
+            "test missing checkpoint",
+            [*infer, "weights.checkpoint=/no/such/model.ckpt"],
+            ("/no/such/model.ckpt",),
+        ),
+        ("test bad checkpoint", [*infer, f"weights.checkpoint={garbage}"], (garbage,)),
         (
             "fusion unknown key",
             ["fusion.py", "--config", "configs/fusion_dtu.yaml", "--input", out, "nope=1"],
@@ -212,7 +216,7 @@ def test_file_faults_reach_the_user_as_one_line(files, tmp_path):
     argv = ["-m", "monomvsnet.reconstruct", str(photos), str(tmp_path / "rec"), "--until", "sfm"]
     assert_one_line_error(run(argv, REPO), "IMG_0001.HEIC")
 
-    argv = ["test.py", "--config", "configs/generic_test.yaml", f"dataset.root={gen}", "random_weights=true"]
+    argv = ["test.py", "--config", "configs/generic_test.yaml", f"dataset.root={gen}", "weights.random=true"]
     proc = run([*argv, f"output_dir={tmp_path / 'o'}", "dataset.num_views=1"], REPO)
     assert_one_line_error(proc, "num_views")
 
@@ -256,7 +260,7 @@ def test_worker_errors_are_the_same_one_line_as_in_the_main_process(files, tmp_p
         "--config",
         "configs/generic_test.yaml",
         f"dataset.root={files['broken']}",
-        "random_weights=true",
+        "weights.random=true",
     ]
     lines = []
     for workers in (2, 0):

@@ -19,6 +19,7 @@ from monomvsnet.data import synthetic
 from monomvsnet.data.generic import GenericConfig, GenericDataset
 from monomvsnet.data.io import read_cam_file, read_pair_file, read_pfm
 from monomvsnet.reconstruct import ReconstructConfig, ReconstructError, list_images, main, reconstruct
+from monomvsnet.sections import WeightsSection
 
 pycolmap = pytest.importorskip(
     "pycolmap", minversion="4.0", reason="pycolmap >= 4.0 is not installed (pip install 'pycolmap>=4')"
@@ -408,7 +409,7 @@ def test_reconstruct_end_to_end_writes_ply(gt_dir, tmp_path):
     cfg = ReconstructConfig(
         camera_model="SIMPLE_PINHOLE",
         single_camera=True,
-        random_weights=True,
+        weights=WeightsSection(random=True),
         inference_overrides=[
             "dataset.num_views=3",
             "dataset.max_w=192",

@@ -17,13 +17,14 @@ from conftest import cpu_run_overrides
 from torch.optim.lr_scheduler import LambdaLR
 from torch.utils.data import Dataset, default_collate
 
+from monomvsnet.checkpoint import build_model
 from monomvsnet.data.synthetic import render_scene
 from monomvsnet.distributed import STREAM_LOSS, derive_seed, init_distributed
 from monomvsnet.losses import MonoMVSLoss
 from monomvsnet.metrics import mvs_metrics
 from monomvsnet.models.weights import load_torch_file
 from monomvsnet.run_config import check_run_config, load_run_config
-from monomvsnet.trainer import MODEL_INPUTS, Trainer, build_datasets, build_model, warmup_multistep
+from monomvsnet.trainer import MODEL_INPUTS, Trainer, build_datasets, warmup_multistep
 
 pytestmark = pytest.mark.slow  # end to end; `pytest -m 'not slow'` skips it
 
@@ -33,7 +34,7 @@ STEPS = 3  # 4 samples / 2 ranks / batch 1 = 2 steps per epoch: steps 1-2, valid
 
 
 def ddp_argv(scene: Path, run_dir: Path) -> list[str]:
-    extra = ("log.summary_every=1", "log.image_every=0", "train.device=cpu", "train.epochs=2")
+    extra = ("log.summary_every=1", "log.image_every=0", "compute.device=cpu", "train.epochs=2")
     return cpu_run_overrides(scene, run_dir, *extra, f"train.max_steps={STEPS}")
 
 
@@ -58,11 +59,21 @@ def worker(out_dir: str, argv: list[str]) -> None:
     """One torchrun process: the wiring of ``trainer.build_trainer`` around a recording train set."""
     cfg = load_run_config(None, argv)
     check_run_config(cfg)
-    dist = init_distributed(cfg.train.device)
+    dist = init_distributed(cfg.compute.device)
     train_set, val_set = build_datasets(cfg)
     seen = Recorder(train_set)
     loss = MonoMVSLoss(cfg.loss, generator=torch.Generator())
-    trainer = Trainer(cfg, build_model(cfg), loss, seen, val_set, mvs_metrics, None, MODEL_INPUTS, dist)
+    trainer = Trainer(
+        cfg,
+        build_model(cfg.model, cfg.weights, seed=cfg.train.seed),
+        loss,
+        seen,
+        val_set,
+        mvs_metrics,
+        None,
+        MODEL_INPUTS,
+        dist,
+    )
     trainer.fit()
     trainer.close()
     record = {"indices": seen.indices, "history": trainer.history, "world": dist.world_size}
@@ -75,7 +86,7 @@ def reference(cfg, train_set, indices: list[list[int]], steps_per_epoch: int, wo
     BatchNorm sees the same per-rank batch statistics), the gradients of loss / world are summed (DDP's
     average), and the BN running statistics kept are rank 0's (DDP broadcasts rank 0's buffers)."""
     t = cfg.train
-    model = build_model(cfg).train()
+    model = build_model(cfg.model, cfg.weights, seed=cfg.train.seed).train()
     params = model.trainable_parameters()
     opt = torch.optim.Adam(params, t.lr, betas=t.betas, weight_decay=t.weight_decay)
     factor = warmup_multistep(steps_per_epoch, t.milestones, t.lr_gamma, t.warmup_iters, t.warmup_factor)

@@ -2,7 +2,7 @@
 
 The scene is rendered at 160x128 in the generic and DTU-test layouts; both loaders resize it to 128x128
 (the network needs multiples of 64), so the written cams must carry the rescaled intrinsics. The network
-runs with random weights, single-threaded (``num_threads=1``) so that runs can be compared bit for bit.
+runs with random weights, single-threaded (``compute.threads=1``) so that runs can be compared bit for bit.
 """
 
 import os
@@ -19,18 +19,18 @@ from conftest import record_mallopt
 from torch.utils.data import default_collate
 
 from monomvsnet import ModelConfig, MonoMVSNet
-from monomvsnet.checkpoint import save_model_checkpoint
+from monomvsnet.checkpoint import build_model, save_model_checkpoint
 from monomvsnet.config_io import ConfigError, load_config
 from monomvsnet.data.io import read_cam_file, read_image, read_pair_file, read_pfm
 from monomvsnet.data.synthetic import build_scene, render_scene, scene_mesh
 from monomvsnet.inference import (
     InferenceConfig,
-    build_model,
     build_test_dataset,
     cli_main,
     confidence_mode,
     final_confidence,
     load_inference_config,
+    model_keys,
     run_inference,
 )
 
@@ -38,7 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
 W, H, NUM_VIEWS = 160, 128, 4
 OUT_H, OUT_W = 128, 128  # generic: 160 floored to 128 (x scale 0.8); dtu_test: the same rule
-COMMON = ["random_weights=true", "num_workers=0", "num_threads=1"]
+COMMON = ["weights.random=true", "num_workers=0", "compute.threads=1"]
 
 
 @pytest.fixture(scope="module")
@@ -65,9 +65,15 @@ def base_run(scene, tmp_path_factory):
     return cfg, out, summary
 
 
+def inference_model(cfg: InferenceConfig, keys: set[str] | None = None) -> MonoMVSNet:
+    """The network run_inference builds: the project's one builder with inference's arguments."""
+    keys = model_keys(cfg, keys)
+    return build_model(cfg.model, cfg.weights, seed=cfg.seed, model_keys=keys, need_checkpoint=True).eval()
+
+
 @pytest.fixture(scope="module")
 def model(base_run):
-    return build_model(base_run[0])
+    return inference_model(base_run[0])
 
 
 def forward_single_threaded(model: MonoMVSNet, sample: dict) -> dict:
@@ -243,27 +249,27 @@ def test_confidence_modes_and_the_lighthouse_exception():
 def test_presets_load_and_require_root_and_output(name, expected):
     """Each preset loads with the documented settings; dataset.root and output_dir are required."""
     with pytest.raises(ConfigError, match=r"dataset\.root.*output_dir|output_dir.*dataset\.root"):
-        load_inference_config(CONFIGS / name, ["random_weights=true"])
+        load_inference_config(CONFIGS / name, ["weights.random=true"])
     cfg, keys = load_inference_config(
-        CONFIGS / name, ["dataset.root=/x", "output_dir=/y", "random_weights=true"]
+        CONFIGS / name, ["dataset.root=/x", "output_dir=/y", "weights.random=true"]
     )
-    assert (cfg.dataset.name, cfg.dataset.num_views) == (expected["name"], expected["num_views"])
+    assert (cfg.dataset.name, cfg.dataset.fields["num_views"]) == (expected["name"], expected["num_views"])
     assert cfg.model.ndepths == expected["ndepths"] and cfg.model.input_norm == expected["norm"]
     assert "ndepths" in keys
 
 
 def test_missing_weights_and_unknown_keys_are_config_errors():
-    """No checkpoint and no random_weights, both at once, or an unknown key: ConfigError naming the fix."""
+    """No checkpoint and no weights.random, both at once, or an unknown key: ConfigError naming the fix."""
     base = ["dataset.root=/x", "output_dir=/y"]
-    with pytest.raises(ConfigError, match="random_weights=true"):
+    with pytest.raises(ConfigError, match="weights.random=true"):
         load_inference_config(CONFIGS / "generic_test.yaml", base)
     with pytest.raises(ConfigError, match="exclude"):
         load_inference_config(
-            CONFIGS / "generic_test.yaml", base + ["random_weights=true", "checkpoint=a.ckpt"]
+            CONFIGS / "generic_test.yaml", base + ["weights.random=true", "weights.checkpoint=a.ckpt"]
         )
     with pytest.raises(ConfigError, match="dataset.bogus"):
         load_inference_config(
-            CONFIGS / "generic_test.yaml", base + ["random_weights=true", "dataset.bogus=1"]
+            CONFIGS / "generic_test.yaml", base + ["weights.random=true", "dataset.bogus=1"]
         )
 
 
@@ -271,7 +277,7 @@ def test_unwritable_output_dir_fails_before_data_or_weights_are_read(tmp_path):
     """An output_dir that cannot be created is reported first (the dataset root does not even exist)."""
     blocker = tmp_path / "a_file"
     blocker.write_text("")
-    overrides = ["dataset.root=/does/not/exist", f"output_dir={blocker / 'out'}", "random_weights=true"]
+    overrides = ["dataset.root=/does/not/exist", f"output_dir={blocker / 'out'}", "weights.random=true"]
     cfg, keys = load_inference_config(CONFIGS / "generic_test.yaml", overrides)
     with pytest.raises(ConfigError, match="output_dir=.*not a writable folder"):
         run_inference(cfg, keys)
@@ -286,10 +292,12 @@ def test_checkpoint_for_another_stage_configuration_names_keys_and_config_fields
     other = MonoMVSNet(ModelConfig(**{**LIGHT.to_dict(), "group_channels": (8, 8, 8, 8)}))
     path = tmp_path / "other.ckpt"
     torch.save({"model": other.state_dict(), "epoch": 1}, path)
-    cfg = load_config(InferenceConfig, None, ["dataset.root=/x", "output_dir=/y", f"checkpoint={path}"])
+    cfg = load_config(
+        InferenceConfig, None, ["dataset.root=/x", "output_dir=/y", f"weights.checkpoint={path}"]
+    )
     cfg.model = LIGHT
     with pytest.raises(ConfigError, match=r"(?s)shape mismatches.*reg\.2.*model\.group_channels"):
-        build_model(cfg, set())
+        inference_model(cfg, set())
 
 
 def test_our_checkpoint_config_is_kept_unless_the_run_sets_a_field(tmp_path):
@@ -298,27 +306,31 @@ def test_our_checkpoint_config_is_kept_unless_the_run_sets_a_field(tmp_path):
     stored = ModelConfig(**{**LIGHT.to_dict(), "group_channels": (8, 8, 8, 8)})
     path = tmp_path / "ours.ckpt"
     save_model_checkpoint(MonoMVSNet(stored), path)
-    cfg = load_config(InferenceConfig, None, ["dataset.root=/x", "output_dir=/y", f"checkpoint={path}"])
+    cfg = load_config(
+        InferenceConfig, None, ["dataset.root=/x", "output_dir=/y", f"weights.checkpoint={path}"]
+    )
     cfg.model = ModelConfig(ndepths=(16, 8, 4, 4))
-    model = build_model(cfg, {"ndepths"})
+    model = inference_model(cfg, {"ndepths"})
     assert model.config.group_channels == (8, 8, 8, 8) and model.config.ndepths == (16, 8, 4, 4)
     assert model.mono is None
     with pytest.raises(ConfigError, match="model.group_channels"):
-        build_model(cfg, {"group_channels"})
+        inference_model(cfg, {"group_channels"})
 
 
 def test_checkpoint_without_backbones_needs_their_weight_files(model, tmp_path):
-    """A checkpoint without 'mono.*' keys asks for mono_weights; with the file it loads both parts."""
+    """A checkpoint without 'mono.*' keys asks for weights.mono; with the file it loads both parts."""
     state = model.state_dict()
     path = tmp_path / "no_mono.ckpt"
     torch.save({"model": {k: v for k, v in state.items() if not k.startswith("mono.")}}, path)
     torch.save(model.mono.state_dict(), tmp_path / "depth_anything_v2_vits.pth")
-    cfg = load_config(InferenceConfig, None, ["dataset.root=/x", "output_dir=/y", f"checkpoint={path}"])
-    with pytest.raises(ConfigError, match="no 'mono.\\*' weights: set mono_weights="):
-        build_model(cfg, set())
-    cfg.mono_weights = str(tmp_path / "depth_anything_v2_vits.pth")
+    cfg = load_config(
+        InferenceConfig, None, ["dataset.root=/x", "output_dir=/y", f"weights.checkpoint={path}"]
+    )
+    with pytest.raises(ConfigError, match="no 'mono.\\*' weights: set weights.mono="):
+        inference_model(cfg, set())
+    cfg.weights.mono = str(tmp_path / "depth_anything_v2_vits.pth")
     cfg.seed = 1  # other random weights: everything must come from the two files
-    loaded = build_model(cfg, set())
+    loaded = inference_model(cfg, set())
     for key, value in loaded.state_dict().items():
         assert torch.equal(value, state[key]), key
 
@@ -342,7 +354,7 @@ def test_cli_reports_a_mismatching_checkpoint_with_the_config_hint(scene, tmp_pa
         "configs/generic_test.yaml",
         f"dataset.root={scene / 'generic'}",
     ]
-    cmd += [f"output_dir={tmp_path / 'out'}", f"checkpoint={path}", "model.use_mono_feature=false"]
+    cmd += [f"output_dir={tmp_path / 'out'}", f"weights.checkpoint={path}", "model.use_mono_feature=false"]
     cmd += ["model.mono_sampling=false", "model.return_mono_depth=false", "num_workers=0"]
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2

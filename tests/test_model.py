@@ -5,7 +5,8 @@ import torch
 from conftest import read_tsv
 
 from monomvsnet import ModelConfig, MonoMVSNet
-from monomvsnet.checkpoint import save_model_checkpoint
+from monomvsnet.checkpoint import build_model, save_model_checkpoint
+from monomvsnet.sections import WeightsSection
 
 
 def make_cameras(B: int, V: int, H: int, W: int, baseline: float = 40.0):
@@ -111,14 +112,21 @@ def test_wta_depth_is_a_hypothesis_and_inside_stage1_range(model):
     assert torch.allclose(hyp[:, -1].min(), torch.tensor(425.0))
 
 
+def from_checkpoint(path, config: ModelConfig | None = None) -> MonoMVSNet:
+    """build_model on a checkpoint alone: its stored model config (ours), else ``config`` or the released
+    one (the authors'); a given ``config`` is built as it is."""
+    weights = WeightsSection(checkpoint=str(path))
+    return build_model(config, weights)
+
+
 def test_checkpoint_round_trip_gives_identical_outputs(model, tmp_path):
-    """save_model_checkpoint -> from_checkpoint restores the weights and the config exactly."""
+    """save_model_checkpoint -> build_model restores the weights and the config exactly."""
     cfg = ModelConfig(ndepths=(16, 8, 4, 4))
     torch.manual_seed(1)
     net = MonoMVSNet(cfg).eval()
     path = tmp_path / "run.ckpt"
     save_model_checkpoint(net, path, epoch=3)
-    loaded = MonoMVSNet.from_checkpoint(path).eval()
+    loaded = from_checkpoint(path).eval()
     assert loaded.config == cfg
     images, K, E, rng = make_inputs(1, 3)
     with torch.no_grad():
@@ -145,7 +153,7 @@ def test_authors_checkpoint_format_loads(tmp_path):
     """A {'epoch','model','optimizer'} file with module.-prefixed TSV keys loads into the released config."""
     path = tmp_path / "dtu_best.ckpt"
     state = _authors_style_checkpoint(path)
-    net = MonoMVSNet.from_checkpoint(path)
+    net = from_checkpoint(path)
     assert net.config == ModelConfig()
     assert torch.equal(net.state_dict()["vit_down.0.weight"], state["module.vit_down.0.weight"])
 
@@ -159,16 +167,16 @@ def test_bad_checkpoints_give_clear_errors(tmp_path):
     state["extra.weight"] = torch.zeros(1)
     torch.save({"model": state}, path)
     with pytest.raises(ValueError) as err:
-        MonoMVSNet.from_checkpoint(path)
+        from_checkpoint(path)
     msg = str(err.value)
     assert "bad.ckpt" in msg and "feature.out1.weight" in msg and "reg.0.prob_conv.weight" in msg
     assert "extra.weight" in msg
     text = tmp_path / "notes.ckpt"
     text.write_text("not a checkpoint")
     with pytest.raises(ValueError, match="notes.ckpt"):
-        MonoMVSNet.from_checkpoint(text)
+        from_checkpoint(text)
     with pytest.raises(FileNotFoundError, match="missing.ckpt"):
-        MonoMVSNet.from_checkpoint(tmp_path / "missing.ckpt")
+        from_checkpoint(tmp_path / "missing.ckpt")
 
 
 def test_checkpoint_for_other_stage_configuration_is_rejected(tmp_path):
@@ -177,7 +185,7 @@ def test_checkpoint_for_other_stage_configuration_is_rejected(tmp_path):
     path = tmp_path / "g8.ckpt"
     save_model_checkpoint(net, path)
     with pytest.raises(ValueError, match=r"reg\.2\.conv0\.conv\.weight"):
-        MonoMVSNet.from_checkpoint(path, config=ModelConfig())
+        from_checkpoint(path, ModelConfig())
 
 
 def test_input_validation_names_the_problem(model):

@@ -68,8 +68,8 @@ def test_an_existing_file_wins_and_unknown_names_list_the_presets(tmp_path, monk
 
 def test_every_loader_takes_preset_names(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    cfg, _ = load_inference_config("dtu_test", ["dataset.root=x", "output_dir=y", "random_weights=true"])
-    assert cfg.dataset.scans == "datasets/dtu/test.txt"
+    cfg, _ = load_inference_config("dtu_test", ["dataset.root=x", "output_dir=y", "weights.random=true"])
+    assert cfg.dataset.fields["scans"] == "datasets/dtu/test.txt"
     assert load_fusion_config("fusion_dtu", [], "in").input == "in"
     assert list(load_run_config("synthetic").model.ndepths) == [8, 8, 4, 4]
 
@@ -96,9 +96,9 @@ def test_training_check_names_the_key_of_a_missing_list(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cfg = load_run_config(
         "synthetic",
-        [f"data.train.fields.root={tmp_path}", "data.train.fields.scans=datasets/x/y.txt", "data.val=null"],
+        [f"data.train.root={tmp_path}", "data.train.scans=datasets/x/y.txt", "data.val=null"],
     )
-    with pytest.raises(ConfigError, match=r"data\.train\.fields\.scans: scan list file not found"):
+    with pytest.raises(ConfigError, match=r"data\.train\.scans: scan list file not found"):
         check_run_config(cfg)
 
 

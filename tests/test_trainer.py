@@ -57,16 +57,16 @@ def test_shipped_configs_hold_the_authors_schedule():
     assert dtu.model.input_norm == "imagenet" and dtu.data.train.fields["root"] == "???"
     bld = load_run_config("configs/blendedmvs_ft.yaml")
     assert bld.train.milestones == (6, 8, 10, 12) and bld.model.input_norm == "none"
-    assert bld.data.train.fields["num_views"] == 9 and bld.train.init_from == "???"
+    assert bld.data.train.fields["num_views"] == 9 and bld.weights.checkpoint == "???"
     syn = load_run_config("configs/synthetic.yaml")
-    assert syn.train.random_backbones and syn.data.train.name == "dtu_train"
+    assert syn.weights.random and syn.data.train.name == "dtu_train"
 
 
 def test_required_values_of_shipped_config_are_named():
     """The DTU config without a dataset root and weight paths fails naming every missing key."""
     with pytest.raises(ConfigError) as err:
         prepare(["--config", "configs/dtu.yaml"])
-    for key in ("data.train.fields.root", "train.mono_weights", "train.edge_weights"):
+    for key in ("data.train.root", "weights.mono", "weights.edge"):
         assert key in str(err.value)
 
 
@@ -74,7 +74,7 @@ def test_booleans_switch_both_ways(scene, tmp_path):
     """Booleans that default to true or false can be set either way from the command line."""
     cfg = load_run_config(None, overrides(scene, tmp_path, "log.progress=true", "model.use_cvpe=false"))
     assert cfg.log.progress is True and cfg.model.use_cvpe is False
-    assert load_run_config(None, ["model.use_cvpe=true", "train.random_backbones=false"]).model.use_cvpe
+    assert load_run_config(None, ["model.use_cvpe=true", "weights.random=false"]).model.use_cvpe
 
 
 @pytest.mark.parametrize(
@@ -82,13 +82,13 @@ def test_booleans_switch_both_ways(scene, tmp_path):
     [
         (["train.lr_typo=1"], "train.lr_typo"),
         (["train.batch_size=four"], "train.batch_size"),
-        (["data.train.fields.num_view=3"], "data.train.fields.num_view"),
-        (["data.train.fields.root=/does/not/exist"], "data.train.fields.root"),
-        (["train.random_backbones=false", "train.mono_weights=/nope/dav2.pth"], "train.mono_weights"),
-        (["train.random_backbones=false"], "train.mono_weights"),
-        (["data.train.fields.num_views=5"], "data.train.fields.num_views"),  # 3 sources per view
-        (["train.amp=fp8"], "train.amp"),
-        (["train.mono_weights=/some/dav2.pth"], "train.mono_weights"),  # contradicts random_backbones
+        (["data.train.num_view=3"], "data.train.num_view"),
+        (["data.train.root=/does/not/exist"], "data.train.root"),
+        (["weights.random=false", "weights.mono=/nope/dav2.pth"], "weights.mono"),
+        (["weights.random=false"], "weights.mono"),
+        (["data.train.num_views=5"], "data.train.num_views"),  # 3 sources per view
+        (["compute.autocast=fp8"], "compute.autocast"),
+        (["weights.mono=/some/dav2.pth"], "weights.mono"),  # contradicts random_backbones
     ],
 )
 def test_bad_config_fails_before_any_work_naming_the_key(scene, tmp_path, monkeypatch, extra, key):
@@ -117,8 +117,8 @@ def test_resume_needs_a_run_folder_with_checkpoints(tmp_path):
 def test_missing_weights_fail_before_data_loading(scene, tmp_path, monkeypatch):
     """A missing weight file is reported before any dataset is opened (even with a broken dataset)."""
     monkeypatch.setattr("monomvsnet.trainer.build_datasets", lambda cfg: pytest.fail("data was loaded"))
-    argv = overrides(scene, tmp_path, "train.random_backbones=false", "train.edge_weights=/nope/teed.pth")
-    with pytest.raises(ConfigError, match="train.mono_weights"):
+    argv = overrides(scene, tmp_path, "weights.random=false", "weights.edge=/nope/teed.pth")
+    with pytest.raises(ConfigError, match="weights.mono"):
         main(argv)
 
 
@@ -175,9 +175,11 @@ def test_unused_parameters_fail_loudly(tmp_path):
 
 
 def test_amp_on_cpu_warns_and_uses_float32(tmp_path, caplog):
-    """train.amp=bf16/fp16 on the CPU logs a warning and trains in float32 without a GradScaler."""
+    """compute.autocast=bf16/fp16 on the CPU logs a warning and trains in float32 without a GradScaler."""
     with caplog.at_level(logging.WARNING):
-        trainer = Trainer(toy_cfg(tmp_path, "train.amp=fp16"), Toy(), toy_loss, TOY_DATA, model_inputs=("x",))
+        trainer = Trainer(
+            toy_cfg(tmp_path, "compute.autocast=fp16"), Toy(), toy_loss, TOY_DATA, model_inputs=("x",)
+        )
     assert "needs CUDA" in caplog.text
     assert trainer.amp_dtype is None and not trainer.scaler.is_enabled()
 
@@ -211,13 +213,13 @@ def test_overfit_few_samples(scene, tmp_path):
     """On two fixed (val-mode) samples, 40 steps halve the loss and cut the final-stage depth error."""
     cfg = load_run_config(
         None,
-        overrides(scene, tmp_path, "data.train.fields.mode=val", "train.lr=3e-3", "train.warmup_iters=0")
+        overrides(scene, tmp_path, "data.train.mode=val", "train.lr=3e-3", "train.warmup_iters=0")
         + ["train.batch_size=2", "train.epochs=1", "log.summary_every=10", "log.image_every=0"],
     )
     train_set, _ = build_datasets(cfg)
     fixed = Subset(train_set, [0, 1])
     batch = default_collate([fixed[0], fixed[1]])
-    model = build_model(cfg)
+    model = build_model(cfg.model, cfg.weights, seed=cfg.train.seed)
 
     def depth_error() -> float:
         model.eval()
@@ -306,7 +308,7 @@ def test_tensorboard_scalars_images_and_warning(full_run):
 
 
 def test_init_from_our_and_the_authors_checkpoint(full_run, scene, tmp_path):
-    """train.init_from loads our checkpoint and an authors'-style one ({model: 'module.'-prefixed, epoch,
+    """weights.checkpoint loads our checkpoint and an authors'-style one ({model: 'module.'-prefixed, epoch,
     optimizer}) into the new run's model."""
     run_dir, _, _ = full_run
     ours = run_dir / "checkpoints" / "best.pt"
@@ -314,9 +316,9 @@ def test_init_from_our_and_the_authors_checkpoint(full_run, scene, tmp_path):
     authors = tmp_path / "dtu_best.ckpt"
     torch.save({"epoch": 3, "model": {f"module.{k}": v for k, v in state.items()}, "optimizer": {}}, authors)
     for path in (ours, authors):
-        cfg = load_run_config(None, overrides(scene, tmp_path, f"train.init_from='{path}'"))
+        cfg = load_run_config(None, overrides(scene, tmp_path, f"weights.checkpoint='{path}'"))
         check_run_config(cfg)
-        loaded = build_model(cfg).state_dict()
+        loaded = build_model(cfg.model, cfg.weights, seed=cfg.train.seed).state_dict()
         assert all(torch.equal(loaded[k], v) for k, v in state.items())
 
 

@@ -304,7 +304,7 @@ def infer_scene(tmp_path_factory):
 
 
 def infer_overrides(scene: Path, out: Path, *extra: str) -> list[str]:
-    base = ["random_weights=true", "num_workers=0", "num_threads=1", "dataset.num_views=3"]
+    base = ["weights.random=true", "num_workers=0", "compute.threads=1", "dataset.num_views=3"]
     return [f"dataset.root={scene}", f"output_dir={out}", *base, *extra]
 
 

@@ -234,8 +234,8 @@ def test_console_scripts_train_test_and_fuse(installed):
         )
         (dtu / "Depths_raw" / scan).symlink_to(w / "scene" / "dtu_training" / "Depths_raw" / "scan1")
     installed.run(
-        ["monomvsnet-train", "--config", "synthetic", f"data.train.fields.root={dtu}"]
-        + ["data.train.fields.scans=datasets/dtu/val.txt", "data.train.fields.lights=[0]", "data.val=null"]
+        ["monomvsnet-train", "--config", "synthetic", f"data.train.root={dtu}"]
+        + ["data.train.scans=datasets/dtu/val.txt", "data.train.lights=[0]", "data.val=null"]
         + [
             "data.num_workers=0",
             "train.max_steps=1",
@@ -246,7 +246,7 @@ def test_console_scripts_train_test_and_fuse(installed):
     )
     assert (w / "run" / "checkpoints" / "step_00000001.pt").is_file()
     installed.run(
-        ["monomvsnet-test", "--config", "generic_test", "dataset.root=scene/generic", "random_weights=true"]
+        ["monomvsnet-test", "--config", "generic_test", "dataset.root=scene/generic", "weights.random=true"]
         + ["dataset.num_views=3", "output_dir=depth", "num_workers=0"]
     )
     assert len(list((w / "depth" / "generic" / "depth_est").glob("*.pfm"))) == 6
@@ -298,7 +298,8 @@ def test_reconstruct_matches_the_source_checkout(installed):
         "import json, monomvsnet\n"
         "from pathlib import Path\n"
         "from monomvsnet.reconstruct import SCENE, ReconstructConfig, run_depth, run_fusion_step\n"
-        f"cfg = ReconstructConfig(checkpoint='model.ckpt', inference_overrides={infer!r}, "
+        "from monomvsnet.sections import WeightsSection\n"
+        f"cfg = ReconstructConfig(weights=WeightsSection('model.ckpt'), inference_overrides={infer!r}, "
         f"fusion_overrides={fuse!r})\n"
         "run_depth(Path('installed') / SCENE, Path('checkout') / 'depth', cfg)\n"
         "fused = run_fusion_step(Path('checkout') / 'depth', Path('checkout'), SCENE, cfg)\n"

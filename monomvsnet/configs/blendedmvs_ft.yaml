@@ -3,8 +3,8 @@
 # (input_norm none), lr halved after epochs 6, 8, 10 and 12, 16 epochs (the script's default; the paper
 # says 15), batch 4 per process, the same warm-up and optimiser. The authors' BlendedMVS loss has no RC
 # (relative consistency) term.
-#   python train.py --config configs/blendedmvs_ft.yaml data.train.fields.root=/path/to/low_res \
-#       train.init_from=outputs/train/dtu/checkpoints/best.pt
+#   python train.py --config configs/blendedmvs_ft.yaml data.train.root=/path/to/low_res \
+#       weights.checkpoint=outputs/train/dtu/checkpoints/best.pt
 #   torchrun --nproc_per_node=4 train.py --config configs/blendedmvs_ft.yaml ...   (same overrides)
 model:
   ndepths: [8, 8, 4, 4]
@@ -14,20 +14,19 @@ loss:
 data:
   train:
     name: blendedmvs
-    fields:
-      root: ???
-      scans: null                                # every scan folder under root but the validation ones
-      exclude_scans: datasets/blendedmvs/val.txt
-      num_views: 9
-      mode: train
+    root: ???
+    scans: null                                # every scan folder under root but the validation ones
+    exclude_scans: datasets/blendedmvs/val.txt
+    num_views: 9
+    mode: train
   val:
-    fields:
-      scans: datasets/blendedmvs/val.txt
-      exclude_scans: null
-      mode: val
+    scans: datasets/blendedmvs/val.txt
+    exclude_scans: null
+    mode: val
   num_workers: 1
+weights:
+  checkpoint: ???
 train:
-  init_from: ???
   epochs: 16
   batch_size: 4
   lr: 1.0e-3

@@ -1,6 +1,6 @@
 # BlendedMVS validation scans (low-res 768x576), deterministic views (first sources), [0, 1] input.
 #   python test.py --config configs/blendedmvs_val.yaml dataset.root=/path/to/low_res \
-#       checkpoint=/path/to/bld_best.ckpt output_dir=outputs/blendedmvs_val
+#       weights.checkpoint=/path/to/bld_best.ckpt output_dir=outputs/blendedmvs_val
 dataset:
   name: blendedmvs
   root: ???

@@ -2,8 +2,8 @@
 # 1e-4, 15 epochs, lr halved after epochs 10, 12 and 14, 500-iteration linear warm-up from lr/3 (stepped
 # every iteration), 5 views at 640x512, 8-8-4-4 hypotheses, batch 4 per process (the authors run 4
 # processes: global batch 16). Validation on the test scans in the training layout, deterministic views.
-#   python train.py --config configs/dtu.yaml data.train.fields.root=/path/to/dtu_training \
-#       train.mono_weights=/path/to/depth_anything_v2_vits.pth train.edge_weights=/path/to/TEED_model.pth
+#   python train.py --config configs/dtu.yaml data.train.root=/path/to/dtu_training \
+#       weights.mono=/path/to/depth_anything_v2_vits.pth weights.edge=/path/to/TEED_model.pth
 #   torchrun --nproc_per_node=4 train.py --config configs/dtu.yaml ...   (same overrides)
 model:
   ndepths: [8, 8, 4, 4]
@@ -11,16 +11,17 @@ model:
 data:
   train:
     name: dtu_train
-    fields:
-      root: ???
-      scans: datasets/dtu/train.txt
-      num_views: 5
-      mode: train
+    root: ???
+    scans: datasets/dtu/train.txt
+    num_views: 5
+    mode: train
   val:
-    fields:
-      scans: datasets/dtu/test.txt
-      mode: val
+    scans: datasets/dtu/test.txt
+    mode: val
   num_workers: 4
+weights:
+  mono: ???
+  edge: ???
 train:
   epochs: 15
   batch_size: 4
@@ -30,8 +31,6 @@ train:
   lr_gamma: 0.5
   warmup_iters: 500
   warmup_factor: 0.3333333333333333
-  mono_weights: ???
-  edge_weights: ???
 log:
   run_dir: outputs/train/dtu
   summary_every: 100

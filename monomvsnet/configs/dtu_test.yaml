@@ -2,7 +2,7 @@
 # 1152x832 (multiples of 64 under 832x1152), 8-8-4-4 hypotheses, ImageNet input normalisation, stage-4
 # confidence. Use with dtu_best.ckpt (add model.cvpe_camera=legacy for the released weights).
 #   python test.py --config configs/dtu_test.yaml dataset.root=/path/to/dtu_test \
-#       checkpoint=/path/to/dtu_best.ckpt output_dir=outputs/dtu_test
+#       weights.checkpoint=/path/to/dtu_best.ckpt output_dir=outputs/dtu_test
 dataset:
   name: dtu_test
   root: ???

@@ -2,7 +2,7 @@
 # the synthetic renderer's generic/ folder). dataset.root is the scene folder itself (or a folder of
 # scenes, listed in dataset.scans). Images are resized to multiples of 64 (under max_w x max_h if set).
 #   python test.py --config configs/generic_test.yaml dataset.root=/path/to/scene \
-#       checkpoint=/path/to/model.ckpt output_dir=outputs/my_scene
+#       weights.checkpoint=/path/to/model.ckpt output_dir=outputs/my_scene
 dataset:
   name: generic
   root: ???

@@ -11,24 +11,23 @@ model:
 data:
   train:
     name: dtu_train
-    fields:
-      root: outputs/synthetic_scene/dtu_training
-      scans: [scan1]
-      num_views: 3
-      lights: [0, 1, 2]
-      mode: train
+    root: outputs/synthetic_scene/dtu_training
+    scans: [scan1]
+    num_views: 3
+    lights: [0, 1, 2]
+    mode: train
   val:
-    fields:
-      lights: [1]
-      mode: val
+    lights: [1]
+    mode: val
   num_workers: 1
+weights:
+  random: true
 train:
   epochs: 10
   batch_size: 2
   lr: 1.0e-3
   milestones: [6, 8]
   warmup_iters: 20
-  random_backbones: true
 log:
   run_dir: outputs/train/synthetic
   summary_every: 5

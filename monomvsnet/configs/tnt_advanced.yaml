@@ -2,7 +2,7 @@
 # loader's per-scene rules (Courtroom resized to 1216x640, the others cropped to 1920x1024), 16-8-4-4
 # hypotheses, [0, 1] input, confidence = product of the four stage confidences. Use with bld_best.ckpt.
 #   python test.py --config configs/tnt_advanced.yaml dataset.root=/path/to/tankandtemples \
-#       checkpoint=/path/to/bld_best.ckpt output_dir=outputs/tnt_advanced
+#       weights.checkpoint=/path/to/bld_best.ckpt output_dir=outputs/tnt_advanced
 dataset:
   name: tanks
   root: ???

@@ -3,7 +3,7 @@
 # hypotheses, [0, 1] input (no ImageNet normalisation), confidence = product of the four stage
 # confidences except Lighthouse (stage 4 only). Use with the BlendedMVS fine-tuned bld_best.ckpt.
 #   python test.py --config configs/tnt_intermediate.yaml dataset.root=/path/to/tankandtemples \
-#       checkpoint=/path/to/bld_best.ckpt output_dir=outputs/tnt_intermediate
+#       weights.checkpoint=/path/to/bld_best.ckpt output_dir=outputs/tnt_intermediate
 dataset:
   name: tanks
   root: ???

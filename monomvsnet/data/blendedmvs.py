@@ -100,7 +100,9 @@ class BlendedMVSDataset(MVSDataset):
             self.scale_factors[scan] = config.depth_norm / first_cam.depth_min
             pairs = fit_sources(pairs, config.num_views, "skip", scan, pair_path)
             self.metas += [(scan, ref, srcs) for ref, srcs in pairs]
-        self._check_not_empty(f"the scans under {self.root} with >= {config.num_views - 1} sources")
+        self._check_not_empty(
+            f"the scans under {self.root} with >= {config.num_views - 1} sources", key="num_views"
+        )
 
     def _scan_names(self) -> list[str]:
         cfg = self.config

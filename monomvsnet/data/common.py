@@ -84,11 +84,14 @@ class MVSDataConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in self.MODES:
-            raise ConfigError(f"{type(self).__name__}.mode must be one of {self.MODES}, got {self.mode!r}")
+            raise ConfigError(
+                f"{type(self).__name__}.mode must be one of {self.MODES}, got {self.mode!r}", key="mode"
+            )
         if int(self.num_views) < 2:
             raise ConfigError(
                 f"{type(self).__name__}.num_views must be >= 2 (the reference and at least one source), "
-                f"got {self.num_views}"
+                f"got {self.num_views}",
+                key="num_views",
             )
 
 
@@ -101,18 +104,18 @@ def read_scan_list(scans: Sequence[str] | PathLike | None) -> list[str]:
         ConfigError: the list file does not exist, the list is empty or None.
     """
     if scans is None:
-        raise ConfigError("no scans given: pass a list of scan names or the path of a list file")
+        raise ConfigError("no scans given: pass a list of scan names or the path of a list file", key="scans")
     if isinstance(scans, str | os.PathLike):
         path = os.fspath(split_list(scans))
         with open(path, encoding="utf-8") as f:
             names = [line.split("#")[0].strip() for line in f]
         names = [n for n in names if n]
         if not names:
-            raise ConfigError(f"{path}: the scan list file is empty")
+            raise ConfigError(f"{path}: the scan list file is empty", key="scans")
         return names
     names = [str(s) for s in scans]
     if not names:
-        raise ConfigError("empty scan list: give at least one scan name or a list file")
+        raise ConfigError("empty scan list: give at least one scan name or a list file", key="scans")
     return names
 
 
@@ -186,6 +189,7 @@ def fit_sources(
                 pair_path,
                 f"scan {scan} view {ref} has {have}, num_views={num_views} needs {need}; "
                 + ("lower num_views or allow padding" if srcs else "remove the view or allow padding"),
+                key="num_views",
             )
         if policy == "skip" or not srcs:
             dropped.append(f"view {ref} ({len(srcs)})")
@@ -459,7 +463,8 @@ class MVSDataset(Dataset):
         """Build the sample of one meta entry; ``rng`` is None outside train mode."""
         raise NotImplementedError
 
-    def _check_not_empty(self, what: str) -> None:
+    def _check_not_empty(self, what: str, key: str | None = None) -> None:
+        """Raise a ConfigError naming ``what`` (and the config field ``key`` as data) if no sample is left."""
         if not self.metas:
-            raise ConfigError(f"{type(self).__name__}: no samples in {what}")
+            raise ConfigError(f"{type(self).__name__}: no samples in {what}", key=key)
         logger.info("%s (%s): %d samples", type(self).__name__, self.config.mode, len(self.metas))

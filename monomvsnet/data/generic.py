@@ -102,10 +102,13 @@ class GenericConfig(MVSDataConfig):
         if isinstance(self.jitter, dict):
             self.jitter = ColorJitterConfig(**self.jitter)
         if self.augment not in AUGMENTS:
-            raise ConfigError(f"GenericConfig.augment must be one of {AUGMENTS}, got {self.augment!r}")
+            raise ConfigError(
+                f"GenericConfig.augment must be one of {AUGMENTS}, got {self.augment!r}", key="augment"
+            )
         if self.depth_range not in DEPTH_RANGES:
             raise ConfigError(
-                f"GenericConfig.depth_range must be one of {DEPTH_RANGES}, got {self.depth_range!r}"
+                f"GenericConfig.depth_range must be one of {DEPTH_RANGES}, got {self.depth_range!r}",
+                key="depth_range",
             )
 
 

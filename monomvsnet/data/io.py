@@ -51,9 +51,14 @@ class MVSFormatError(UserError, ValueError):
         path: the file, as given by the caller.
         problem: what is wrong, without the location.
         line: 1-based line number for text formats, else None.
+        key: the loader config field whose value makes the file unusable (``num_views`` for a view
+            with too few sources), or None when the file itself is at fault.
     """
 
-    def __init__(self, path: PathLike, problem: str | None = None, line: int | None = None) -> None:
+    def __init__(
+        self, path: PathLike, problem: str | None = None, line: int | None = None, key: str | None = None
+    ) -> None:
+        self.key = key
         if problem is None:
             # One-argument form: a whole message (how torch re-raises a DataLoader worker's error).
             self.path, self.problem, self.line = "", os.fspath(path), None
@@ -68,7 +73,7 @@ class MVSFormatError(UserError, ValueError):
     def __reduce__(self):
         # The default pickling calls cls(message), which does not match __init__; DataLoader workers
         # and multiprocessing pools need the exception to survive the trip between processes.
-        return (self.__class__, (self.path, self.problem, self.line))
+        return (self.__class__, (self.path, self.problem, self.line, self.key))
 
 
 # ----------------------------------------------------------------------------------------------------

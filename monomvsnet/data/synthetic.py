@@ -91,6 +91,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import inspect
 import io
 import logging
 import os
@@ -770,21 +771,29 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str]) -> None:
+    defaults = {name: p.default for name, p in inspect.signature(render_scene).parameters.items()}
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--views", type=int, default=16)
-    default_size = "{}x{}".format(*DEFAULT_SIZE)
+    parser.add_argument("--seed", type=int, default=defaults["seed"])
+    parser.add_argument("--views", type=int, default=defaults["num_views"])
+    default_size = "{}x{}".format(defaults["width"], defaults["height"])
     size_help = f"image size WxH, both divisible by 4 (by 64 for the network), default {default_size}"
-    parser.add_argument("--size", type=_parse_size, default=DEFAULT_SIZE, help=size_help)
+    parser.add_argument(
+        "--size", type=_parse_size, default=(defaults["width"], defaults["height"]), help=size_help
+    )
     parser.add_argument(
         "--layouts",
-        default=",".join(LAYOUTS),
+        default=",".join(defaults["layouts"]),
         help=f"comma-separated layouts to write, from {','.join(LAYOUTS)} (default: all)",
     )
-    parser.add_argument("--lights", type=int, default=7, help="DTU-training lights 0..N-1 to write (1..7)")
     parser.add_argument(
-        "--gt-voxel", type=float, default=None, help="GT cloud voxel, mm (default 0.4 * 640 / W)"
+        "--lights", type=int, default=defaults["lights"], help="DTU-training lights 0..N-1 to write (1..7)"
+    )
+    parser.add_argument(
+        "--gt-voxel",
+        type=float,
+        default=defaults["gt_voxel_mm"],
+        help="GT cloud voxel, mm (default 0.4 * 640 / W)",
     )
     args = parser.parse_args(argv)
     try:

@@ -17,7 +17,6 @@ from .fpn import FPN4, vit_down
 from .mono import DepthAnythingV2, load_depth_anything_weights, mono_prior
 from .regularizer import CostRegularizer
 from .stage import next_inverse_range, run_stage
-from .weights import check_and_load_state_dict
 
 logger = logging.getLogger(__name__)
 
@@ -277,26 +276,3 @@ class MonoMVSNet(nn.Module):
         if self.edge is None:
             raise ValueError("this configuration builds no edge network (mono_sampling/edge_guide off)")
         load_teed_weights(self.edge, path)
-
-    @classmethod
-    def from_checkpoint(
-        cls, path: str | Path, config: ModelConfig | None = None, map_location: str | torch.device = "cpu"
-    ) -> MonoMVSNet:
-        """Build and load a model from our checkpoint or the authors' ``dtu_best.ckpt``/``bld_best.ckpt``.
-
-        Our checkpoints carry their model config, which is used unless ``config`` is given; the
-        authors' carry none, so the released configuration (or ``config``) is used.
-        """
-        from ..checkpoint import read_checkpoint
-
-        state, stored_cfg = read_checkpoint(path)
-        if config is None and stored_cfg is None:
-            logger.warning(
-                "%s carries no config (authors' format): using the released configuration. The released "
-                "checkpoints were most likely trained with the pre-fix CVPE camera matrix; pass "
-                "ModelConfig(cvpe_camera='legacy') to reproduce that.",
-                path,
-            )
-        model = cls(config or stored_cfg or ModelConfig())
-        check_and_load_state_dict(model, state, str(path))
-        return model.to(map_location)

@@ -1,0 +1,172 @@
+"""The config sections that training and inference share, with the same names in both.
+
+    data.train / data.val (training), dataset (inference)   DatasetSection: a loader and its fields
+    weights                                                 WeightsSection: checkpoint, mono, edge, random
+    compute                                                 ComputeSection: device, autocast, threads
+
+A :class:`DatasetSection` is ``name`` plus the fields of that loader's config dataclass written flat
+beside it (``data.train.root=...``, ``dataset.num_views=5``). Which fields exist depends on the
+loader, so they are type-checked against its config class (:data:`monomvsnet.data.registry.DATASETS`)
+once ``name`` is known, by :func:`dataset_config`; an unknown or wrongly typed field is an error naming
+its dotted key. A ``null`` value for a field that does not take ``null`` leaves the loader's default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from .config_io import MISSING, ConfigError, check_required, merge
+from .data.common import MVSDataConfig
+from .data.registry import DATASETS
+
+DEVICES = ("auto", "cpu", "cuda")
+AUTOCAST_MODES = ("none", "bf16", "fp16")
+
+
+@dataclass
+class DatasetSection:
+    """One dataset: a loader of :data:`monomvsnet.data.registry.DATASETS` and its config fields.
+
+    In YAML and on the command line the loader's fields sit beside ``name`` (``root``, ``scans``,
+    ``num_views``, ``mode``, ``lights``, ...); in Python they are the ``fields`` mapping. A mapping given
+    as one value (``data.train={root: /x, scans: [scan1]}``) replaces the loader fields as a whole
+    (``name`` stays unless the mapping gives it); dotted keys merge one field at a time.
+    """
+
+    name: str = ""  # a DATASETS key; data.val defaults to data.train's
+    # The loader's own fields, flat beside name in YAML (config_io's "extra" section field).
+    fields: dict[str, Any] = field(default_factory=dict, metadata={"extra": True})
+
+    def replace(self, **fields: Any) -> DatasetSection:
+        """A copy with ``fields`` set (``name=...`` sets the loader)."""
+        name = fields.pop("name", self.name)
+        return DatasetSection(name, {**self.fields, **fields})
+
+
+@dataclass
+class WeightsSection:
+    """Where the network's weights come from (``weights.*`` in training and inference).
+
+    ``random`` means one thing in both: go without the weight files that a run otherwise requires.
+    Which files those are differs, so its effect does too:
+
+    * training needs the frozen backbones (``mono`` and ``edge``, or a ``checkpoint`` that holds
+      them); ``random=true`` trains with random frozen backbones instead and excludes ``mono`` and
+      ``edge``. The trained part starts from random weights (``train.seed``) anyway, unless
+      ``checkpoint`` is set.
+    * inference needs the trained network (``checkpoint``); ``random=true`` runs the untrained network
+      instead and excludes ``checkpoint``; ``mono`` and ``edge``, if set, are still loaded.
+
+    Both are meant for tests and demos and are warned about loudly.
+    """
+
+    # Whole-model checkpoint, ours or the authors' dtu_best.ckpt / bld_best.ckpt. Training: the
+    # network is initialised from it (fine-tuning); inference: the trained network. It holds the
+    # backbones too, so mono and edge are then optional.
+    checkpoint: str | None = None
+    mono: str | None = (
+        None  # Depth Anything V2 depth_anything_v2_vit{s,b,l}.pth; loaded over the checkpoint's
+    )
+    edge: str | None = None  # TEED_model.pth; loaded over the checkpoint's
+    random: bool = False  # go without the required weight files (see the class docstring)
+
+
+@dataclass
+class ComputeSection:
+    """Where and how the network runs (``compute.*`` in training and inference)."""
+
+    device: str = "auto"  # "auto" (CUDA when available, else CPU), "cpu" or "cuda"
+    # Mixed precision on CUDA: "bf16" or "fp16" (training adds a GradScaler to fp16; inference writes
+    # float32 outputs either way). On the CPU a request is logged as a warning and float32 is used.
+    autocast: str = "none"
+    threads: int = 0  # torch CPU threads (0 = torch's default)
+
+    def validate(self, prefix: str = "compute") -> None:
+        """Raise ConfigError naming the key of an impossible value."""
+        if self.device not in DEVICES:
+            raise ConfigError(
+                f"{prefix}.device={self.device!r}; expected one of {DEVICES}", f"{prefix}.device"
+            )
+        if self.autocast not in AUTOCAST_MODES:
+            raise ConfigError(
+                f"{prefix}.autocast={self.autocast!r}; expected one of {AUTOCAST_MODES}", f"{prefix}.autocast"
+            )
+        if self.threads < 0:
+            raise ConfigError(f"{prefix}.threads={self.threads} must be >= 0", f"{prefix}.threads")
+        if self.device == "cuda":
+            import torch
+
+            if not torch.cuda.is_available():
+                raise ConfigError(
+                    f"{prefix}.device=cuda but CUDA is not available (use auto or cpu)", f"{prefix}.device"
+                )
+
+
+def _takes_none(config_class: type, name: str) -> bool:
+    tp = typing.get_type_hints(config_class)[name]
+    return tp is Any or type(None) in typing.get_args(tp)
+
+
+def dataset_config(
+    section: DatasetSection,
+    prefix: str,
+    base: DatasetSection | None = None,
+    defaults: dict[str, Any] | None = None,
+    required: bool = True,
+) -> tuple[str, MVSDataConfig]:
+    """The loader name and its typed config.
+
+    Args:
+        section: the section (``data.train``, ``dataset``).
+        prefix: its dotted key, for errors (``data.train``).
+        base: a section it inherits from (``data.val`` from ``data.train``): its name unless the
+            section gives one, and its fields under the section's.
+        defaults: field values used where neither the section nor ``base`` gives one (inference's
+            deterministic ``mode``).
+        required: check that every required loader field is set (not ``???``).
+
+    Raises:
+        ConfigError: unknown loader name, unknown or wrongly typed field, missing required field, each
+            naming the dotted key (``data.train.scnas: unknown field of the dtu_train loader; ...``)
+            in its message and as ``key``.
+    """
+    name = section.name or (base.name if base is not None else "")
+    fields = {**(base.fields if base is not None else {}), **section.fields}
+    if not name or name == MISSING:
+        raise ConfigError(f"{prefix}.name: required (one of {sorted(DATASETS)})", f"{prefix}.name")
+    if name not in DATASETS:
+        raise ConfigError(
+            f"{prefix}.name: unknown dataset {name!r}; choose one of {sorted(DATASETS)}", f"{prefix}.name"
+        )
+    config_class = DATASETS[name].config_class
+    known = [f.name for f in dataclasses.fields(config_class)]
+    for key in fields:
+        if key not in known:
+            raise ConfigError(
+                f"{prefix}.{key}: unknown field of the {name} loader; known: {', '.join(sorted(known))}",
+                f"{prefix}.{key}",
+            )
+    # null = the loader's default, for a field whose type has no null of its own.
+    fields = {k: v for k, v in fields.items() if v is not None or _takes_none(config_class, k)}
+    for key, value in (defaults or {}).items():
+        fields.setdefault(key, value)
+    placeholders = {
+        f.name: MISSING
+        for f in dataclasses.fields(config_class)
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    }
+    ds_cfg = merge(config_class(**placeholders), fields, prefix)
+    if required:
+        check_required(ds_cfg, prefix)
+    return name, ds_cfg
+
+
+def loader_error(exc: Exception, prefix: str, name: str) -> ConfigError:
+    """A loader's complaint (a UserError whose ``key`` names the field at fault, or None) as a ConfigError
+    naming the dotted key: ``data.train.num_views (dtu_train): ...``."""
+    key = getattr(exc, "key", None)
+    dotted = f"{prefix}.{key}" if key else prefix
+    return ConfigError(f"{dotted} ({name}): {exc}", dotted)
