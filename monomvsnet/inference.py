@@ -170,7 +170,7 @@ class InferenceConfig:
             raise ConfigError(
                 f"dataset.name={self.dataset.name!r}; test sets: {sorted(PAIR_FILES)}", "dataset.name"
             )
-        test_dataset_config(self.dataset)
+        inference_dataset_config(self.dataset)
         if self.weights.checkpoint is not None and self.weights.random:
             raise ConfigError(
                 "weights.checkpoint and weights.random=true exclude each other", "weights.random"
@@ -226,7 +226,7 @@ def model_keys(cfg: InferenceConfig, explicit_model_keys: set[str] | None = None
 # ------------------------------------------------------------------------------------------ data
 
 
-def test_dataset_config(section: DatasetSection) -> tuple[str, MVSDataConfig]:
+def inference_dataset_config(section: DatasetSection) -> tuple[str, MVSDataConfig]:
     """The loader name and typed config of a test set, ``mode`` defaulting to the loader's deterministic
     one ("test", or "val" where it has none).
 
@@ -239,8 +239,8 @@ def test_dataset_config(section: DatasetSection) -> tuple[str, MVSDataConfig]:
 
 
 def build_test_dataset(section: DatasetSection) -> MVSDataset:
-    """The loader of ``section`` (:func:`test_dataset_config`); its complaint names the config key."""
-    name, ds_cfg = test_dataset_config(section)
+    """The loader of ``section`` (:func:`inference_dataset_config`); its complaint names the config key."""
+    name, ds_cfg = inference_dataset_config(section)
     try:
         return DATASETS[name](ds_cfg)
     except ConfigError as exc:

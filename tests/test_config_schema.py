@@ -191,7 +191,7 @@ def test_old_inference_yaml_with_null_loader_fields_loads(tmp_path):
     path = tmp_path / "old.yaml"
     path.write_text(yaml.safe_dump(old))
     cfg, _ = load_inference_config(path)
-    name, ds_cfg = inference.test_dataset_config(cfg.dataset)
+    name, ds_cfg = inference.inference_dataset_config(cfg.dataset)
     assert name == "tanks" and ds_cfg.max_h == 896 and ds_cfg.split == "intermediate"
     assert ds_cfg.pad_sources is True and ds_cfg.mode == "test" and cfg.compute.threads == 1
 

@@ -32,10 +32,12 @@ def build_dataset(name: str, **cfg) -> MVSDataset:
             config value the loader refuses.
     """
     if name not in DATASETS:
-        raise ConfigError(f"unknown dataset {name!r}; choose one of {sorted(DATASETS)}")
+        raise ConfigError(f"unknown dataset {name!r}; choose one of {sorted(DATASETS)}", "name")
     cls = DATASETS[name]
     fields = {f.name for f in dataclasses.fields(cls.config_class)}
     unknown = sorted(set(cfg) - fields)
     if unknown:
-        raise ConfigError(f"unknown {cls.config_class.__name__} field(s) {unknown}; valid: {sorted(fields)}")
+        raise ConfigError(
+            f"unknown {cls.config_class.__name__} field(s) {unknown}; valid: {sorted(fields)}", unknown[0]
+        )
     return cls(cls.config_class(**cfg))
