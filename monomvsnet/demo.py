@@ -101,6 +101,13 @@ def depth_errors(depth_dir: Path, scene: Path) -> dict:
     }
 
 
+def fusion_config(input_dir: Path, out: Path, ply_name: str):
+    """The fusion of one cloud, the network's or the baseline's: the DTU dynamic fusion (the
+    ``fusion_dtu`` preset) of the depth maps under ``input_dir``, written to ``out / ply_name``."""
+    cfg = load_fusion_config(shipped_preset("fusion_dtu"), input_dir=str(input_dir))
+    return replace(cfg, output=str(out), ply_name=ply_name)
+
+
 def score_cloud(name: str, ply: Path | None, gt_dir: Path, seed: int) -> dict:
     """DTU-protocol acc / comp / overall (mm) of a fused cloud; ``ply`` None (no point survived fusion)
     is an empty cloud: no numbers (None, ``null`` in metrics.json) and ``note`` "empty cloud", never
@@ -112,6 +119,34 @@ def score_cloud(name: str, ply: Path | None, gt_dir: Path, seed: int) -> dict:
     return {"acc": r.acc, "comp": r.comp, "overall": r.overall, "points": r.num_points}
 
 
+# What the stages after training cost, in training steps of this scene (inference of all views, fusion,
+# scoring): measured on a 2-core CPU machine (inference about 7 steps, fusion and scoring about 1).
+AFTER_TRAINING_IN_STEPS = {"inference": 7.0, "fusion": 0.25, "evaluation": 0.75}
+
+
+def _clock(seconds: float) -> str:
+    minutes, secs = divmod(int(round(seconds)), 60)
+    return f"{minutes}:{secs:02d}"
+
+
+class _Progress:
+    """The demo's stage lines: the stage, the elapsed time and, once training has timed a step, the
+    expected remaining time (the stages still to come, in training steps, times the measured step)."""
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.step_seconds: float | None = None
+
+    def line(self, stage: str) -> str:
+        elapsed = time.perf_counter() - self.start
+        text = f"elapsed {_clock(elapsed)}"
+        if self.step_seconds is not None:
+            stages = list(AFTER_TRAINING_IN_STEPS)
+            left = sum(AFTER_TRAINING_IN_STEPS[s] for s in stages[stages.index(stage) :])
+            text += f", about {_clock(left * self.step_seconds)} left"
+        return text
+
+
 def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
     """Run the five steps of the module docstring into ``out``; return the metrics (also ``metrics.json``).
 
@@ -121,6 +156,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
     start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
+    progress = _Progress()
 
     logger.info("[1/5] rendering the synthetic scene into %s", out / "scene")
     t = time.perf_counter()
@@ -140,11 +176,19 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
         "are not available here): the monocular prior is untrained",
         steps,
     )
+    after = sum(AFTER_TRAINING_IN_STEPS.values())
+    logger.info(
+        "[2/5] elapsed %s; the bar shows the training's remaining time, and the stages after it take "
+        "about %.0f more steps' time",
+        _clock(time.perf_counter() - start),
+        after,
+    )
     t = time.perf_counter()
     checkpoint = train_on_scene(scene, out / "train", steps, seed)
     timings["train"] = time.perf_counter() - t
+    progress.step_seconds = timings["train"] / max(steps, 1)
 
-    logger.info("[3/5] inferring depth for all %d views", SCENE_VIEWS)
+    logger.info("[3/5] inferring depth for all %d views (%s)", SCENE_VIEWS, progress.line("inference"))
     t = time.perf_counter()
     cfg, explicit = load_inference_config(shipped_preset("generic_test"), check=False)
     cfg = replace(
@@ -157,20 +201,17 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
     run_inference(cfg, explicit)
     timings["inference"] = time.perf_counter() - t
 
-    logger.info("[4/5] fusing the depth maps")
+    logger.info("[4/5] fusing the depth maps (%s)", progress.line("fusion"))
     t = time.perf_counter()
-    fusion_cfg = replace(
-        load_fusion_config(shipped_preset("fusion_dtu"), input_dir=str(out / "depth")),
-        output=str(out),
-        ply_name="points.ply",
-    )
-    fused = fuse_scan(fusion_cfg, scene.name)
+    fused = fuse_scan(fusion_config(out / "depth", out, "points.ply"), scene.name)
     timings["fusion"] = time.perf_counter() - t
 
-    logger.info("[5/5] DTU-protocol evaluation against the rendered ground truth")
+    logger.info(
+        "[5/5] DTU-protocol evaluation against the rendered ground truth (%s)", progress.line("evaluation")
+    )
     t = time.perf_counter()
     write_plane_baseline(scene, out / "depth" / scene.name, out / "baseline" / scene.name)
-    baseline_cfg = replace(fusion_cfg, input=str(out / "baseline"), ply_name="baseline_median_plane.ply")
+    baseline_cfg = fusion_config(out / "baseline", out, "baseline_median_plane.ply")
     baseline_ply = fuse_scan(baseline_cfg, scene.name).ply
     results = {
         name: score_cloud(name, ply, gt_dir, seed)

@@ -86,7 +86,7 @@ class LogConfig:
     keep_last: int = 3  # step checkpoints kept (best.pt is kept apart)
     best_metric: str = "abs_depth_error"  # validation key that selects best.pt
     best_mode: str = "min"
-    progress: bool = True  # tqdm bar on rank 0
+    progress: bool = True  # tqdm bar on rank 0 over the whole run (its remaining time is the run's)
     error_vis_max: float = 20.0  # depth error drawn white in the error image (dataset units, mm)
     # A new run (no --resume) into a run_dir that holds an earlier run (config.yaml or checkpoints) is an
     # error unless this is true; then the earlier config.yaml, checkpoints/ and tb/ are moved to

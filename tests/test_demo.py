@@ -8,6 +8,8 @@ same check fail.
 """
 
 import json
+import logging
+import re
 import shutil
 
 import numpy as np
@@ -16,17 +18,19 @@ import pytest
 from monomvsnet.data.io import read_cam_file, read_image, read_pfm, write_cam_file, write_image
 from monomvsnet.data.synthetic import render_scene
 from monomvsnet.demo import (
-    FUSION_OVERRIDES,
+    AFTER_TRAINING_IN_STEPS,
     SCENE_SIZE,
     SCENE_VIEWS,
+    _clock,
+    _Progress,
+    fusion_config,
     run_demo,
     score_cloud,
     summary,
     write_plane_baseline,
 )
-from monomvsnet.fusion import fuse_scan, load_fusion_config
+from monomvsnet.fusion import fuse_scan
 from monomvsnet.outputs import ScanOutputs, write_maps
-from monomvsnet.resources import shipped_preset
 
 pytestmark = (
     pytest.mark.slow
@@ -75,11 +79,7 @@ def write_gt_outputs(scene, out: ScanOutputs) -> ScanOutputs:
 def fuse_and_score(input_dir, out_dir, name, gt_dir) -> dict:
     """Steps 4 and 5 of the demo for one cloud: its DTU dynamic fusion, then the DTU-protocol score."""
     out_dir.mkdir(exist_ok=True)
-    cfg = load_fusion_config(
-        shipped_preset("fusion_dtu"),
-        [f"output='{out_dir}'", f"ply_name={name}.ply", *FUSION_OVERRIDES],
-        input_dir=str(input_dir),
-    )
+    cfg = fusion_config(input_dir, out_dir, f"{name}.ply")
     return score_cloud(name, fuse_scan(cfg, "generic").ply, gt_dir, seed=0)
 
 
@@ -119,10 +119,15 @@ def test_depth_maps_of_the_wrong_views_fail_the_check(demo_scene, tmp_path):
     assert not beats_baseline(net, baseline), (net, baseline)
 
 
-def test_demo_pipeline_writes_cloud_depth_and_metrics(tmp_path):
+def test_demo_pipeline_writes_cloud_depth_and_metrics(tmp_path, caplog):
     """render -> train (3 steps) -> infer -> fuse -> DTU evaluation: every output exists and is scored (a
-    short run; the README run uses 200 steps)."""
-    m = run_demo(tmp_path, seed=0, steps=3)
+    short run of the README's run); each stage after training says the expected remaining time."""
+    with caplog.at_level(logging.INFO, logger="monomvsnet.demo"):
+        m = run_demo(tmp_path, seed=0, steps=3)
+    stage_lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith(("[3/5]", "[4/5]"))]
+    assert len(stage_lines) == 2 and all(
+        re.search(r"elapsed \d+:\d\d, about \d+:\d\d left", t) for t in stage_lines
+    )
     assert (tmp_path / "metrics.json").is_file()
     assert json.loads((tmp_path / "metrics.json").read_text())["scene"]["views"] == 16
     depth = ScanOutputs(tmp_path / "depth" / "generic")
@@ -140,3 +145,17 @@ def test_demo_pipeline_writes_cloud_depth_and_metrics(tmp_path):
             assert 0 <= r["acc"] <= 20 and 0 <= r["comp"] <= 20
     assert "MonoMVSNet" in summary(m) and "median-depth planes" in summary(m)
     json.loads((tmp_path / "metrics.json").read_text(), parse_constant=lambda c: 1 / 0)  # strict JSON
+
+
+def test_remaining_time_counts_the_stages_still_to_come():
+    """After training, the remaining time is the later stages' cost in training steps times the step time."""
+    progress = _Progress()
+    assert "left" not in progress.line("inference")  # no step timed yet: no estimate
+    progress.step_seconds = 10.0
+    assert progress.line("inference").endswith(
+        f"about {_clock(10.0 * sum(AFTER_TRAINING_IN_STEPS.values()))} left"
+    )
+    assert progress.line("evaluation").endswith(
+        f"about {_clock(10.0 * AFTER_TRAINING_IN_STEPS['evaluation'])} left"
+    )
+    assert _clock(125.4) == "2:05"
