@@ -155,3 +155,15 @@ def test_twenty_training_steps_follow_the_plain_loss_curve(tmp_path):
     assert _deviation(fast, plain) <= max(2 * yardstick, 0.01), curves
     for curve in (fast, plain):  # both trained
         assert sum(curve[-5:]) < 0.9 * sum(curve[:5])
+
+
+def test_tracing_takes_the_plain_ops(monkeypatch):
+    """Under torch.onnx / torch.export / torch.compile the layers trace the portable ops (the oneDNN call
+    and the channels-last layout are eager-CPU choices): the module's own result, bit for bit."""
+    torch.manual_seed(0)
+    layer = LAYERS["3x3x3 conv"]
+    x = torch.randn(1, 8, 4, 16, 20)
+    with torch.inference_mode():
+        assert not torch.equal(conv3d(layer, x), layer(x))  # eager: oneDNN, another summation order
+        monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
+        assert torch.equal(conv3d(layer, x), layer(x))

@@ -1,7 +1,8 @@
 """CPU kernel choices: the same maths as the plain PyTorch call, on faster oneDNN paths.
 
 ``ModelConfig.fast_kernels`` (default True) turns these on; False keeps PyTorch's own dispatch. They
-apply to float32 CPU tensors outside autocast; other devices and dtypes take the plain call.
+apply to float32 CPU tensors in eager mode outside autocast; other devices and dtypes, and tracing
+(ONNX export, torch.compile), take the plain call.
 
 - 3-D convolutions (the cost regularisers). PyTorch sends a batch-1 3-D convolution with a 3x3x3
   kernel to a slow reference kernel (its dispatch heuristic, written for 2-D maps, counts only
@@ -28,13 +29,25 @@ def _cpu_autocast() -> bool:
         return torch.is_autocast_cpu_enabled()
 
 
+def _tracing() -> bool:
+    """True under torch.onnx, torch.export or torch.compile: they trace the plain, portable ops."""
+    compiler = getattr(torch, "compiler", None)
+    for name in ("is_exporting", "is_compiling"):
+        check = getattr(compiler, name, None)
+        if check is not None and check():
+            return True
+    return torch.onnx.is_in_onnx_export()
+
+
 def use_onednn(x: torch.Tensor, weight: torch.Tensor) -> bool:
-    """oneDNN serves float32 CPU tensors here; autocast and other devices keep PyTorch's dispatch."""
+    """oneDNN serves float32 CPU tensors in eager mode; autocast, other devices and tracing (ONNX
+    export, torch.compile) keep PyTorch's dispatch."""
     return (
         x.device.type == "cpu"
         and x.dtype == weight.dtype == torch.float32
         and torch.backends.mkldnn.is_available()
         and not _cpu_autocast()
+        and not _tracing()
     )
 
 
