@@ -2,7 +2,7 @@
 
 import logging
 
-from .config import ModelConfig
+from .config.model import ModelConfig
 
 logger = logging.getLogger("monomvsnet")
 
@@ -12,7 +12,7 @@ __version__ = "0.1.0"
 
 def __getattr__(name: str):
     # MonoMVSNet is imported on first use, so that ``import monomvsnet.<module>`` does not load torch by
-    # itself: the fusion console script (monomvsnet.fuse_cli) sets OMP_WAIT_POLICY before torch loads.
+    # itself: the fusion console script (monomvsnet.fusion.cli) sets OMP_WAIT_POLICY before torch loads.
     if name == "MonoMVSNet":
         from .models.monomvsnet import MonoMVSNet
 

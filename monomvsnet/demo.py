@@ -28,18 +28,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_write_json
+from .config.resources import shipped_preset
+from .config.sections import DatasetSection
 from .data.io import read_pfm
-from .data.synthetic import render_scene
-from .errors import run_cli
 from .eval.depth import evaluate_folder
 from .eval.dtu import evaluate_scan
-from .fusion import fuse_scan, load_fusion_config
+from .fusion.config import load_fusion_config
+from .fusion.scan import fuse_scan
 from .inference import load_inference_config, run_inference
-from .malloc import fixed_mmap_threshold
 from .outputs import ScanOutputs, copy_cams_and_images, write_maps
-from .resources import shipped_preset
-from .sections import DatasetSection
+from .synthetic.layouts import render_scene
+from .utils.atomic import atomic_write_json
+from .utils.errors import run_cli
+from .utils.malloc import fixed_mmap_threshold
 
 logger = logging.getLogger("monomvsnet.demo")
 
@@ -55,8 +56,9 @@ def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
     The run is the shipped ``synthetic`` preset with the scene as its data. No validation pass (it would
     cost as much as the training on this scene): the last step is used.
     """
-    from .run_config import check_run_config, load_run_config
-    from .trainer import list_checkpoints, train
+    from .training.config import check_run_config, load_run_config
+    from .training.run import train
+    from .training.trainer import list_checkpoints
 
     cfg = load_run_config(shipped_preset("synthetic"))
     data = DatasetSection("generic", {"root": str(scene), "num_views": 3, "mode": "train", "augment": "dtu"})

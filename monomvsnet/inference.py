@@ -50,7 +50,17 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
-from .atomic import (
+from .config.io import MISSING, ConfigError, check_required, load_config, parse_overrides, read_yaml
+from .config.io import save_yaml as save_config_yaml
+from .config.model import ModelConfig
+from .config.resources import preset_path
+from .config.sections import ComputeSection, DatasetSection, WeightsSection
+from .data.common import MVSDataConfig, MVSDataset
+from .data.registry import DATASETS, dataset_config, loader_error
+from .models.checkpoint import build_model
+from .models.monomvsnet import MonoMVSNet
+from .outputs import ScanOutputs, write_view
+from .utils.atomic import (
     aside_dir_for,
     atomic_copy,
     atomic_write_json,
@@ -60,19 +70,9 @@ from .atomic import (
     replace_dir,
     staging_dir_for,
 )
-from .checkpoint import build_model
-from .config import ModelConfig
-from .config_io import MISSING, ConfigError, check_required, load_config, parse_overrides, read_yaml
-from .config_io import save_yaml as save_config_yaml
-from .data.common import MVSDataConfig, MVSDataset
-from .data.registry import DATASETS
-from .distributed import DistInfo, init_distributed
-from .errors import run_cli
-from .malloc import fixed_mmap_threshold, peak_memory_gb
-from .models.monomvsnet import MonoMVSNet
-from .outputs import ScanOutputs, write_view
-from .resources import preset_path
-from .sections import ComputeSection, DatasetSection, WeightsSection, dataset_config, loader_error
+from .utils.distributed import DistInfo, init_distributed
+from .utils.errors import run_cli
+from .utils.malloc import fixed_mmap_threshold, peak_memory_gb
 
 logger = logging.getLogger(__name__)
 

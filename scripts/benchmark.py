@@ -44,9 +44,9 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
-from monomvsnet.checkpoint import build_model  # noqa: E402
-from monomvsnet.malloc import fixed_mmap_threshold, keep_freed_memory, peak_memory_gb  # noqa: E402
-from monomvsnet.sections import WeightsSection  # noqa: E402
+from monomvsnet.config.sections import WeightsSection  # noqa: E402
+from monomvsnet.models.checkpoint import build_model  # noqa: E402
+from monomvsnet.utils.malloc import fixed_mmap_threshold, keep_freed_memory, peak_memory_gb  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -75,7 +75,7 @@ def synthetic_inputs(V: int, H: int, W: int, device: torch.device, seed: int = 0
     from monomvsnet.data.registry import build_dataset
 
     with tempfile.TemporaryDirectory(prefix="monomvsnet_bench_") as tmp:
-        render = [sys.executable, "-m", "monomvsnet.data.synthetic", "--out", tmp, "--seed", str(seed)]
+        render = [sys.executable, "-m", "monomvsnet.synthetic", "--out", tmp, "--seed", str(seed)]
         render += ["--views", str(max(V, 5)), "--size", f"{W}x{H}", "--layouts", "generic"]
         subprocess.run(render, check=True, stdout=subprocess.DEVNULL, cwd=REPO)
         sample = build_dataset("generic", root=str(Path(tmp) / "generic"), num_views=V)[0]

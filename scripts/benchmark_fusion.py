@@ -5,11 +5,11 @@
 
 The printed ratio is against the authors' fusion (NumPy + cv2, one process, test_dtu_dypcd.py of
 JianfeiJ/MonoMVSNet) at 1152x832 with 10 sources, timed on the 2-core development machine. Timed:
-:func:`monomvsnet.fusion.fuse_view` plus lifting the surviving pixels to world points, with the inputs
+:func:`monomvsnet.fusion.kernel.fuse_view` plus lifting the surviving pixels to world points, with the inputs
 already on the device. The scene is a slanted, gently curved surface 500-800 mm from cameras on an arc,
 with 1 mm depth noise so that the masks are mixed; ``--photo-fraction`` is the share of pixels above the
 confidence threshold (only those are checked; 1.0 = the worst case). Like fusion.py, it sets
-OMP_WAIT_POLICY=PASSIVE unless set, and keeps freed memory for reuse (monomvsnet.malloc).
+OMP_WAIT_POLICY=PASSIVE unless set, and keeps freed memory for reuse (monomvsnet.utils.malloc).
 """
 
 from __future__ import annotations
@@ -27,9 +27,14 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as fusion.py does (before
 import torch  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from monomvsnet.fusion import FusionConfig, fuse_view, resolve_device, rule_for_scan  # noqa: E402
+from monomvsnet.fusion.config import (
+    FusionConfig,  # noqa: E402
+    rule_for_scan,
+)
+from monomvsnet.fusion.kernel import fuse_view  # noqa: E402
+from monomvsnet.fusion.scan import resolve_device  # noqa: E402
 from monomvsnet.geometry import backproject, pixel_grid, projection_matrix  # noqa: E402
-from monomvsnet.malloc import keep_freed_memory  # noqa: E402
+from monomvsnet.utils.malloc import keep_freed_memory  # noqa: E402
 
 # The authors' fusion of one such view (10 sources, 1152x832) on the 2-core development machine.
 REFERENCE_SECONDS = 2.4
@@ -76,7 +81,7 @@ def benchmark_fusion(
     """Median seconds per reference view (after one warm-up run) and the setting.
 
     Measured under the process's malloc policy: :func:`main` sets fusion.py's
-    (:func:`monomvsnet.malloc.keep_freed_memory`).
+    (:func:`monomvsnet.utils.malloc.keep_freed_memory`).
     """
     dev = resolve_device(device)
     K, E, depth = synthetic_views(height, width, num_sources + 1, seed)

@@ -1,4 +1,4 @@
-"""Folder of photos -> point cloud; see monomvsnet/reconstruct.py (monomvsnet-reconstruct).
+"""Folder of photos -> point cloud; see monomvsnet/sfm/reconstruct.py (monomvsnet-reconstruct).
 
 python scripts/reconstruct.py IMAGES_DIR OUT_DIR --checkpoint CKPT [--until scene]
 """
@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from monomvsnet.reconstruct import main  # noqa: E402
+from monomvsnet.sfm.reconstruct import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main())

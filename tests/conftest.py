@@ -4,8 +4,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from monomvsnet import malloc
 from monomvsnet.geometry import projection_matrix
+from monomvsnet.utils import malloc
 
 REPO = Path(__file__).resolve().parents[1]
 # Key names and shapes of the authors' checkpoint and the two backbone checkpoints (interfaces).
@@ -35,7 +35,8 @@ def one_torch_thread():
 
 
 def record_mallopt(mp: pytest.MonkeyPatch) -> list[tuple[int, int]]:
-    """Replace glibc's mallopt (:mod:`monomvsnet.malloc`) by a recorder: the (param, value) of each call."""
+    """Replace glibc's mallopt (:mod:`monomvsnet.utils.malloc`) by a recorder: the (param, value) of each
+    call."""
     calls: list[tuple[int, int]] = []
     mp.setattr(malloc, "_mallopt", lambda param, value: calls.append((param, value)) or True)
     return calls

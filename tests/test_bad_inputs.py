@@ -2,7 +2,7 @@
 
 Each case builds a small valid input (the synthetic renderer's scene, rendered once per module, or a
 hand-made file), corrupts one thing and checks that the reader, loader or evaluator raises a
-:class:`~monomvsnet.errors.UserError` whose one-line message names the file (or key) and the fault, or,
+:class:`~monomvsnet.utils.errors.UserError` whose one-line message names the file (or key) and the fault, or,
 for the metrics, that the result reports the failure instead of a good score.
 """
 
@@ -21,39 +21,30 @@ import torch
 from test_eval_dtu import make_gt
 from torch.utils.data import DataLoader
 
-from monomvsnet.colmap import ColmapError, ConvertConfig, SparseScene, write_scene
-from monomvsnet.config_io import ConfigError
-from monomvsnet.data.io import (
-    MVSFormatError,
-    read_cam_file,
-    read_image,
-    read_pair_file,
-    read_pfm,
-    write_cam_file,
-    write_image,
-    write_pair_file,
-    write_pfm,
-)
+from monomvsnet.config.io import ConfigError
+from monomvsnet.data.cams import read_cam_file, write_cam_file
+from monomvsnet.data.io import MVSFormatError, read_image, read_pfm, write_image, write_pfm
+from monomvsnet.data.pairs import read_pair_file, write_pair_file
 from monomvsnet.data.registry import build_dataset
-from monomvsnet.data.synthetic import render_scene
 from monomvsnet.demo import score_cloud, summary
-from monomvsnet.errors import UserError, one_line
 from monomvsnet.eval import depth as eval_depth
 from monomvsnet.eval import dtu as eval_dtu
+from monomvsnet.eval.metrics import depth_error_metrics
 from monomvsnet.eval.pointcloud import ply_vertex_count, read_ply_points, write_ply
-from monomvsnet.eval.tanks import (
-    SubmissionError,
+from monomvsnet.eval.tanks.evaluate import (
     evaluate_scene,
-    package_submission,
     read_crop_volume,
     read_transform,
-    split_scenes,
     write_crop_volume,
     write_trajectory,
 )
-from monomvsnet.fusion import load_fusion_config, run_fusion
-from monomvsnet.metrics import depth_error_metrics
-from monomvsnet.reconstruct import ReconstructError, list_images
+from monomvsnet.eval.tanks.submission import SubmissionError, package_submission, split_scenes
+from monomvsnet.fusion.config import load_fusion_config
+from monomvsnet.fusion.scan import run_fusion
+from monomvsnet.sfm.colmap import ColmapError, ConvertConfig, SparseScene, write_scene
+from monomvsnet.sfm.reconstruct import ReconstructError, list_images
+from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.utils.errors import UserError, one_line
 
 W = H = 128
 V = 4
@@ -782,7 +773,7 @@ def test_one_line_error_through_a_subprocess(generic):
         "import sys\n"
         "from torch.utils.data import DataLoader\n"
         "from monomvsnet.data.registry import build_dataset\n"
-        "from monomvsnet.errors import UserError, one_line\n"
+        "from monomvsnet.utils.errors import UserError, one_line\n"
         f"ds = build_dataset('generic', root={str(generic)!r}, num_views=3)\n"
         "try:\n"
         "    list(DataLoader(ds, batch_size=1, num_workers=2))\n"

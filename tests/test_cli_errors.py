@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 
 from monomvsnet.data.io import MVSFormatError, read_pfm, write_pfm
-from monomvsnet.data.synthetic import render_scene
-from monomvsnet.errors import UserError, one_line, run_cli
 from monomvsnet.eval.pointcloud import write_ply
-from monomvsnet.eval.tanks import write_trajectory
+from monomvsnet.eval.tanks.evaluate import write_trajectory
+from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.utils.errors import UserError, one_line, run_cli
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -117,17 +117,17 @@ def cases(f) -> list[tuple[str, list[str], tuple[str, ...]]]:
             ["fusion.py", "--config", "configs/fusion_dtu.yaml", "--input", "/no/such/dir"],
             ("/no/such/dir",),
         ),
-        ("colmap missing model", ["-m", "monomvsnet.colmap", "/no/such/model", out], ("/no/such/model",)),
+        ("colmap missing model", ["-m", "monomvsnet.sfm.colmap", "/no/such/model", out], ("/no/such/model",)),
         (
             "reconstruct missing photos",
-            ["-m", "monomvsnet.reconstruct", "/no/such/photos", out, "--until", "sfm"],
+            ["-m", "monomvsnet.sfm.reconstruct", "/no/such/photos", out, "--until", "sfm"],
             ("/no/such/photos",),
         ),
         (
             "reconstruct unknown --infer key",
             [
                 "-m",
-                "monomvsnet.reconstruct",
+                "monomvsnet.sfm.reconstruct",
                 generic + "/images",
                 out,
                 "--random-weights",
@@ -138,7 +138,7 @@ def cases(f) -> list[tuple[str, list[str], tuple[str, ...]]]:
         ),
         (
             "reconstruct bad checkpoint",
-            ["-m", "monomvsnet.reconstruct", generic + "/images", out, "--checkpoint", "/no/such.ckpt"],
+            ["-m", "monomvsnet.sfm.reconstruct", generic + "/images", out, "--checkpoint", "/no/such.ckpt"],
             ("/no/such.ckpt",),
         ),
         (
@@ -213,7 +213,7 @@ def test_file_faults_reach_the_user_as_one_line(files, tmp_path):
     photos = tmp_path / "photos"
     shutil.copytree(gen / "images", photos)
     (photos / "IMG_0001.HEIC").write_bytes(b"\x00\x00\x00\x18ftypheic")
-    argv = ["-m", "monomvsnet.reconstruct", str(photos), str(tmp_path / "rec"), "--until", "sfm"]
+    argv = ["-m", "monomvsnet.sfm.reconstruct", str(photos), str(tmp_path / "rec"), "--until", "sfm"]
     assert_one_line_error(run(argv, REPO), "IMG_0001.HEIC")
 
     argv = ["test.py", "--config", "configs/generic_test.yaml", f"dataset.root={gen}", "weights.random=true"]
@@ -245,9 +245,9 @@ def test_debug_flag_and_environment_show_the_traceback(files):
 
 
 def test_python_m_of_cli_modules_parses_arguments():
-    """`python -m monomvsnet.colmap` / `.reconstruct` without arguments print usage and exit 2 (they used
+    """`python -m monomvsnet.sfm.colmap` / `.reconstruct` without arguments print usage and exit 2 (they used
     to exit 0 having done nothing)."""
-    for module in ("monomvsnet.colmap", "monomvsnet.reconstruct"):
+    for module in ("monomvsnet.sfm.colmap", "monomvsnet.sfm.reconstruct"):
         proc = run(["-m", module], REPO)
         assert proc.returncode == 2 and "usage:" in proc.stderr, (module, proc.stderr)
 

@@ -1,5 +1,5 @@
-"""Tests of the COLMAP conversion (monomvsnet.colmap) and the photos-to-point-cloud driver
-(monomvsnet.reconstruct), on the project's synthetic scene (320x256, 16 views, exact GT cameras).
+"""Tests of the COLMAP conversion (monomvsnet.sfm.colmap) and the photos-to-point-cloud driver
+(monomvsnet.sfm.reconstruct), on the project's synthetic scene (320x256, 16 views, exact GT cameras).
 
 Whole-file cost on 2 cores: one render (~5 s), one pycolmap SfM run (~10 s) and a few small model
 conversions.
@@ -13,13 +13,15 @@ import plyfile
 import pytest
 from scipy.spatial.transform import Rotation
 
-from monomvsnet import colmap
-from monomvsnet.colmap import ColmapError, ConvertConfig, SparseScene, convert_model
-from monomvsnet.data import synthetic
+from monomvsnet import synthetic
+from monomvsnet.config.sections import WeightsSection
+from monomvsnet.data.cams import CAM_NUM_DEPTH, read_cam_file
 from monomvsnet.data.generic import GenericConfig, GenericDataset
-from monomvsnet.data.io import CAM_NUM_DEPTH, read_cam_file, read_pair_file, read_pfm
-from monomvsnet.reconstruct import ReconstructConfig, ReconstructError, list_images, main, reconstruct
-from monomvsnet.sections import WeightsSection
+from monomvsnet.data.io import read_pfm
+from monomvsnet.data.pairs import read_pair_file
+from monomvsnet.sfm import colmap
+from monomvsnet.sfm.colmap import ColmapError, ConvertConfig, SparseScene, convert_model
+from monomvsnet.sfm.reconstruct import ReconstructConfig, ReconstructError, list_images, main, reconstruct
 
 pycolmap = pytest.importorskip(
     "pycolmap", minversion="4.0", reason="pycolmap >= 4.0 is not installed (pip install 'pycolmap>=4')"

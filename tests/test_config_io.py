@@ -4,8 +4,8 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from monomvsnet.config import ModelConfig
-from monomvsnet.config_io import ConfigError, check_required, load_config, merge, parse_overrides, to_dict
+from monomvsnet.config.io import ConfigError, check_required, load_config, merge, parse_overrides, to_dict
+from monomvsnet.config.model import ModelConfig
 
 
 @dataclass

@@ -11,13 +11,15 @@ import pytest
 import torch
 import yaml
 
-from monomvsnet import ModelConfig, MonoMVSNet, checkpoint, inference, trainer
-from monomvsnet.config_io import ConfigError, load_config, merge_dicts, parse_overrides, save_yaml, to_dict
+from monomvsnet import ModelConfig, MonoMVSNet, inference
+from monomvsnet.config.io import ConfigError, load_config, merge_dicts, parse_overrides, save_yaml, to_dict
+from monomvsnet.config.sections import ComputeSection, DatasetSection, WeightsSection
 from monomvsnet.data.io import MVSFormatError
-from monomvsnet.data.synthetic import render_scene
 from monomvsnet.inference import InferenceConfig, load_inference_config
-from monomvsnet.run_config import RunConfig, check_run_config, load_run_config
-from monomvsnet.sections import ComputeSection, DatasetSection, WeightsSection
+from monomvsnet.models import checkpoint
+from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.training import run
+from monomvsnet.training.config import RunConfig, check_run_config, load_run_config
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "monomvsnet"
@@ -249,7 +251,7 @@ def test_loader_errors_carry_their_field_as_data(tmp_path):
         [f"data.train.root={tmp_path / 's' / 'dtu_training'}", "data.train.num_views=5", "data.val=null"],
     )
     with pytest.raises(ConfigError, match=r"^data\.train\.num_views \(dtu_train\): ") as err:
-        trainer.build_datasets(cfg)
+        run.build_datasets(cfg)
     assert err.value.key == "data.train.num_views"
 
 
@@ -259,13 +261,15 @@ def test_loader_errors_carry_their_field_as_data(tmp_path):
 def test_every_caller_builds_the_network_with_the_one_builder():
     """trainer, inference and the benchmark script use checkpoint.build_model; the model package imports
     nothing above it and MonoMVSNet has no loader of its own."""
-    assert trainer.build_model is checkpoint.build_model and inference.build_model is checkpoint.build_model
+    assert run.build_model is checkpoint.build_model and inference.build_model is checkpoint.build_model
     assert not hasattr(MonoMVSNet, "from_checkpoint")
     for path in (PACKAGE / "models").glob("*.py"):
-        assert "..checkpoint" not in path.read_text() and "from monomvsnet" not in path.read_text(), path
-    assert "from monomvsnet.checkpoint import build_model" in (REPO / "scripts" / "benchmark.py").read_text()
+        if path.name != "checkpoint.py":  # the builder itself, on top of the network
+            assert ".checkpoint" not in path.read_text() and "from monomvsnet" not in path.read_text(), path
+    benchmark = (REPO / "scripts" / "benchmark.py").read_text()
+    assert "from monomvsnet.models.checkpoint import build_model" in benchmark
     sources = [p for p in PACKAGE.rglob("*.py") if "pre-fix CVPE camera matrix" in p.read_text()]
-    assert sources == [PACKAGE / "checkpoint.py"]  # the legacy-CVPE warning is written once
+    assert sources == [PACKAGE / "models" / "checkpoint.py"]  # the legacy-CVPE warning is written once
 
 
 def test_builder_warns_once_for_an_authors_checkpoint_in_training_and_inference(tmp_path, caplog):

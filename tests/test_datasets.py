@@ -14,7 +14,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from monomvsnet import ModelConfig, MonoMVSNet
-from monomvsnet.config import LossConfig
+from monomvsnet.config.model import LossConfig
 from monomvsnet.data.augment import (
     JitterParams,
     adjust_hue,
@@ -22,20 +22,14 @@ from monomvsnet.data.augment import (
     motion_blur,
     motion_blur_kernel,
 )
+from monomvsnet.data.cams import read_cam_file, write_cam_file
 from monomvsnet.data.common import fit_size, nearest_resize, read_scan_list
 from monomvsnet.data.dtu import crop_raw_to_image, dtu_test_size
-from monomvsnet.data.io import (
-    MVSFormatError,
-    read_cam_file,
-    read_image,
-    read_pfm,
-    write_cam_file,
-    write_image,
-)
+from monomvsnet.data.io import MVSFormatError, read_image, read_pfm, write_image
 from monomvsnet.data.registry import DATASETS, build_dataset
-from monomvsnet.data.synthetic import render_scene
 from monomvsnet.data.tanks import center_crop_to_multiple
-from monomvsnet.losses import MonoMVSLoss
+from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.training.losses import MonoMVSLoss
 
 W, H, NUM_VIEWS = 320, 256, 6  # multiples of 64: the DTU-training and BlendedMVS loaders do not resize
 TNT_W, TNT_H = 1920, 1080

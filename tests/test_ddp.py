@@ -17,14 +17,15 @@ from conftest import cpu_run_overrides
 from torch.optim.lr_scheduler import LambdaLR
 from torch.utils.data import Dataset, default_collate
 
-from monomvsnet.checkpoint import build_model
-from monomvsnet.data.synthetic import render_scene
-from monomvsnet.distributed import STREAM_LOSS, derive_seed, init_distributed
-from monomvsnet.losses import MonoMVSLoss
-from monomvsnet.metrics import mvs_metrics
+from monomvsnet.eval.metrics import mvs_metrics
+from monomvsnet.models.checkpoint import build_model
 from monomvsnet.models.weights import load_torch_file
-from monomvsnet.run_config import check_run_config, load_run_config
-from monomvsnet.trainer import MODEL_INPUTS, Trainer, build_datasets, warmup_multistep
+from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.training.config import check_run_config, load_run_config
+from monomvsnet.training.losses import MonoMVSLoss
+from monomvsnet.training.run import build_datasets
+from monomvsnet.training.trainer import MODEL_INPUTS, Trainer, warmup_multistep
+from monomvsnet.utils.distributed import STREAM_LOSS, derive_seed, init_distributed
 
 pytestmark = pytest.mark.slow  # end to end; `pytest -m 'not slow'` skips it
 

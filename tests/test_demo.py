@@ -15,8 +15,8 @@ import shutil
 import numpy as np
 import pytest
 
-from monomvsnet.data.io import read_cam_file, read_image, read_pfm, write_cam_file, write_image
-from monomvsnet.data.synthetic import render_scene
+from monomvsnet.data.cams import read_cam_file, write_cam_file
+from monomvsnet.data.io import read_image, read_pfm, write_image
 from monomvsnet.demo import (
     AFTER_TRAINING_IN_STEPS,
     SCENE_SIZE,
@@ -29,8 +29,9 @@ from monomvsnet.demo import (
     summary,
     write_plane_baseline,
 )
-from monomvsnet.fusion import fuse_scan
+from monomvsnet.fusion.scan import fuse_scan
 from monomvsnet.outputs import ScanOutputs, write_maps
+from monomvsnet.synthetic.layouts import render_scene
 
 pytestmark = (
     pytest.mark.slow

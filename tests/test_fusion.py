@@ -16,25 +16,23 @@ import torch
 import torch.nn.functional as F
 from conftest import random_views, record_mallopt
 
-from monomvsnet.config_io import ConfigError
-from monomvsnet.data import synthetic
-from monomvsnet.data.io import read_cam_file, read_image, read_pfm, write_image
+from monomvsnet import synthetic
+from monomvsnet.config.io import ConfigError
+from monomvsnet.data.cams import read_cam_file
+from monomvsnet.data.io import read_image, read_pfm, write_image
 from monomvsnet.eval.dtu import evaluate_scan
-from monomvsnet.fusion import (
+from monomvsnet.fusion.cli import cli_main
+from monomvsnet.fusion.config import (
     DynamicFusionConfig,
     FusionConfig,
     FusionError,
-    LevelCounter,
-    LevelIndex,
-    cli_main,
     dynamic_rule,
-    fuse_scan,
-    fuse_view,
     load_fusion_config,
     normal_rule,
     rule_for_scan,
-    run_fusion,
 )
+from monomvsnet.fusion.kernel import LevelCounter, LevelIndex, fuse_view
+from monomvsnet.fusion.scan import fuse_scan, run_fusion
 from monomvsnet.geometry import projection_matrix
 from monomvsnet.outputs import ScanOutputs, write_maps
 

@@ -7,7 +7,8 @@ from conftest import random_views
 from test_model import make_inputs
 
 from monomvsnet import MonoMVSNet
-from monomvsnet.fusion import FusionConfig, fuse_view, rule_for_scan
+from monomvsnet.fusion.config import FusionConfig, rule_for_scan
+from monomvsnet.fusion.kernel import fuse_view
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 

@@ -19,10 +19,10 @@ from conftest import record_mallopt
 from torch.utils.data import default_collate
 
 from monomvsnet import ModelConfig, MonoMVSNet
-from monomvsnet.checkpoint import build_model, save_model_checkpoint
-from monomvsnet.config_io import ConfigError, load_config
-from monomvsnet.data.io import read_cam_file, read_image, read_pair_file, read_pfm
-from monomvsnet.data.synthetic import build_scene, render_scene, scene_mesh
+from monomvsnet.config.io import ConfigError, load_config
+from monomvsnet.data.cams import read_cam_file
+from monomvsnet.data.io import read_image, read_pfm
+from monomvsnet.data.pairs import read_pair_file
 from monomvsnet.inference import (
     InferenceConfig,
     build_test_dataset,
@@ -33,6 +33,9 @@ from monomvsnet.inference import (
     model_keys,
     run_inference,
 )
+from monomvsnet.models.checkpoint import build_model, save_model_checkpoint
+from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic.scene import build_scene, scene_mesh
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
@@ -367,4 +370,4 @@ def test_malloc_policy_is_the_entry_points(base_run, tmp_path, monkeypatch):
     entry (test.py, monomvsnet-test) fixes the mmap threshold, even before it reads its arguments."""
     calls = record_mallopt(monkeypatch)
     assert cli_main(["--config", str(tmp_path / "missing.yaml")]) == 2
-    assert calls == [(-3, 16 << 20)]  # M_MMAP_THRESHOLD, monomvsnet.malloc.fixed_mmap_threshold()
+    assert calls == [(-3, 16 << 20)]  # M_MMAP_THRESHOLD, monomvsnet.utils.malloc.fixed_mmap_threshold()

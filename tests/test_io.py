@@ -7,19 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from monomvsnet.data.io import (
-    CamFile,
-    MVSFormatError,
-    depth_range_from_cam,
-    read_cam_file,
-    read_image,
-    read_pair_file,
-    read_pfm,
-    write_cam_file,
-    write_image,
-    write_pair_file,
-    write_pfm,
-)
+from monomvsnet.data.cams import CamFile, depth_range_from_cam, read_cam_file, write_cam_file
+from monomvsnet.data.io import MVSFormatError, read_image, read_pfm, write_image, write_pfm
+from monomvsnet.data.pairs import read_pair_file, write_pair_file
 
 # ----------------------------------------------------------------------------------------------------
 # PFM

@@ -13,11 +13,11 @@ from conftest import cpu_run_overrides
 from torch.profiler import ProfilerActivity, profile
 
 from monomvsnet import ModelConfig, MonoMVSNet
-from monomvsnet.data.synthetic import render_scene
 from monomvsnet.models.fpn import FPN4
 from monomvsnet.models.kernels import conv3d
 from monomvsnet.models.regularizer import CostRegularizer
-from monomvsnet.trainer import main as train_main
+from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.training.run import main as train_main
 
 LAYERS = {
     "flat conv": nn.Conv3d(8, 16, (1, 3, 3), padding=(0, 1, 1), bias=False),

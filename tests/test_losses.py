@@ -1,12 +1,13 @@
-"""Tests for the training objective (monomvsnet/losses.py), against known answers of the authors' DTU loss."""
+"""Tests for the training objective (monomvsnet/training/losses.py), against known answers of the authors'
+DTU loss."""
 
 import math
 
 import pytest
 import torch
 
-from monomvsnet.config import LossConfig
-from monomvsnet.losses import (
+from monomvsnet.config.model import LossConfig
+from monomvsnet.training.losses import (
     MonoMVSLoss,
     _random_valid_pixels,
     cross_entropy_loss,

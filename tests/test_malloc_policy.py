@@ -5,9 +5,10 @@ functions they call leave it alone (tests/test_inference.py, tests/test_fusion.p
 import pytest
 from conftest import record_mallopt
 
-from monomvsnet import demo, reconstruct
+from monomvsnet import demo
+from monomvsnet.sfm import reconstruct
 
-FIXED_MMAP_THRESHOLD = [(-3, 16 << 20)]  # M_MMAP_THRESHOLD, monomvsnet.malloc.fixed_mmap_threshold()
+FIXED_MMAP_THRESHOLD = [(-3, 16 << 20)]  # M_MMAP_THRESHOLD, monomvsnet.utils.malloc.fixed_mmap_threshold()
 
 
 def test_demo_main_fixes_the_mmap_threshold(monkeypatch):

@@ -5,8 +5,8 @@ import torch
 from conftest import read_tsv
 
 from monomvsnet import ModelConfig, MonoMVSNet
-from monomvsnet.checkpoint import build_model, save_model_checkpoint
-from monomvsnet.sections import WeightsSection
+from monomvsnet.config.sections import WeightsSection
+from monomvsnet.models.checkpoint import build_model, save_model_checkpoint
 
 
 def make_cameras(B: int, V: int, H: int, W: int, baseline: float = 40.0):

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from monomvsnet.data.io import CAM_NUM_DEPTH, MVSFormatError, write_pair_file, write_pfm
+from monomvsnet.data.cams import CAM_NUM_DEPTH
+from monomvsnet.data.io import MVSFormatError, write_pfm
+from monomvsnet.data.pairs import write_pair_file
 from monomvsnet.outputs import (
     ScanOutputs,
     copy_cams_and_images,

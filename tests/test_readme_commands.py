@@ -33,10 +33,11 @@ import torch
 import yaml
 
 from monomvsnet import ModelConfig, MonoMVSNet
-from monomvsnet.checkpoint import save_model_checkpoint
-from monomvsnet.data.io import read_cam_file, read_image, read_pfm, write_cam_file, write_image, write_pfm
-from monomvsnet.data.synthetic import render_scene
-from monomvsnet.eval.tanks import write_trajectory
+from monomvsnet.data.cams import read_cam_file, write_cam_file
+from monomvsnet.data.io import read_image, read_pfm, write_image, write_pfm
+from monomvsnet.eval.tanks.evaluate import write_trajectory
+from monomvsnet.models.checkpoint import save_model_checkpoint
+from monomvsnet.synthetic.layouts import render_scene
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
@@ -499,7 +500,7 @@ HANDLERS = [
     (r"^python -m monomvsnet\.eval\.dtu", handle_eval_dtu),
     (r"^python -m monomvsnet\.eval\.depth", handle_eval_depth),
     (r"^python -m monomvsnet\.eval\.tanks", handle_tanks),
-    (r"^python -m monomvsnet\.data\.synthetic", handle_synthetic),
+    (r"^python -m monomvsnet\.synthetic", handle_synthetic),
     (r"^monomvsnet-reconstruct", handle_reconstruct),
     (r"^monomvsnet-colmap2mvs", handle_colmap2mvs),
     (r"^tensorboard", handle_tensorboard),

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from monomvsnet.config_io import MISSING, extra_field, to_dict
+from monomvsnet.config.io import MISSING, extra_field, to_dict
 from monomvsnet.data.registry import DATASETS
 
 README = Path(__file__).resolve().parents[1] / "README.md"

@@ -1,5 +1,6 @@
-"""The shipped presets and split lists (monomvsnet/resources.py): one copy of each file, found by name from
-any working directory, and an error (never a fallback) that lists them when a name is not shipped."""
+"""The shipped presets and split lists (monomvsnet/config/resources.py): one copy of each file, found by
+name from any working directory, and an error (never a fallback) that lists them when a name is not
+shipped."""
 
 from __future__ import annotations
 
@@ -11,13 +12,13 @@ from pathlib import Path
 
 import pytest
 
-from monomvsnet import resources
-from monomvsnet.config_io import ConfigError
+from monomvsnet.config import resources
+from monomvsnet.config.io import ConfigError
 from monomvsnet.data.common import read_scan_list
-from monomvsnet.eval.tanks import split_scenes
-from monomvsnet.fusion import load_fusion_config
+from monomvsnet.eval.tanks.submission import split_scenes
+from monomvsnet.fusion.config import load_fusion_config
 from monomvsnet.inference import load_inference_config
-from monomvsnet.run_config import load_run_config
+from monomvsnet.training.config import load_run_config
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "monomvsnet"
@@ -91,7 +92,7 @@ def test_split_lists_resolve_from_any_directory(tmp_path, monkeypatch):
 
 
 def test_training_check_names_the_key_of_a_missing_list(tmp_path, monkeypatch):
-    from monomvsnet.run_config import check_run_config
+    from monomvsnet.training.config import check_run_config
 
     monkeypatch.chdir(tmp_path)
     cfg = load_run_config(
@@ -103,7 +104,7 @@ def test_training_check_names_the_key_of_a_missing_list(tmp_path, monkeypatch):
 
 
 def test_fusion_entry_sets_the_wait_policy_before_torch():
-    """``monomvsnet-fuse`` (monomvsnet.fuse_cli) and fusion.py: OMP_WAIT_POLICY=PASSIVE is in the
+    """``monomvsnet-fuse`` (monomvsnet.fusion.cli) and fusion.py: OMP_WAIT_POLICY=PASSIVE is in the
     environment when torch is first imported (``import monomvsnet`` alone does not import torch)."""
     code = (
         "import os, sys\n"
@@ -120,7 +121,7 @@ def test_fusion_entry_sets_the_wait_policy_before_torch():
     )
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     env["PYTHONPATH"] = f"{REPO}{os.pathsep}{env.get('PYTHONPATH', '')}"
-    for module, cwd in (("monomvsnet.fuse_cli", None), ("fusion", REPO)):
+    for module, cwd in (("monomvsnet.fusion.cli", None), ("fusion", REPO)):
         proc = subprocess.run(
             [sys.executable, "-c", code.format(module=module)],
             cwd=cwd,

@@ -1,4 +1,4 @@
-"""Tests of the synthetic scene renderer (monomvsnet.data.synthetic), on a small 160x128, 16-view render."""
+"""Tests of the synthetic scene renderer (monomvsnet.synthetic), on a small 160x128, 16-view render."""
 
 import json
 from pathlib import Path
@@ -10,8 +10,10 @@ import pytest
 import scipy.io
 from scipy.spatial import cKDTree
 
-from monomvsnet.data import synthetic
-from monomvsnet.data.io import CAM_NUM_DEPTH, read_cam_file, read_image, read_pair_file, read_pfm
+from monomvsnet import synthetic
+from monomvsnet.data.cams import CAM_NUM_DEPTH, read_cam_file
+from monomvsnet.data.io import read_image, read_pfm
+from monomvsnet.data.pairs import read_pair_file
 
 W, H, V, SEED = 160, 128, 16, 0
 

@@ -9,18 +9,16 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from monomvsnet.eval.tanks import (
-    SubmissionError,
+from monomvsnet.eval.tanks.cli import main
+from monomvsnet.eval.tanks.evaluate import (
     evaluate_scene,
-    main,
-    package_submission,
     precision_recall,
     read_crop_volume,
     read_trajectory,
-    split_scenes,
     write_crop_volume,
     write_trajectory,
 )
+from monomvsnet.eval.tanks.submission import SubmissionError, package_submission, split_scenes
 
 SCENE, TAU = "Barn", 0.01  # metres, the toolbox's tau for Barn
 

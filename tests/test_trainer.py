@@ -12,24 +12,16 @@ import torch
 from conftest import cpu_run_overrides as overrides
 from torch.utils.data import ConcatDataset, Subset, default_collate
 
-from monomvsnet.config_io import ConfigError
-from monomvsnet.data.synthetic import render_scene
-from monomvsnet.losses import MonoMVSLoss
-from monomvsnet.metrics import depth_error_metrics, mvs_metrics
+from monomvsnet.config.io import ConfigError
+from monomvsnet.eval.metrics import depth_error_metrics, mvs_metrics
+from monomvsnet.models.checkpoint import build_model
 from monomvsnet.models.weights import load_torch_file
-from monomvsnet.run_config import RunConfig, check_run_config, load_run_config
-from monomvsnet.trainer import (
-    MODEL_INPUTS,
-    Trainer,
-    build_datasets,
-    build_model,
-    build_trainer,
-    list_checkpoints,
-    main,
-    prepare,
-    warmup_multistep,
-)
-from monomvsnet.trainer import main as train_main
+from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.training.config import RunConfig, check_run_config, load_run_config
+from monomvsnet.training.losses import MonoMVSLoss
+from monomvsnet.training.run import build_datasets, build_trainer, main, prepare
+from monomvsnet.training.run import main as train_main
+from monomvsnet.training.trainer import MODEL_INPUTS, Trainer, list_checkpoints, warmup_multistep
 
 SIZE = 64
 
@@ -98,7 +90,7 @@ def test_bad_config_fails_before_any_work_naming_the_key(scene, tmp_path, monkey
     def no_model(*args, **kwargs):
         raise AssertionError("a model was built for a bad configuration")
 
-    monkeypatch.setattr("monomvsnet.trainer.build_model", no_model)
+    monkeypatch.setattr("monomvsnet.training.run.build_model", no_model)
     run_dir = tmp_path / "run"
     with pytest.raises(ConfigError) as err:
         main(overrides(scene, run_dir, *extra))
@@ -116,7 +108,7 @@ def test_resume_needs_a_run_folder_with_checkpoints(tmp_path):
 
 def test_missing_weights_fail_before_data_loading(scene, tmp_path, monkeypatch):
     """A missing weight file is reported before any dataset is opened (even with a broken dataset)."""
-    monkeypatch.setattr("monomvsnet.trainer.build_datasets", lambda cfg: pytest.fail("data was loaded"))
+    monkeypatch.setattr("monomvsnet.training.run.build_datasets", lambda cfg: pytest.fail("data was loaded"))
     argv = overrides(scene, tmp_path, "weights.random=false", "weights.edge=/nope/teed.pth")
     with pytest.raises(ConfigError, match="weights.mono"):
         main(argv)

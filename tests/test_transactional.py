@@ -1,4 +1,4 @@
-"""Runs are transactional: no run destroys or mixes results (monomvsnet.atomic and its users).
+"""Runs are transactional: no run destroys or mixes results (monomvsnet.utils.atomic and its users).
 
 Kills (SIGKILL) land at seeded random moments of real subprocess runs of train.py, test.py and fusion.py;
 after a rerun or --resume the outputs must equal an uninterrupted run's, and no temporary may be left.
@@ -22,17 +22,19 @@ import pytest
 import torch
 from conftest import cpu_run_overrides
 
-from monomvsnet.atomic import is_temporary, json_text, remove_stale_temporaries, staging_dir_for
-from monomvsnet.colmap import ColmapError, ConvertConfig, convert_model
-from monomvsnet.config_io import ConfigError
-from monomvsnet.data.synthetic import render_scene
-from monomvsnet.errors import CheckpointError
-from monomvsnet.fusion import load_fusion_config, run_fusion
+from monomvsnet.config.io import ConfigError
+from monomvsnet.fusion.config import load_fusion_config
+from monomvsnet.fusion.scan import run_fusion
 from monomvsnet.inference import load_inference_config, run_inference
 from monomvsnet.models.weights import load_torch_file
-from monomvsnet.reconstruct import ReconstructConfig, ReconstructError, reconstruct
-from monomvsnet.trainer import list_checkpoints, prepare
-from monomvsnet.trainer import main as train_main
+from monomvsnet.sfm.colmap import ColmapError, ConvertConfig, convert_model
+from monomvsnet.sfm.reconstruct import ReconstructConfig, ReconstructError, reconstruct
+from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.training.run import main as train_main
+from monomvsnet.training.run import prepare
+from monomvsnet.training.trainer import list_checkpoints
+from monomvsnet.utils.atomic import is_temporary, json_text, remove_stale_temporaries, staging_dir_for
+from monomvsnet.utils.errors import CheckpointError
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
@@ -87,10 +89,12 @@ def test_writers_keep_the_old_file_when_the_disk_is_full(tmp_path):
     script = f"""
 import resource, sys, numpy as np
 from pathlib import Path
-from monomvsnet.config import ModelConfig
-from monomvsnet.config_io import save_yaml
-from monomvsnet.data.io import write_cam_file, write_image, write_pair_file, write_pfm
-from monomvsnet.atomic import atomic_write_json
+from monomvsnet.config.model import ModelConfig
+from monomvsnet.config.io import save_yaml
+from monomvsnet.data.cams import write_cam_file
+from monomvsnet.data.io import write_image, write_pfm
+from monomvsnet.data.pairs import write_pair_file
+from monomvsnet.utils.atomic import atomic_write_json
 d = Path({str(tmp_path)!r})
 rng = np.random.default_rng(0)
 def writers(k):
@@ -243,7 +247,7 @@ def test_truncated_latest_checkpoint_falls_back_with_a_warning(reference_run, tm
     shutil.copytree(reference_run[0], run_dir)
     latest = list_checkpoints(run_dir)[-1]
     latest.write_bytes(latest.read_bytes()[: latest.stat().st_size // 2])
-    with caplog.at_level(logging.WARNING, logger="monomvsnet.trainer"):
+    with caplog.at_level(logging.WARNING, logger="monomvsnet.training.trainer"):
         resumed = train_main(["--resume", str(run_dir)])
     previous = run_dir / "checkpoints" / f"step_{STEPS - 1:08d}.pt"
     assert f"{latest} is unreadable" in caplog.text and f"resuming from {previous}" in caplog.text
@@ -281,7 +285,7 @@ def test_new_run_into_an_earlier_run_needs_overwrite(train_scene, reference_run,
         raise RuntimeError("simulated failure in the first step")
 
     with monkeypatch.context() as m:
-        m.setattr("monomvsnet.trainer.Trainer.train_step", broken_step)
+        m.setattr("monomvsnet.training.trainer.Trainer.train_step", broken_step)
         with pytest.raises(RuntimeError, match="simulated"):
             train_main(train_argv(train_scene, run_dir, "log.overwrite=true"))
     old = {k: v for k, v in before.items() if k.startswith("checkpoints/")}
@@ -520,7 +524,7 @@ def test_reconstruct_overwrite_that_fails_keeps_the_earlier_result(tmp_path, mon
         (sfm_dir / "database.db").write_text("partial")
         raise ReconstructError("simulated SfM failure")
 
-    monkeypatch.setattr("monomvsnet.reconstruct.run_sfm", failing_sfm)
+    monkeypatch.setattr("monomvsnet.sfm.reconstruct.run_sfm", failing_sfm)
     with pytest.raises(ReconstructError, match="simulated"):
         reconstruct(images, out, ReconstructConfig(until="sfm", overwrite=True))
     assert snapshot(out) == before

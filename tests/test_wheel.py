@@ -152,9 +152,9 @@ def test_installed_package_is_imported_and_resolves_every_preset_and_split_list(
     (datasets/blendedmvs/train.txt, a template that no preset names, is empty)."""
     result = installed.python_json(
         "import json, sys, yaml, monomvsnet\n"
-        "from monomvsnet import resources\n"
+        "from monomvsnet.config import resources\n"
         "from monomvsnet.data.common import read_scan_list\n"
-        "from monomvsnet.eval.tanks import split_scenes\n"
+        "from monomvsnet.eval.tanks.submission import split_scenes\n"
         "files, named = {}, []\n"
         "def walk(v):\n"
         "    if isinstance(v, dict): [walk(x) for x in v.values()]\n"
@@ -220,7 +220,7 @@ def test_console_scripts_train_test_and_fuse(installed):
     w = installed.work
     assert not (w / "configs").exists() and not (w / "datasets").exists()
     installed.run(
-        [installed.python, "-m", "monomvsnet.data.synthetic", "--out", "scene", "--size", "128x128"]
+        [installed.python, "-m", "monomvsnet.synthetic", "--out", "scene", "--size", "128x128"]
         + ["--views", "6", "--lights", "1", "--layouts", "generic,dtu_training"]
     )
     # DTU training layout whose scans are those of the shipped validation list, all the one scene.
@@ -273,7 +273,7 @@ def test_reconstruct_matches_the_source_checkout(installed):
     pytest.importorskip("pycolmap", minversion="4.0")
     w = installed.work
     installed.run(
-        [installed.python, "-m", "monomvsnet.data.synthetic", "--out", "photo_scene", "--size", "320x256"]
+        [installed.python, "-m", "monomvsnet.synthetic", "--out", "photo_scene", "--size", "320x256"]
         + ["--views", "16", "--layouts", "generic"]
     )
     (w / "photos").mkdir()
@@ -281,7 +281,7 @@ def test_reconstruct_matches_the_source_checkout(installed):
         shutil.copy(w / "photo_scene" / "generic" / "images" / f"{vid:08d}.png", w / "photos")
     installed.run(
         [installed.python, "-c", "import torch; from monomvsnet import ModelConfig, MonoMVSNet; "
-         "from monomvsnet.checkpoint import save_model_checkpoint; torch.manual_seed(0); "
+         "from monomvsnet.models.checkpoint import save_model_checkpoint; torch.manual_seed(0); "
          "save_model_checkpoint(MonoMVSNet(ModelConfig()), 'model.ckpt')"]
     )  # fmt: skip
     infer = ["dataset.max_w=128", "dataset.max_h=128", "num_workers=0"]
@@ -297,8 +297,8 @@ def test_reconstruct_matches_the_source_checkout(installed):
     checkout = (
         "import json, monomvsnet\n"
         "from pathlib import Path\n"
-        "from monomvsnet.reconstruct import SCENE, ReconstructConfig, run_depth, run_fusion_step\n"
-        "from monomvsnet.sections import WeightsSection\n"
+        "from monomvsnet.sfm.reconstruct import SCENE, ReconstructConfig, run_depth, run_fusion_step\n"
+        "from monomvsnet.config.sections import WeightsSection\n"
         f"cfg = ReconstructConfig(weights=WeightsSection('model.ckpt'), inference_overrides={infer!r}, "
         f"fusion_overrides={fuse!r})\n"
         "run_depth(Path('installed') / SCENE, Path('checkout') / 'depth', cfg)\n"

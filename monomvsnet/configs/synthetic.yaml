@@ -1,6 +1,6 @@
-# CPU-sized training demo on the synthetic scene (monomvsnet.data.synthetic), RANDOM frozen backbones
+# CPU-sized training demo on the synthetic scene (monomvsnet.synthetic), RANDOM frozen backbones
 # (no Depth Anything V2 / TEED weights needed; the run warns about it). Render the scene first:
-#   python -m monomvsnet.data.synthetic --out outputs/synthetic_scene --size 320x256 --views 8 --lights 3 \
+#   python -m monomvsnet.synthetic --out outputs/synthetic_scene --size 320x256 --views 8 --lights 3 \
 #       --layouts dtu_training
 #   python train.py --config configs/synthetic.yaml
 # 8 references x 3 lights = 24 training samples of 3 views at 320x256, batch 2: 12 steps per epoch,

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .augment import brightness_contrast_jitter, motion_blur
+from .cams import read_cam_file
 from .common import (
     MVSDataConfig,
     MVSDataset,
@@ -44,7 +45,7 @@ from .common import (
     to_float_image,
     view_ids_in,
 )
-from .io import MVSFormatError, read_cam_file, read_image
+from .io import MVSFormatError, read_image
 
 logger = logging.getLogger(__name__)
 

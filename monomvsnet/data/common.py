@@ -23,8 +23,8 @@ into its workers when an iterator is created, so this works unless ``persistent_
 
 Errors: every problem with the data is a :class:`~monomvsnet.data.io.MVSFormatError` naming the file
 (a malformed or inconsistent file, an image too small for the network) and every problem with the
-loader's settings a :class:`~monomvsnet.config_io.ConfigError`; both are
-:class:`~monomvsnet.errors.UserError`, also when raised in a DataLoader worker. Missing files are
+loader's settings a :class:`~monomvsnet.config.io.ConfigError`; both are
+:class:`~monomvsnet.utils.errors.UserError`, also when raised in a DataLoader worker. Missing files are
 FileNotFoundErrors naming them.
 """
 
@@ -42,18 +42,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..config import SIZE_MULTIPLE
-from ..config_io import ConfigError
-from ..resources import split_list
-from .io import (
-    CAM_NUM_DEPTH,
-    CamFile,
-    MVSFormatError,
-    depth_range_from_cam,
-    imread_checked,
-    read_pair_file,
-    read_pfm,
-)
+from ..config.io import ConfigError
+from ..config.model import SIZE_MULTIPLE
+from ..config.resources import split_list
+from .cams import CAM_NUM_DEPTH, CamFile, depth_range_from_cam
+from .io import MVSFormatError, imread_checked, read_pfm
+from .pairs import read_pair_file
 
 logger = logging.getLogger(__name__)
 
@@ -97,7 +91,7 @@ class MVSDataConfig:
 
 def read_scan_list(scans: Sequence[str] | PathLike | None) -> list[str]:
     """Scan names from an explicit list or from a list file (one per line, blank lines and # comments
-    ignored). A list file is found by :func:`monomvsnet.resources.split_list`: the path as given, else
+    ignored). A list file is found by :func:`monomvsnet.config.resources.split_list`: the path as given, else
     (``datasets/dtu/train.txt``) the split list shipped in the package.
 
     Raises:
@@ -389,7 +383,7 @@ def read_mask_png(path: PathLike, threshold: float) -> np.ndarray:
 def depth_range_of(
     cam: CamFile, cam_path: PathLike, mode: str, interval_scale: float = 1.0, num_depth: int = CAM_NUM_DEPTH
 ) -> tuple[float, float]:
-    """:func:`~monomvsnet.data.io.depth_range_from_cam`, a failure re-raised as an MVSFormatError naming
+    """:func:`~monomvsnet.data.cams.depth_range_from_cam`, a failure re-raised as an MVSFormatError naming
     the camera file."""
     try:
         return depth_range_from_cam(cam, interval_scale, num_depth, mode)

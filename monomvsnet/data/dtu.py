@@ -26,8 +26,9 @@ from typing import ClassVar
 import cv2
 import numpy as np
 
-from ..config import SIZE_MULTIPLE
+from ..config.model import SIZE_MULTIPLE
 from .augment import ColorJitterConfig, apply_color_jitter, sample_color_jitter
+from .cams import CAM_NUM_DEPTH, read_cam_file
 from .common import (
     MVSDataConfig,
     MVSDataset,
@@ -49,7 +50,7 @@ from .common import (
     to_float_image,
     view_ids_in,
 )
-from .io import CAM_NUM_DEPTH, MVSFormatError, read_cam_file, read_image
+from .io import MVSFormatError, read_image
 
 
 def crop_raw_to_image(raw: np.ndarray, height: int, width: int, path: PathLike) -> np.ndarray:

@@ -30,7 +30,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ..config_io import ConfigError
+from ..config.io import ConfigError
 from .augment import (
     ColorJitterConfig,
     apply_color_jitter,
@@ -38,6 +38,7 @@ from .augment import (
     motion_blur,
     sample_color_jitter,
 )
+from .cams import CAM_NUM_DEPTH, read_cam_file
 from .common import (
     MVSDataConfig,
     MVSDataset,
@@ -55,7 +56,7 @@ from .common import (
     to_float_image,
     view_ids_in,
 )
-from .io import CAM_NUM_DEPTH, read_cam_file, read_image
+from .io import read_image
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 AUGMENTS = ("none", "dtu", "blendedmvs")

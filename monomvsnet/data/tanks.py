@@ -25,7 +25,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from ..config import SIZE_MULTIPLE
+from ..config.model import SIZE_MULTIPLE
+from .cams import read_cam_file
 from .common import (
     MVSDataConfig,
     MVSDataset,
@@ -44,7 +45,7 @@ from .common import (
     to_float_image,
     view_ids_in,
 )
-from .io import read_cam_file, read_image
+from .io import read_image
 
 
 def center_crop_to_multiple(

@@ -3,7 +3,7 @@
     python -m monomvsnet.eval.depth --pred OUT_DIR/scan1/depth_est --gt GT_DIR [--gt-name "{vid:08d}.pfm"]
 
 As the authors' training metrics, with the trainer's code
-(:func:`monomvsnet.metrics.depth_error_stats`): per image, over the pixels with GT depth > 0 (and the
+(:func:`monomvsnet.eval.metrics.depth_error_stats`): per image, over the pixels with GT depth > 0 (and the
 optional mask), ``mae`` = mean |d - d_gt|, ``e2``/``e4``/``e8`` = percentage of those pixels with
 |d - d_gt| > 2 / 4 / 8 mm; the dataset numbers are means over images.
 
@@ -30,10 +30,10 @@ import cv2
 import numpy as np
 import torch
 
-from ..atomic import atomic_write_json
 from ..data.io import check_depth_values, read_pfm
-from ..errors import run_cli
-from ..metrics import depth_error_stats
+from ..utils.atomic import atomic_write_json
+from ..utils.errors import run_cli
+from .metrics import depth_error_stats
 
 logger = logging.getLogger(__name__)
 

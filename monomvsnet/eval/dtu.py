@@ -40,9 +40,9 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
-from ..atomic import atomic_open, atomic_write_json
 from ..data.io import MVSFormatError
-from ..errors import run_cli
+from ..utils.atomic import atomic_open, atomic_write_json
+from ..utils.errors import run_cli
 from .pointcloud import capped_nn_distance, error_colours, read_ply_points, reduce_points, write_ply
 
 logger = logging.getLogger(__name__)

@@ -13,8 +13,8 @@ import numpy as np
 import plyfile
 from scipy.spatial import cKDTree
 
-from ..atomic import atomic_open
 from ..data.io import MVSFormatError
+from ..utils.atomic import atomic_open
 
 PathLike = str | os.PathLike
 
@@ -35,7 +35,7 @@ def write_ply(
     optionally with triangles.
 
     The file is written next to its destination and renamed into place
-    (:func:`monomvsnet.atomic.atomic_open`), so an interrupted run never leaves a truncated PLY behind
+    (:func:`monomvsnet.utils.atomic.atomic_open`), so an interrupted run never leaves a truncated PLY behind
     and an existing file is replaced only by a complete one.
 
     Args:

@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-from ..config import IMAGENET_MEAN, IMAGENET_STD, SIZE_MULTIPLE, ModelConfig
+from ..config.model import IMAGENET_MEAN, IMAGENET_STD, SIZE_MULTIPLE, ModelConfig
 from ..geometry import check_shape, projection_matrix, relative_projection, scale_intrinsics
 from ..sampling import initial_hypotheses, refined_hypotheses
 from .cvpe import SourceEnhancer
@@ -37,7 +37,7 @@ class MonoMVSNet(nn.Module):
     outputs equal the autograd path's bit for bit. What the model cannot do is choose glibc's malloc
     policy, which is process-wide: under glibc's default (a moving mmap threshold) the heap fragments
     and the peak RSS of repeated 1152x832 forwards creeps (1.72 to 1.98 GB over four views). A process
-    that runs many forwards should call ``monomvsnet.malloc.fixed_mmap_threshold()`` once at start-up,
+    that runs many forwards should call ``monomvsnet.utils.malloc.fixed_mmap_threshold()`` once at start-up,
     as ``test.py`` and ``scripts/benchmark.py`` do.
 
     Training: in train mode the FPN runs once per view and the CVPE camera encoder once per source

@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..errors import CheckpointError
+from ..utils.errors import CheckpointError
 
 logger = logging.getLogger(__name__)
 

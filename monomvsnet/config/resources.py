@@ -14,7 +14,7 @@ Resolution, never a silent fallback:
 
 * :func:`preset_path`: a file that exists is used as it is; otherwise a relative ``NAME``,
   ``NAME.yaml`` or ``configs/NAME[.yaml]`` is the shipped preset of that name; anything else, or a
-  name that is not shipped, is a :class:`~monomvsnet.config_io.ConfigError` naming what was tried and
+  name that is not shipped, is a :class:`~monomvsnet.config.io.ConfigError` naming what was tried and
   listing the shipped presets.
 * :func:`split_list`: a file that exists is used as it is; otherwise a relative
   ``datasets/DATASET/FILE`` is the shipped split list; else a ConfigError the same way.
@@ -26,7 +26,7 @@ import os
 from importlib import resources
 from pathlib import Path, PurePath
 
-from .config_io import ConfigError
+from .io import ConfigError
 
 PRESET_DIR = "configs"
 SPLIT_DIR = "datasets"

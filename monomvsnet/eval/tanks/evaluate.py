@@ -1,65 +1,21 @@
-"""Tanks and Temples: leaderboard submission packager and offline evaluator for the training scenes.
-
-    python -m monomvsnet.eval.tanks package --input FUSED_DIR --split intermediate --out submission/ \\
-        [--logs /path/to/tankandtemples/intermediate]
-    python -m monomvsnet.eval.tanks evaluate --ply Barn.ply --gt-dir /path/to/trainingdata/Barn \\
-        --scene Barn [--log Barn.log] [--out-dir eval/Barn]
-
-**Submission.** The leaderboard takes, per scene of a group, ``<Scene>.ply`` (the fused cloud, in the frame
-of its cameras) and ``<Scene>.log`` (the camera trajectory). Pipelines on MVSNet's preprocessed cameras,
-like this one, submit the ``<Scene>.log`` that ships with that data (same cameras). ``package`` finds
-both files for every scene of the split (scene names from ``datasets/tnt/{split}.txt``; a file is taken
-from ``DIR/<Scene>.ext`` or ``DIR/<Scene>/<Scene>.ext``), checks that the PLY has vertices and the log
-parses, copies them into ``--out`` and writes ``md5_check.txt`` as the official ``upload_t2_results.py``
-does; run that script (with your credentials) inside ``--out``.
-
-**Evaluation** (port of the official ``python_toolbox/evaluation`` to ``open3d.pipelines.registration``).
-``--gt-dir`` holds the toolbox's files for the scene: ``<Scene>.ply`` (GT points), ``<Scene>.json`` (crop
-volume), ``<Scene>_trans.txt`` (reference COLMAP frame -> GT frame) and, with ``--log``,
-``<Scene>_COLMAP_SfM.log`` (and ``<Scene>_mapping_reference.txt`` for logs of more than 1600 frames).
-
-1. Initial alignment: with ``--log`` (the reconstruction's trajectory), a similarity fitted by RANSAC to
-   the camera centres of the log and of the reference COLMAP log mapped by ``_trans.txt`` (index-to-index
-   correspondences, 0.2 max distance, 6 points, point-to-point with scaling); without it the
-   reconstruction is taken to be in the reference COLMAP frame and ``_trans.txt`` is the alignment.
-2. Refinement, three rounds of point-to-point ICP with scaling on the cropped clouds: voxel tau with max
-   distance 80 tau, voxel tau/2 with 20 tau, then (at most 4 M points, uniform subsampling) 2 tau.
-3. Metric: reconstruction transformed, both clouds cropped and voxel-downsampled to tau/2; precision =
-   fraction of reconstruction points within tau of the GT, recall = fraction of GT points within tau of
-   the reconstruction, F = 2PR / (P + R).
-
-The toolbox calls ``ICPConvergenceCriteria(1e-6, max_itr)`` positionally, which in the open3d API (0.9,
-as today) sets ``relative_rmse = max_itr = 20`` and leaves ``max_iteration`` at 30: a round stops as soon
-as the inlier fraction changes by less than 1e-6, i.e. after an iteration or two in the first two rounds,
-where every point is an inlier. We pass those effective values by keyword (``--icp toolbox``, the
-default, so numbers match the toolbox's); ``--icp converged`` runs the 20 iterations per round it meant.
+"""Tanks and Temples offline evaluation of a training scene (see :mod:`monomvsnet.eval.tanks`): alignment,
+ICP refinement, precision / recall / F-score.
 """
 
 from __future__ import annotations
 
-import argparse
-import base64
 import copy
-import hashlib
 import json
-import logging
-import sys
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 
-from ..atomic import atomic_copy, atomic_open, atomic_path, atomic_write_json, atomic_write_text
-from ..config_io import ConfigError
-from ..data.common import read_scan_list
-from ..data.io import MVSFormatError
-from ..errors import UserError, run_cli
-from ..resources import shipped_split_list
-from .pointcloud import ply_vertex_count, read_ply_points
+from ...config.io import ConfigError
+from ...data.io import MVSFormatError
+from ...utils.atomic import atomic_open, atomic_path, atomic_write_json
+from ..pointcloud import read_ply_points
 
-logger = logging.getLogger(__name__)
-
-SPLITS = ("intermediate", "advanced")
 # Distance threshold tau per training scene (toolbox config.py; GT units, metres).
 TRAINING_TAU = {
     "Barn": 0.01,
@@ -70,17 +26,18 @@ TRAINING_TAU = {
     "Meetingroom": 0.01,
     "Truck": 0.005,
 }
+
+
 MAX_POINTS = 4_000_000  # the toolbox's MAX_POINT_NUMBER for the last ICP round
+
+
 FULL_VIDEO_FRAMES = 1600  # logs longer than this are full videos, mapped by _mapping_reference.txt
+
+
 PLOT_STRETCH = 5  # cumulative histograms run to 5 tau in steps of tau / 100
+
+
 ICP_CRITERIA = ("toolbox", "converged")
-
-
-class SubmissionError(UserError, FileNotFoundError):
-    """Files missing or unusable for a submission; the message lists every problem."""
-
-
-# ------------------------------------------------------------------------------------------ trajectory
 
 
 def read_trajectory(path: str | Path) -> list[tuple[list[int], np.ndarray]]:
@@ -158,9 +115,6 @@ def trajectory_alignment(
         criteria=reg.RANSACConvergenceCriteria(max_iteration=100000, confidence=0.999),
     )
     return np.asarray(result.transformation)
-
-
-# ------------------------------------------------------------------------------------------ evaluation
 
 
 def _finite_number(value) -> bool:
@@ -438,135 +392,3 @@ def _write_outputs(out: Path, scene: str, result: dict, summary: dict) -> None:
         with atomic_open(out / f"{scene}.{name}.txt", "w") as f:
             np.savetxt(f, np.cumsum(hist) / max(len(d), 1))
     atomic_write_json(out / f"{scene}.json", summary)
-
-
-# ------------------------------------------------------------------------------------------ submission
-
-
-def split_scenes(split: str) -> list[str]:
-    """Scene names of a split, from the shipped ``datasets/tnt/{split}.txt``."""
-    if split not in SPLITS:
-        raise ConfigError(f"split must be one of {SPLITS}, got {split!r}")
-    return read_scan_list(shipped_split_list("tnt", split))
-
-
-def _find(folder: Path, scene: str, suffix: str) -> Path | None:
-    for path in (folder / f"{scene}{suffix}", folder / scene / f"{scene}{suffix}"):
-        if path.is_file():
-            return path
-    return None
-
-
-def md5_base64(path: Path) -> str:
-    """base64 of the file's MD5 digest (``upload_t2_results.py``'s ``md5_check.txt`` entries)."""
-    digest = hashlib.md5()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return base64.b64encode(digest.digest()).decode("ascii")
-
-
-def package_submission(
-    input_dir: str | Path, split: str, out_dir: str | Path, logs_dir: str | Path | None = None
-) -> list[Path]:
-    """Collect ``<Scene>.ply`` and ``<Scene>.log`` of every scene of ``split`` into ``out_dir``.
-
-    Args:
-        input_dir: fused clouds (and logs, unless ``logs_dir`` is given).
-        logs_dir: where the ``<Scene>.log`` files are (e.g. the preprocessed data's split folder).
-
-    Returns:
-        The files written, ``md5_check.txt`` last.
-
-    Raises:
-        SubmissionError: listing every missing or unusable file (nothing is written then).
-    """
-    input_dir, out_dir = Path(input_dir), Path(out_dir)
-    logs = Path(logs_dir) if logs_dir is not None else input_dir
-    problems, pairs = [], []
-    for scene in split_scenes(split):
-        ply, log = _find(input_dir, scene, ".ply"), _find(logs, scene, ".log")
-        if ply is None:
-            problems.append(f"{scene}.ply: not in {input_dir} (nor {input_dir / scene})")
-        else:
-            try:
-                if ply_vertex_count(ply) <= 0:
-                    problems.append(f"{ply}: the PLY file has no vertices")
-            except MVSFormatError as exc:
-                problems.append(f"{exc} (unreadable)")
-        if log is None:
-            problems.append(f"{scene}.log: not in {logs} (nor {logs / scene})")
-        else:
-            try:
-                read_trajectory(log)
-            except ValueError as exc:
-                problems.append(str(exc))
-        pairs.append((scene, ply, log))
-    if problems:
-        raise SubmissionError(f"cannot package the {split} submission:\n  " + "\n  ".join(problems))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    for scene, ply, log in pairs:
-        for src, suffix in ((ply, ".ply"), (log, ".log")):
-            dst = out_dir / f"{scene}{suffix}"
-            if src.resolve() != dst.resolve():
-                atomic_copy(src, dst)
-            written.append(dst)
-    # As upload_t2_results.py: every scene of both groups, an empty digest for a file not present.
-    lines = []
-    for scene in sorted(split_scenes("intermediate") + split_scenes("advanced")):
-        for suffix in (".ply", ".log"):
-            path = out_dir / f"{scene}{suffix}"
-            lines.append(f"{scene}{suffix}###{md5_base64(path) if path.is_file() else ''}")
-    atomic_write_text(out_dir / "md5_check.txt", "\n".join(lines) + "\n")
-    written.append(out_dir / "md5_check.txt")
-    logger.info("%s submission (%d scenes) in %s", split, len(pairs), out_dir)
-    return written
-
-
-# ------------------------------------------------------------------------------------------ CLI
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m monomvsnet.eval.tanks``: the exit status (2 with ``error: ...`` for a user error)."""
-    return run_cli(_main, argv, prog="monomvsnet.eval.tanks")
-
-
-def _main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m monomvsnet.eval.tanks", description=__doc__.splitlines()[0]
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-    pack = sub.add_parser("package", help="assemble a leaderboard submission folder")
-    pack.add_argument("--input", required=True, help="folder with <Scene>.ply (and <Scene>.log)")
-    pack.add_argument("--split", required=True, choices=SPLITS)
-    pack.add_argument("--out", required=True, help="submission folder to write")
-    pack.add_argument("--logs", default=None, help="folder with the <Scene>.log files (default: --input)")
-    ev = sub.add_parser("evaluate", help="score a reconstruction of a training scene")
-    ev.add_argument("--ply", required=True)
-    ev.add_argument("--gt-dir", required=True, help="folder with <Scene>.ply, .json, _trans.txt, ...")
-    ev.add_argument("--scene", required=True)
-    ev.add_argument("--log", default=None, help="trajectory of the reconstruction (default: reference frame)")
-    ev.add_argument("--tau", type=float, default=None, help="threshold (default: the scene's)")
-    ev.add_argument("--out-dir", default=None, help="write coloured error clouds, histograms and a json")
-    ev.add_argument("--icp", default="toolbox", choices=ICP_CRITERIA, help="ICP stopping rule (see the docs)")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
-    if args.command == "package":
-        for path in package_submission(args.input, args.split, args.out, args.logs):
-            logger.info("  %s", path)
-    else:
-        r = evaluate_scene(args.ply, args.gt_dir, args.scene, args.log, args.tau, args.out_dir, args.icp)
-        logger.info(
-            "%s (tau %.4g): precision %.2f %%, recall %.2f %%, F-score %.2f %%",
-            r["scene"],
-            r["tau"],
-            100 * r["precision"],
-            100 * r["recall"],
-            100 * r["fscore"],
-        )
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -8,11 +8,11 @@ or :func:`reconstruct`. The steps, each logged with its time:
 3. matching: exhaustive (any photo set) or sequential (video frames, photos in capture order);
 4. incremental mapping; the largest model is kept, images it did not register are listed;
 5. undistortion to PINHOLE cameras (``pycolmap.undistort_images``);
-6. conversion to a generic MVSNet scene (:mod:`monomvsnet.colmap`: view ids by name, half-pixel shift,
+6. conversion to a generic MVSNet scene (:mod:`monomvsnet.sfm.colmap`: view ids by name, half-pixel shift,
    percentile depth ranges, MVSNet view selection);
 7. MonoMVSNet depth maps (:func:`monomvsnet.inference.run_inference` with the generic-scene preset
    ``configs/generic_test.yaml``; ``--inference-config`` and ``--infer KEY=VALUE`` change it);
-8. depth-map fusion to a PLY (:func:`monomvsnet.fusion.fuse_scan` with ``configs/fusion_tnt.yaml``,
+8. depth-map fusion to a PLY (:func:`monomvsnet.fusion.scan.fuse_scan` with ``configs/fusion_tnt.yaml``,
    whose base setting is the one meant for scenes outside its table; ``--fusion-config`` and
    ``--fuse KEY=VALUE`` change it).
 
@@ -32,7 +32,7 @@ An OUT_DIR holding outputs of an earlier run is refused unless ``--overwrite``. 
 outputs are moved to ``OUT_DIR/.previous-run/`` at the start and deleted only when the new run has
 succeeded; a run that fails puts them back (its own partial outputs are deleted), and after a kill the
 next start does the same (or, if the killed run had finished, deletes the moved-aside copy). Other files
-in OUT_DIR are left alone. Every file is written atomically (:mod:`monomvsnet.atomic`).
+in OUT_DIR are left alone. Every file is written atomically (:mod:`monomvsnet.utils.atomic`).
 """
 
 from __future__ import annotations
@@ -48,14 +48,14 @@ from pathlib import Path
 
 import cv2
 
-from .atomic import atomic_write_json, remove_dir, remove_stale_temporaries
+from ..config.io import ConfigError
+from ..config.resources import preset_path, shipped_preset
+from ..config.sections import WeightsSection
+from ..data.io import MVSFormatError, imread_checked
+from ..utils.atomic import atomic_write_json, remove_dir, remove_stale_temporaries
+from ..utils.errors import UserError, run_cli
+from ..utils.malloc import fixed_mmap_threshold
 from .colmap import ConvertConfig, convert_model, import_pycolmap, undistort_model
-from .config_io import ConfigError
-from .data.io import MVSFormatError, imread_checked
-from .errors import UserError, run_cli
-from .malloc import fixed_mmap_threshold
-from .resources import preset_path, shipped_preset
-from .sections import WeightsSection
 
 logger = logging.getLogger(__name__)
 
@@ -334,7 +334,7 @@ def inference_config(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig):
     The preset and the ``--infer`` overrides, then the scene, the output folder and the weights given to
     this command (a weight the command does not give keeps the preset's or override's).
     """
-    from .inference import load_inference_config
+    from ..inference import load_inference_config
 
     preset = _preset(cfg.inference_config, "generic_test.yaml", "--inference-config")
     try:
@@ -354,7 +354,7 @@ def inference_config(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig):
 
 def fusion_config(depth_dir: Path, out_dir: Path, cfg: ReconstructConfig):
     """Step 8's fusion config (every override checked, nothing run)."""
-    from .fusion import load_fusion_config
+    from ..fusion.config import load_fusion_config
 
     preset = _preset(cfg.fusion_config, "fusion_tnt.yaml", "--fusion-config")
     try:
@@ -370,14 +370,15 @@ def run_depth(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig) -> dict:
     Returns:
         The inference timing summary.
     """
-    from .inference import run_inference
+    from ..inference import run_inference
 
     return run_inference(*inference_config(scene_dir, depth_dir, cfg))
 
 
 def run_fusion_step(depth_dir: Path, out_dir: Path, scan: str, cfg: ReconstructConfig):
     """Step 8: fuse ``depth_dir/<scan>`` into ``out_dir/points.ply``; returns fusion's ScanResult."""
-    from .fusion import FusionError, fuse_scan
+    from ..fusion.config import FusionError
+    from ..fusion.scan import fuse_scan
 
     fcfg = fusion_config(depth_dir, out_dir, cfg)
     try:
@@ -472,8 +473,9 @@ def _run_steps(image_dir: Path, out_dir: Path, names: list[str], cfg: Reconstruc
 def main(argv: list[str] | None = None) -> int:
     """Console script ``monomvsnet-reconstruct``: the exit status (2 with ``error: ...`` for a user error).
 
-    One malloc policy for the whole process, inference's (:func:`monomvsnet.malloc.fixed_mmap_threshold`):
-    it keeps the peak memory lower than fusion's ``keep_freed_memory``.
+    One malloc policy for the whole process, inference's
+    (:func:`monomvsnet.utils.malloc.fixed_mmap_threshold`): it keeps the peak memory lower than fusion's
+    ``keep_freed_memory``.
     """
     fixed_mmap_threshold()
     return run_cli(_main, argv, prog="monomvsnet-reconstruct")

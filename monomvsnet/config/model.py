@@ -189,7 +189,7 @@ CE_TARGETS = ("depth", "inverse")
 
 @dataclass
 class LossConfig:
-    """Configuration of :class:`monomvsnet.losses.MonoMVSLoss` (defaults = the paper's DTU loss)."""
+    """Configuration of :class:`monomvsnet.training.losses.MonoMVSLoss` (defaults = the paper's DTU loss)."""
 
     stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
     # CE target = the hypothesis nearest to GT in "depth" (reference) or in "inverse" depth.

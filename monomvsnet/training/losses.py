@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from .config import LossConfig
+from ..config.model import LossConfig
 
 _CE_EPS = 1e-6  # inside the log and in the per-image pixel count, as in the reference
 

@@ -4,9 +4,9 @@
     check_run_config(cfg)               # required keys, choices, files and folders, by dotted key
 
 A run is ``RunConfig{model, loss, data, weights, compute, train, log}``: ``model``/``loss`` are the
-network's and the objective's own dataclasses (:mod:`monomvsnet.config`), ``data.train``/``data.val``,
-``weights`` and ``compute`` the sections that inference shares (:mod:`monomvsnet.sections`), the rest
-lives here. YAML files in ``configs/`` hold overrides of these defaults only; :mod:`monomvsnet.config_io`
+network's and the objective's own dataclasses (:mod:`monomvsnet.config.model`), ``data.train``/``data.val``,
+``weights`` and ``compute`` the sections that inference shares (:mod:`monomvsnet.config.sections`), the rest
+lives here. YAML files in ``configs/`` hold overrides of these defaults only; :mod:`monomvsnet.config.io`
 does the merging and rejects unknown keys and wrong types, naming the dotted key. The keys renamed when
 the sections were shared (:data:`RENAMED`) are still read, with a warning naming the new key.
 """
@@ -18,12 +18,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from .config import LossConfig, ModelConfig
-from .config_io import MISSING, ConfigError, load_config, missing_keys
-from .data.common import MVSDataConfig
-from .resources import preset_path, split_list
-from .sections import ComputeSection, DatasetSection, WeightsSection
-from .sections import dataset_config as section_config
+from ..config.io import MISSING, ConfigError, load_config, missing_keys
+from ..config.model import LossConfig, ModelConfig
+from ..config.resources import preset_path, split_list
+from ..config.sections import ComputeSection, DatasetSection, WeightsSection
+from ..data.common import MVSDataConfig
+from ..data.registry import dataset_config as section_config
 
 BEST_MODES = ("min", "max")
 # Old key -> new key (still read, with a warning): the sections shared with inference.
@@ -113,7 +113,7 @@ def load_run_config(path: str | Path | None, overrides: list[str] | None = None)
     """Defaults, then the YAML file, then the dotted overrides (errors name the key).
 
     ``path`` is a YAML file or a shipped preset (``dtu``, ``configs/dtu.yaml``: see
-    :func:`monomvsnet.resources.preset_path`).
+    :func:`monomvsnet.config.resources.preset_path`).
     """
     cfg = load_config(RunConfig, preset_path(path) if path is not None else None, overrides)
     for split in ("train", "val"):  # loader fields type-checked as soon as the loader is known

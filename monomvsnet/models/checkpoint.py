@@ -14,15 +14,15 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from .atomic import atomic_open
-from .config import ModelConfig
-from .config_io import ConfigError, merge
-from .errors import CheckpointError
-from .models.monomvsnet import MonoMVSNet
-from .models.weights import check_and_load_state_dict, load_torch_file, state_dict_from
+from ..config.io import ConfigError, merge
+from ..config.model import ModelConfig
+from ..utils.atomic import atomic_open
+from ..utils.errors import CheckpointError
+from .monomvsnet import MonoMVSNet
+from .weights import check_and_load_state_dict, load_torch_file, state_dict_from
 
 if TYPE_CHECKING:
-    from .sections import WeightsSection
+    from ..config.sections import WeightsSection
 
 logger = logging.getLogger(__name__)
 
@@ -74,7 +74,7 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], ModelCon
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
     """``torch.save`` to a temporary file in the same folder, then rename over ``path``
-    (:func:`monomvsnet.atomic.atomic_open`; the folder is created if needed).
+    (:func:`monomvsnet.utils.atomic.atomic_open`; the folder is created if needed).
 
     A crash during the write leaves any previous file at ``path`` intact.
     """

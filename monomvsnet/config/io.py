@@ -28,8 +28,8 @@ from typing import Any, TypeVar
 
 import yaml
 
-from .atomic import atomic_write_text
-from .errors import UserError
+from ..utils.atomic import atomic_write_text
+from ..utils.errors import UserError
 
 logger = logging.getLogger(__name__)
 

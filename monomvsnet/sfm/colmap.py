@@ -46,7 +46,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .atomic import (
+from ..data.cams import CAM_NUM_DEPTH, write_cam_file
+from ..data.common import view_selection_score
+from ..data.io import MVSFormatError, imread_checked, imwrite_atomic
+from ..data.pairs import write_pair_file
+from ..utils.atomic import (
     atomic_copy,
     atomic_write_text,
     recover_interrupted_swap,
@@ -54,16 +58,7 @@ from .atomic import (
     replace_dir,
     staging_dir_for,
 )
-from .data.common import view_selection_score
-from .data.io import (
-    CAM_NUM_DEPTH,
-    MVSFormatError,
-    imread_checked,
-    imwrite_atomic,
-    write_cam_file,
-    write_pair_file,
-)
-from .errors import UserError, run_cli
+from ..utils.errors import UserError, run_cli
 
 logger = logging.getLogger(__name__)
 
@@ -101,7 +96,7 @@ class ConvertConfig:
 
     Attributes:
         num_depth: hypotheses declared on the cam files' depth line
-            (:data:`~monomvsnet.data.io.CAM_NUM_DEPTH`).
+            (:data:`~monomvsnet.data.cams.CAM_NUM_DEPTH`).
         depth_percentiles: (low, high) percentiles of a view's sparse-point depths, in [0, 100].
         near_margin: depth_min = (1 - near_margin) * low percentile.
         far_margin: depth_max = (1 + far_margin) * high percentile.

@@ -1,0 +1,242 @@
+"""Fusion of whole scans: read a scan's depth maps once, fuse every reference view, write the PLY
+(:func:`fuse_scan`, :func:`run_fusion`).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..config.io import check_required
+from ..data.io import imwrite_atomic
+from ..data.pairs import read_pair_file
+from ..eval.pointcloud import write_ply
+from ..geometry import backproject, projection_matrix
+from ..outputs import (
+    ScanOutputs,
+    is_scan_dir,
+    read_cam,
+    read_confidence,
+    read_depth,
+    read_view_image,
+)
+from ..utils.atomic import ensure_writable_dir, remove_stale_temporaries
+from .config import FusionConfig, FusionError, rule_for_scan
+from .kernel import fuse_view
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class ScanResult:
+    """What fusing one scan produced."""
+
+    scan: str
+    num_points: int
+    ply: Path | None  # None when no point survived
+    seconds: float
+    num_views: int
+    # No point survived and an earlier run's PLY of this scan exists: it is deleted once the run has
+    # succeeded (it must not pass for this run's result); this names it.
+    stale_ply: Path | None = None
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def find_scans(input_dir: Path) -> list[str]:
+    """Sorted names of the scan folders of ``input_dir`` (:func:`monomvsnet.outputs.is_scan_dir`)."""
+    if not input_dir.is_dir():
+        raise FusionError(f"input folder not found: {input_dir}")
+    scans = sorted(p.name for p in input_dir.iterdir() if is_scan_dir(p))
+    if not scans:
+        raise FusionError(f"no scan folder with a depth_est/ folder under {input_dir}")
+    return scans
+
+
+def check_writable(folder: Path) -> None:
+    """Create ``folder`` if needed and prove that a file can be written there."""
+    try:
+        ensure_writable_dir(folder)
+    except OSError as exc:
+        raise FusionError(f"output folder {folder} is not writable: {exc}") from exc
+
+
+def ply_name_for(template: str, scan: str) -> str:
+    digits = re.findall(r"\d+", scan)
+    try:
+        return template.format(scan=scan, scan_number=int("".join(digits)) if digits else None)
+    except (TypeError, ValueError, KeyError) as exc:
+        raise FusionError(
+            f"scan {scan}: ply_name {template!r} cannot be filled (scan_number needs digits in the scan "
+            f"name; use e.g. ply_name='{{scan}}.ply'): {exc}"
+        ) from exc
+
+
+def _check_inputs(scan: str, pair_path: Path, pairs: list, scan_dir: ScanOutputs) -> None:
+    """Fail before any work if a file that the pair list needs is missing (name the first one)."""
+    refs = [r for r, _ in pairs]
+    needed = {
+        (v, kind, f"reference view {v}") for v in refs for kind in ("depth", "confidence", "cam", "image")
+    }
+    for ref, srcs in pairs:
+        needed |= {(s, kind, f"source of reference view {ref}") for s in srcs for kind in ("depth", "cam")}
+    missing = sorted((v, kind, why) for v, kind, why in needed if not scan_dir.path(kind, v).is_file())
+    if missing:
+        v, kind, why = missing[0]
+        raise FusionError(
+            f"scan {scan}: {kind} of view {v} ({why} in {pair_path}) not found: "
+            f"{scan_dir.path(kind, v)}"
+            + (f" (and {len(missing) - 1} more missing files)" if len(missing) > 1 else "")
+        )
+
+
+def _write_mask(path: Path, mask: np.ndarray) -> None:
+    try:
+        imwrite_atomic(path, mask.astype(np.uint8) * 255)
+    except (OSError, ValueError) as exc:
+        raise FusionError(f"could not write {path}: {exc}") from exc
+
+
+def fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) -> ScanResult:
+    """Fuse one scan of ``cfg.input`` into ``{output}/{ply_name}`` (see the module docstring).
+
+    The PLY is replaced atomically. If no point survives, an earlier PLY of the scan is deleted (with a
+    warning naming it) after the fusion has succeeded; a failure leaves it as it was.
+
+    It leaves the process-wide settings to the caller: on CPU a process that fuses many views may want
+    to call :func:`monomvsnet.utils.malloc.keep_freed_memory` once (``fusion.py`` does), which keeps the large
+    per-view temporaries for reuse, and to start with ``OMP_WAIT_POLICY=PASSIVE`` (see
+    :mod:`monomvsnet.fusion.cli`).
+    """
+    result = _fuse_scan(cfg, scan, device)
+    remove_stale_plys([result])
+    return result
+
+
+def remove_stale_plys(results: list[ScanResult]) -> None:
+    """Delete the earlier runs' PLYs of the scans where this run found no point (warning per file)."""
+    for r in results:
+        if r.stale_ply is not None and r.stale_ply.is_file():
+            r.stale_ply.unlink()
+            logger.warning(
+                "scan %s: removed %s, the PLY of an earlier run (this run fused no point, so it must not "
+                "pass for this run's result)",
+                r.scan,
+                r.stale_ply,
+            )
+
+
+def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) -> ScanResult:
+    """Fuse one scan; an earlier PLY that this run cannot replace is reported, not deleted."""
+    start = time.perf_counter()
+    device = device or resolve_device(cfg.device)
+    scan_dir = ScanOutputs(Path(cfg.input) / scan)
+    out_dir = Path(cfg.output or cfg.input)
+    pair_path = (Path(cfg.pair_dir) if cfg.pair_dir else Path(cfg.input)) / scan / cfg.pair_name
+    if not pair_path.is_file():
+        raise FusionError(f"scan {scan}: pair file not found: {pair_path}")
+    pairs = read_pair_file(pair_path)
+    _check_inputs(scan, pair_path, pairs, scan_dir)
+    rule = rule_for_scan(cfg, scan)
+    ply_path = out_dir / ply_name_for(cfg.ply_name, scan)
+    check_writable(out_dir)
+    # This scan's outputs only: a fusion of another scan may be writing into the same folder now.
+    remove_stale_temporaries(ply_path.parent, targets=[ply_path.name])
+    if cfg.save_masks:
+        check_writable(out_dir / scan / "mask")
+        remove_stale_temporaries(out_dir / scan / "mask")
+
+    # Every depth map and camera of the scan is read once (the reference re-reads them per pair).
+    views = sorted({v for r, s in pairs for v in (r, *s)})
+    row = {v: k for k, v in enumerate(views)}
+    depth_list = [read_depth(scan_dir, v) for v in views]
+    shapes = {d.shape for d in depth_list}
+    if len(shapes) != 1 or len(next(iter(shapes))) != 2:
+        raise FusionError(f"scan {scan}: depth maps must be single-channel and of one size, found {shapes}")
+    depths = torch.from_numpy(np.stack(depth_list))  # V,H,W on the CPU; sources move per batch
+    del depth_list
+    cams = [read_cam(scan_dir, v) for v in views]
+    K = torch.tensor(np.stack([c.intrinsic for c in cams]), dtype=torch.float64)
+    E = torch.tensor(np.stack([c.extrinsic for c in cams]), dtype=torch.float64)
+    P = projection_matrix(K, E)
+    H, W = depths.shape[1:]
+
+    xyz_parts, rgb_parts = [], []
+    # "with": the bar is closed before an error propagates, so the error line is the last one.
+    with tqdm(pairs, desc=f"fusion {scan}", unit="view") as bar:
+        for ref, srcs in bar:
+            conf = read_confidence(scan_dir, ref)
+            image = read_view_image(scan_dir, ref)
+            if conf.shape != (H, W) or image.shape[:2] != (H, W):
+                raise FusionError(
+                    f"scan {scan} view {ref}: confidence {conf.shape} / image {image.shape[:2]} do not match "
+                    f"the depth size {(H, W)} ({scan_dir.confidence(ref)}, {scan_dir.image(ref)})"
+                )
+            r = row[ref]
+            idx = torch.tensor([row[s] for s in srcs], dtype=torch.long)
+            with torch.no_grad():
+                out = fuse_view(
+                    depths[r].to(device),
+                    torch.from_numpy(conf).to(device),
+                    P[r].to(device),
+                    depths[idx],
+                    P[idx],
+                    rule,
+                    cfg.source_chunk,
+                    all_pixels=cfg.save_masks,
+                )
+                final = out["final"]
+                pts = backproject(out["depth"][None], K[r : r + 1].to(device), E[r : r + 1].to(device))[0]
+                xyz_parts.append(pts[final].float().cpu().numpy())
+            final_np = final.cpu().numpy()
+            rgb_parts.append(image[final_np])
+            if cfg.save_masks:
+                for name in ("photo", "geo", "final"):
+                    _write_mask(out_dir / scan / "mask" / f"{ref:08d}_{name}.png", out[name].cpu().numpy())
+
+    xyz = np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3), np.float32)
+    rgb = np.concatenate(rgb_parts) if rgb_parts else np.zeros((0, 3), np.uint8)
+    seconds = time.perf_counter() - start
+    if len(xyz) == 0:
+        stale = ply_path if ply_path.is_file() else None
+        logger.warning(
+            "scan %s: no point survived fusion (method %s, %d views); no PLY written%s",
+            scan,
+            cfg.method,
+            len(pairs),
+            f" (the earlier {ply_path} is removed when the run has succeeded)" if stale else "",
+        )
+        return ScanResult(scan, 0, None, seconds, len(pairs), stale_ply=stale)
+    write_ply(ply_path, xyz, rgb)
+    logger.info("scan %s: %d points -> %s (%.1f s)", scan, len(xyz), ply_path, seconds)
+    return ScanResult(scan, len(xyz), ply_path, seconds, len(pairs))
+
+
+def run_fusion(cfg: FusionConfig) -> list[ScanResult]:
+    """Fuse every scan of ``cfg.scans`` (default: all scan folders of ``cfg.input``).
+
+    Earlier PLYs of scans without surviving points are deleted only after every scan has succeeded.
+
+    Process-wide settings are the caller's, as for :func:`fuse_scan`.
+    """
+    check_required(cfg)
+    scans = list(cfg.scans) or find_scans(Path(cfg.input))
+    for scan in scans:
+        if not (Path(cfg.input) / scan).is_dir():
+            raise FusionError(f"scan folder not found: {Path(cfg.input) / scan}")
+    check_writable(Path(cfg.output or cfg.input))
+    device = resolve_device(cfg.device)
+    results = [_fuse_scan(cfg, scan, device) for scan in scans]
+    remove_stale_plys(results)
+    return results
