@@ -1,0 +1,123 @@
+"""The package layout follows the pipeline: every module imports only from its own subpackage or from a
+layer below it, every ``monomvsnet`` import in the project names a module that exists, and files stay
+short enough to read in one sitting."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGE = REPO / "monomvsnet"
+
+# Lowest first. A module may import from its own entry or from any entry of a lower layer; entries of one
+# layer (training and fusion) do not import each other.
+LAYERS = [
+    ["monomvsnet.utils"],  # atomic writes, errors, malloc, DDP helpers, colour maps
+    ["monomvsnet.config"],  # config dataclasses, YAML I/O, shipped presets
+    ["monomvsnet.geometry", "monomvsnet.sampling"],  # camera maths and depth hypotheses
+    ["monomvsnet.models"],  # the network and its builder
+    ["monomvsnet.data"],  # file formats and loaders
+    ["monomvsnet.outputs"],  # the inference-to-fusion file layout
+    ["monomvsnet.eval"],  # metrics and benchmarks' evaluation
+    ["monomvsnet.synthetic"],  # the synthetic scene renderer
+    ["monomvsnet.training", "monomvsnet.fusion"],
+    ["monomvsnet.inference"],
+    ["monomvsnet.sfm"],  # COLMAP conversion and the photos-to-cloud pipeline (runs inference and fusion)
+    ["monomvsnet.demo", "monomvsnet"],  # the demo and the package root
+]
+
+# Files over MAX_LINES, each with the reason it is not split (yet).
+MAX_LINES = 450
+LONG_FILES = {
+    "monomvsnet/inference.py": "moves to an inference/ subpackage (and is split) after the ONNX export merge",
+    "monomvsnet/training/trainer.py": "one class, the Trainer loop, whose methods share its state",
+    "monomvsnet/sfm/colmap.py": "COLMAP model to MVSNet scene; not split in the layout round",
+    "monomvsnet/sfm/reconstruct.py": "the eight steps of photos-to-cloud; not split in the layout round",
+    "monomvsnet/data/common.py": "the loaders' shared base; not split in the layout round",
+}
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(REPO).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def module_file(module: str) -> Path | None:
+    """The file of a module of this source tree (not of an installed copy), or None."""
+    path = REPO.joinpath(*module.split("."))
+    for candidate in (path.with_suffix(".py"), path / "__init__.py"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def entry(module: str) -> tuple[int, str]:
+    """The layer and entry of a module: the longest matching prefix."""
+    best = None
+    for rank, prefixes in enumerate(LAYERS):
+        for prefix in prefixes:
+            if module == prefix or module.startswith(prefix + "."):
+                if best is None or len(prefix) > len(best[1]):
+                    best = (rank, prefix)
+    assert best is not None, f"{module} is in no layer of LAYERS"
+    return best
+
+
+def imported_modules(path: Path) -> list[tuple[int, str]]:
+    """(line, absolute module) of every monomvsnet import in ``path``, function-level imports included."""
+    is_package = path.name == "__init__.py"
+    here = module_name(path).split(".") if path.is_relative_to(PACKAGE) else []
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, a.name) for a in node.names if a.name.split(".")[0] == "monomvsnet"]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = here if is_package else here[:-1]
+                base = base[: len(base) - node.level + 1]
+                module = ".".join(base + ([node.module] if node.module else []))
+            else:
+                module = node.module or ""
+            if module.split(".")[0] != "monomvsnet":
+                continue
+            for a in node.names:  # ``from monomvsnet.eval import dtu`` imports the module monomvsnet.eval.dtu
+                sub = f"{module}.{a.name}"
+                found.append((node.lineno, sub if module_file(sub) else module))
+    return found
+
+
+PACKAGE_FILES = sorted(PACKAGE.rglob("*.py"))
+
+
+@pytest.mark.parametrize("path", PACKAGE_FILES, ids=lambda p: str(p.relative_to(REPO)))
+def test_no_module_imports_from_a_layer_above_it(path):
+    """Every import inside the package goes to the module's own entry of LAYERS or to a lower layer."""
+    rank, own = entry(module_name(path))
+    for line, module in imported_modules(path):
+        target_rank, target = entry(module)
+        assert target == own or target_rank < rank, (
+            f"{path.relative_to(REPO)}:{line} imports {module} ({target}, layer {target_rank}) "
+            f"from {own} (layer {rank})"
+        )
+
+
+def test_every_project_import_names_a_module_of_this_tree():
+    """No file imports a module path that no longer exists (the layout moved modules, with no shims)."""
+    files = [*PACKAGE_FILES, *sorted((REPO / "tests").glob("*.py")), *sorted((REPO / "scripts").glob("*.py"))]
+    files += sorted(REPO.glob("*.py"))
+    missing = []
+    for path in files:
+        for line, module in imported_modules(path):
+            if module_file(module) is None:
+                missing.append(f"{path.relative_to(REPO)}:{line} {module}")
+    assert not missing
+
+
+def test_files_stay_short():
+    """No file of the package is over MAX_LINES lines unless LONG_FILES says why; LONG_FILES lists no
+    file that has become short or gone."""
+    lengths = {str(p.relative_to(REPO)): len(p.read_text().splitlines()) for p in PACKAGE_FILES}
+    long = {name for name, n in lengths.items() if n > MAX_LINES}
+    assert long <= set(LONG_FILES), {name: lengths[name] for name in long - set(LONG_FILES)}
+    assert {name for name in LONG_FILES if lengths.get(name, 0) <= MAX_LINES} == set()
