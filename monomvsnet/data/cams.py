@@ -27,7 +27,7 @@ logger = logging.getLogger(__name__)
 CAM_NUM_DEPTH = 192
 
 
-class _Lines:
+class NumberedLines:
     """Non-blank lines of a text file as (1-based line number, tokens), consumed in order."""
 
     def __init__(self, path: PathLike) -> None:
@@ -84,7 +84,7 @@ class _Lines:
         return value
 
 
-def _fmt(value: float) -> str:
+def format_number(value: float) -> str:
     # repr gives the shortest text that parses back to the same float64, so a float32 input widened
     # to float64 is re-read bit-exactly.
     return repr(float(value))
@@ -112,7 +112,7 @@ class CamFile:
     depth_max: float | None = None
 
 
-def _parse_depth_line(lines: _Lines, lineno: int, tokens: list[str], depth_line: str) -> dict:
+def _parse_depth_line(lines: NumberedLines, lineno: int, tokens: list[str], depth_line: str) -> dict:
     values = lines.numbers(lineno, tokens, None, "depth line")
     if all(v == 0.0 for v in values):
         # Cams written by the test scripts put the zero last row of the intrinsic slot here.
@@ -221,7 +221,7 @@ def read_cam_file(path: PathLike, *, depth_line: str = "interval", check: bool =
     """
     if depth_line not in ("interval", "min_max"):
         raise ValueError(f"depth_line must be 'interval' or 'min_max', got {depth_line!r}")
-    lines = _Lines(path)
+    lines = NumberedLines(path)
     matrices = []
     for name, size in (("extrinsic", 4), ("intrinsic", 3)):
         lineno, tokens = lines.next(f"the '{name}' header")
@@ -292,18 +292,18 @@ def write_cam_file(
     elif depth_interval is not None:
         if depth_max is not None and num_depth is None:
             raise ValueError("write_cam_file: depth_max needs num_depth in the 'interval' layout")
-        depth_fields = [_fmt(depth_min), _fmt(depth_interval)]
+        depth_fields = [format_number(depth_min), format_number(depth_interval)]
         if num_depth is not None:
             depth_fields.append(str(int(num_depth)))
         if depth_max is not None:
-            depth_fields.append(_fmt(depth_max))
+            depth_fields.append(format_number(depth_max))
     elif depth_max is not None and num_depth is None:
-        depth_fields = [_fmt(depth_min), _fmt(depth_max)]
+        depth_fields = [format_number(depth_min), format_number(depth_max)]
     else:
         raise ValueError("write_cam_file: depth_min needs depth_interval or (alone) depth_max")
 
-    out = ["extrinsic", *(" ".join(_fmt(v) for v in row) for row in ext), ""]
-    out += ["intrinsic", *(" ".join(_fmt(v) for v in row) for row in intr), ""]
+    out = ["extrinsic", *(" ".join(format_number(v) for v in row) for row in ext), ""]
+    out += ["intrinsic", *(" ".join(format_number(v) for v in row) for row in intr), ""]
     if depth_fields:
         out.append(" ".join(depth_fields))
     atomic_write_text(path, "\n".join(out) + "\n", encoding="ascii")

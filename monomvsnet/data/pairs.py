@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from ..utils.atomic import atomic_write_text
-from .cams import _fmt, _Lines
+from .cams import NumberedLines, format_number
 from .io import MVSFormatError, PathLike
 
 
@@ -40,7 +40,7 @@ def read_pair_file(path: PathLike, num_views: int | None = None) -> list[tuple[i
     """
     if num_views is not None and num_views < 0:
         raise ValueError(f"num_views must be non-negative, got {num_views}")
-    lines = _Lines(path)
+    lines = NumberedLines(path)
     lineno, tokens = lines.next("the number of views")
     if len(tokens) != 1:
         raise MVSFormatError(
@@ -133,5 +133,7 @@ def write_pair_file(
         if int(ref) < 0 or any(int(s) < 0 for s in srcs):
             raise ValueError(f"write_pair_file: negative view id in pair of view {ref}")
         out.append(str(int(ref)))
-        out.append(" ".join([str(len(srcs))] + [f"{int(s)} {_fmt(c)}" for s, c in zip(srcs, view_scores)]))
+        out.append(
+            " ".join([str(len(srcs))] + [f"{int(s)} {format_number(c)}" for s, c in zip(srcs, view_scores)])
+        )
     atomic_write_text(path, "\n".join(out) + "\n", encoding="ascii")

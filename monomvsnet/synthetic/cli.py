@@ -7,7 +7,7 @@ import inspect
 import logging
 
 from ..utils.errors import run_cli
-from .layouts import LAYOUTS, _check_size, check_layouts, check_lights, render_scene
+from .layouts import LAYOUTS, check_layouts, check_lights, check_size, render_scene
 
 DESCRIPTION = (
     "Synthetic DTU-scale multi-view-stereo scene, ray cast with Open3D on the CPU, deterministic per seed."
@@ -56,7 +56,7 @@ def _main(argv: list[str]) -> None:
     try:
         layouts = check_layouts([name.strip() for name in args.layouts.split(",") if name.strip()])
         check_lights(args.lights)
-        _check_size(args.views, *args.size)
+        check_size(args.views, *args.size)
         if args.gt_voxel is not None and not args.gt_voxel > 0:
             raise ValueError(f"--gt-voxel must be > 0, got {args.gt_voxel}")
     except ValueError as exc:

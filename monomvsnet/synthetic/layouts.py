@@ -22,8 +22,8 @@ from ..data.io import imwrite_atomic, write_image, write_pfm
 from ..data.pairs import write_pair_file
 from ..eval.pointcloud import write_ply
 from ..utils.atomic import atomic_write_bytes, atomic_write_json
-from .render import _to_uint8, backproject, crop_margins, raw_camera, render_view
-from .scene import _affine, make_cameras, make_scene, scene_mesh
+from .render import backproject, crop_margins, raw_camera, render_view, to_uint8
+from .scene import affine, make_cameras, make_scene, scene_mesh
 
 logger = logging.getLogger(__name__)
 
@@ -68,7 +68,7 @@ def _pair_scores(depths: np.ndarray, K: np.ndarray, extrinsics: np.ndarray, stri
         for j in range(num_views):
             if j == i:
                 continue
-            x = _affine(X, extrinsics[j][:3, :3], extrinsics[j][:3, 3])
+            x = affine(X, extrinsics[j][:3, :3], extrinsics[j][:3, 3])
             z = x[:, 2]
             u = np.rint(K[0, 0] * x[:, 0] / z + K[0, 2]).astype(np.int64)
             v = np.rint(K[1, 1] * x[:, 1] / z + K[1, 2]).astype(np.int64)
@@ -137,7 +137,7 @@ def _select_pairs(depths: np.ndarray, K: np.ndarray, extrinsics: np.ndarray) -> 
     return pairs, pair_scores
 
 
-def _check_size(num_views: int, width: int, height: int) -> None:
+def check_size(num_views: int, width: int, height: int) -> None:
     if num_views < 2 or width % 4 or height % 4 or width <= 0 or height <= 0:
         raise ValueError(f"need >= 2 views and W, H divisible by 4, got {num_views} views, {width}x{height}")
 
@@ -212,7 +212,7 @@ def render_scene(
     Raises:
         ValueError, TypeError: bad sizes, layouts or lights.
     """
-    _check_size(num_views, width, height)
+    check_size(num_views, width, height)
     layouts = check_layouts(layouts)
     light_ids = check_lights(lights)
     gt_voxel = default_gt_voxel(width) if gt_voxel_mm is None else float(gt_voxel_mm)
@@ -258,7 +258,7 @@ def render_scene(
             ranges.append(_depth_range(view["depth"]))
             for folder, K_file in cam_folders:
                 write_cam_file(out(folder / f"{vid:08d}_cam.txt"), E, K_file, *ranges[-1])
-            image = _to_uint8(view["radiance"]) if shade else None
+            image = to_uint8(view["radiance"]) if shade else None
             if "generic" in layouts:
                 _write_png(out(gen / "images" / f"{vid:08d}.png"), image)
                 write_pfm(out(gen / "depths" / f"{vid:08d}.pfm"), view["depth"])
@@ -268,7 +268,7 @@ def render_scene(
             if "dtu_training" in layouts:
                 raw_dir, rect_dir = train / "Depths_raw/scan1", train / "Rectified/scan1_train"
                 for light in light_ids:
-                    rgb = image if light == TEST_LIGHT else _to_uint8(view["radiance"], LIGHT_GAINS[light])
+                    rgb = image if light == TEST_LIGHT else to_uint8(view["radiance"], LIGHT_GAINS[light])
                     _write_png(out(rect_dir / f"rect_{vid + 1:03d}_{light}_r5000.png"), rgb)
                 write_pfm(out(raw_dir / f"depth_map_{vid:04d}.pfm"), view["depth_raw"])
                 _write_png(out(raw_dir / f"depth_visual_{vid:04d}.png"), view["depth_raw"] > 0)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from .scene import _CELL_SIZES_MM, Scene, _affine
+from .scene import _CELL_SIZES_MM, Scene, affine
 
 DTU_CROP = (80, 44)  # DTU training: columns/rows cut from each side of the /2 raw depth (640x512 images)
 
@@ -146,7 +146,7 @@ def render_view(
     }
 
 
-def _to_uint8(radiance: np.ndarray, gain: float = 1.0) -> np.ndarray:
+def to_uint8(radiance: np.ndarray, gain: float = 1.0) -> np.ndarray:
     return np.clip(np.rint(radiance * gain), 0, 255).astype(np.uint8)
 
 
@@ -155,4 +155,4 @@ def backproject(depth: np.ndarray, K: np.ndarray, E: np.ndarray) -> np.ndarray:
     v, u = np.nonzero(depth > 0)
     d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))], -1)
     R, t = E[:3, :3], E[:3, 3]
-    return depth[v, u].astype(np.float64)[:, None] * _affine(d_cam, R.T) - R.T @ t
+    return depth[v, u].astype(np.float64)[:, None] * affine(d_cam, R.T) - R.T @ t

@@ -31,7 +31,7 @@ class SceneObject:
     textured: bool = True
 
 
-def _affine(x: np.ndarray, M: np.ndarray, b: np.ndarray | None = None) -> np.ndarray:
+def affine(x: np.ndarray, M: np.ndarray, b: np.ndarray | None = None) -> np.ndarray:
     """x @ M.T + b for [..., 3] points, by columns: faster than matmul with a 3-long inner dimension,
     and elementwise float ops round the same on every machine (BLAS kernels need not)."""
     out = np.stack(
@@ -66,7 +66,7 @@ def _box(
             verts.append(corners[quad])
             tris += [[base, base + 1, base + 3], [base, base + 3, base + 2]]
             normals += [sign * R[:, axis]] * 2
-    v = _affine(np.concatenate(verts) * np.asarray(size), R, np.asarray(centre, dtype=np.float64))
+    v = affine(np.concatenate(verts) * np.asarray(size), R, np.asarray(centre, dtype=np.float64))
     return SceneObject(name, v, np.array(tris, np.int32), np.array(normals), np.asarray(colour), textured)
 
 

@@ -33,7 +33,7 @@ from .config import (
     load_run_config,
 )
 from .losses import MonoMVSLoss
-from .trainer import _CHECKPOINT, MODEL_INPUTS, Trainer, list_checkpoints
+from .trainer import MODEL_INPUTS, STEP_CHECKPOINT, Trainer, list_checkpoints
 
 logger = logging.getLogger(__name__)
 
@@ -113,7 +113,7 @@ def read_resume_checkpoint(checkpoint: str | Path) -> tuple[dict, Path, list[Pat
     """
     checkpoint = Path(checkpoint)
     candidates = [checkpoint]
-    match = _CHECKPOINT.match(checkpoint.name)
+    match = STEP_CHECKPOINT.match(checkpoint.name)
     if match and checkpoint.parent.name == "checkpoints":
         step = int(match.group(1))
         older = [p for p in list_checkpoints(checkpoint.parent.parent) if int(p.stem.split("_")[1]) < step]

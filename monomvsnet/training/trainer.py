@@ -7,8 +7,8 @@
 
 :class:`Trainer` knows no MVS: it calls ``model(**batch[k] for k in model_inputs)``, logs every scalar
 of ``loss_fn(pred, batch)`` (``"total"`` is minimised) and of ``metrics_fn``, and the images of
-``visuals_fn``. :func:`build_trainer` wires the MVS pieces (model, loss, metrics, datasets) from a
-:class:`~monomvsnet.training.config.RunConfig`.
+``visuals_fn``. :func:`~monomvsnet.training.run.build_trainer` wires the MVS pieces (model, loss, metrics,
+datasets) from a :class:`~monomvsnet.training.config.RunConfig`.
 
 Randomness: the model is initialised from ``train.seed`` on every rank (DDP also broadcasts rank 0's
 weights); everything else draws from per-rank streams derived from ``(train.seed, rank, stream)``:
@@ -97,7 +97,7 @@ logger = logging.getLogger(__name__)
 MODEL_INPUTS = ("images", "intrinsics", "extrinsics", "depth_range", "edge_images")
 
 
-_CHECKPOINT = re.compile(r"^step_(\d+)\.pt$")
+STEP_CHECKPOINT = re.compile(r"^step_(\d+)\.pt$")
 
 
 SIGNAL_REPEAT_S = 2.0  # a second SIGINT/SIGTERM sooner than this is the same stop request, not "abort now"
@@ -646,5 +646,5 @@ class Trainer:
 def list_checkpoints(run_dir: str | Path) -> list[Path]:
     """The step checkpoints of a run folder, oldest first."""
     folder = Path(run_dir) / "checkpoints"
-    found = [(int(m.group(1)), p) for p in folder.glob("step_*.pt") if (m := _CHECKPOINT.match(p.name))]
+    found = [(int(m.group(1)), p) for p in folder.glob("step_*.pt") if (m := STEP_CHECKPOINT.match(p.name))]
     return [p for _, p in sorted(found)]
