@@ -155,7 +155,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
     """Run the five steps of the module docstring into ``out``; return the metrics (also ``metrics.json``).
 
     It leaves glibc's malloc policy to the caller; :func:`main` fixes the mmap threshold once for the
-    whole run (:func:`monomvsnet.malloc.fixed_mmap_threshold`).
+    whole run (:func:`monomvsnet.utils.malloc.fixed_mmap_threshold`).
     """
     start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
@@ -278,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m monomvsnet.demo``: the exit status (2 with ``error: ...`` for a user error).
 
     One malloc policy for the whole process: inference's fixed mmap threshold, which keeps the peak
-    memory lower than fusion's :func:`~monomvsnet.malloc.keep_freed_memory` (the fusion of this small
+    memory lower than fusion's :func:`~monomvsnet.utils.malloc.keep_freed_memory` (the fusion of this small
     scene hardly depends on it).
     """
     fixed_mmap_threshold()

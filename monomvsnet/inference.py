@@ -111,14 +111,14 @@ class InferenceConfig:
             "generic") and that loader's fields beside it (``root``, ``scans``, ``num_views``, ``max_h``,
             ...; unset ones take the loader's default, ``mode`` its deterministic one: "test", or "val"
             where it has none). A relative ``scans`` list file is tried from the working directory, then
-            as a split list shipped in the package (:func:`monomvsnet.resources.split_list`).
+            as a split list shipped in the package (:func:`monomvsnet.config.resources.split_list`).
         output_dir: where the layout of the module docstring is written.
         weights: ``checkpoint`` (ours or the authors' ``dtu_best.ckpt``/``bld_best.ckpt``), or ``random``
             for untrained weights (tests, demos); ``mono`` / ``edge`` load ``depth_anything_v2_vits.pth``
             / ``TEED_model.pth``, needed when the checkpoint lacks those parts, and override the
-            checkpoint's (:class:`~monomvsnet.sections.WeightsSection`).
+            checkpoint's (:class:`~monomvsnet.config.sections.WeightsSection`).
         compute: ``device``, ``autocast`` (CUDA only; outputs are written as float32) and CPU ``threads``
-            (:class:`~monomvsnet.sections.ComputeSection`).
+            (:class:`~monomvsnet.config.sections.ComputeSection`).
         seed: seed of the random weights (every rank builds the same ones).
         model: network fields. With a checkpoint that stores its config (ours), the fields set in the
             YAML or on the command line override the stored ones and the rest come from the checkpoint;
@@ -180,7 +180,7 @@ def load_inference_config(
     """The run config (defaults < YAML < overrides) and the model fields that the YAML or the overrides set.
 
     ``path`` is a YAML file or a shipped preset (``dtu_test``, ``configs/dtu_test.yaml``: see
-    :func:`monomvsnet.resources.preset_path`). With ``check=False`` the config is returned unchecked,
+    :func:`monomvsnet.config.resources.preset_path`). With ``check=False`` the config is returned unchecked,
     for a caller that completes it (``dataclasses.replace``); :func:`run_inference` checks it.
 
     Raises:
@@ -256,7 +256,7 @@ def check_earlier_run(path: Path, overwrite: bool) -> None:
     """Refuse an ``output_dir`` that holds an earlier run (exists, not empty) unless ``overwrite``.
 
     Reads only, so that every rank can check before any of them writes. An earlier run that an
-    interrupted swap moved aside (:func:`monomvsnet.atomic.recover_interrupted_swap`) counts too.
+    interrupted swap moved aside (:func:`monomvsnet.utils.atomic.recover_interrupted_swap`) counts too.
     """
     target = output_target(path)
     aside = aside_dir_for(target)
@@ -278,7 +278,7 @@ def check_output_dir(path: Path) -> Path:
     that a killed swap left moved aside is put back.
 
     Returns:
-        the staging folder (:func:`monomvsnet.atomic.staging_dir_for`).
+        the staging folder (:func:`monomvsnet.utils.atomic.staging_dir_for`).
     """
     target = output_target(path)
     staging = staging_dir_for(target)
@@ -331,7 +331,7 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
     (module docstring); a failing run leaves ``output_dir`` as it was.
 
     It leaves glibc's malloc policy to the caller: a process that infers many views may want to call
-    :func:`monomvsnet.malloc.fixed_mmap_threshold` once at start-up (``test.py`` does), for a peak
+    :func:`monomvsnet.utils.malloc.fixed_mmap_threshold` once at start-up (``test.py`` does), for a peak
     memory that does not creep from view to view.
 
     Returns:
@@ -539,9 +539,10 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-test") -> int:
-    """:func:`main` under the CLI error contract (:func:`monomvsnet.errors.run_cli`): the exit status.
+    """:func:`main` under the CLI error contract (:func:`monomvsnet.utils.errors.run_cli`): the exit status.
 
-    Fixes glibc's mmap threshold for the whole process first (:func:`monomvsnet.malloc.fixed_mmap_threshold`).
+    Fixes glibc's mmap threshold for the whole process first
+    (:func:`monomvsnet.utils.malloc.fixed_mmap_threshold`).
     """
     fixed_mmap_threshold()
     return run_cli(main, argv, prog=prog)

@@ -15,7 +15,7 @@ evaluation read it. This module is the only place that names these files::
     {scan}/pair.txt                    the view selection (a byte copy of the dataset's pair file)
 
 A folder is a scan folder if it holds ``depth_est/`` (:func:`is_scan_dir`). Every file is written
-atomically (:mod:`monomvsnet.atomic`).
+atomically (:mod:`monomvsnet.utils.atomic`).
 """
 
 from __future__ import annotations

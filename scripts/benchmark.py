@@ -9,7 +9,7 @@ Random weights (the cost is independent of the weights). Inputs: by default a vi
 built-in synthetic scene rendered at the requested size (``--scene synthetic``, a few seconds);
 ``--scene random`` uses random images with DTU-like cameras instead. Peak memory is the CUDA
 allocator peak on GPU and the process's peak RSS on CPU (which includes the model itself, as a
-user's process would). Like test.py, the script fixes glibc's mmap threshold (monomvsnet.malloc);
+user's process would). Like test.py, the script fixes glibc's mmap threshold (monomvsnet.utils.malloc);
 ``--fusion`` then switches to fusion.py's policy (keep freed memory) for the fusion measurement.
 With ``--dtype bf16|fp16`` a float32 run on the same inputs follows the timed ones and the JSON
 reports the largest probability difference per stage and the final depth difference. With random
