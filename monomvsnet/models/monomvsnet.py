@@ -247,6 +247,8 @@ class MonoMVSNet(nn.Module):
         check_shape(intrinsics, [B, V, 3, 3], "intrinsics")
         check_shape(extrinsics, [B, V, 4, 4], "extrinsics")
         check_shape(depth_range, [B, 2], "depth_range")
+        if torch.compiler.is_exporting():
+            return  # a value check cannot be traced; the ONNX runner checks the range on the host
         if not bool((depth_range[:, 0] > 0).all() and (depth_range[:, 1] > depth_range[:, 0]).all()):
             raise ValueError(f"depth_range: need 0 < d_min < d_max per sample, got {depth_range.tolist()}")
 

@@ -1,0 +1,114 @@
+"""Run an exported ``model.onnx`` (:mod:`monomvsnet.export`) in ONNX Runtime, as a drop-in for the network.
+
+:class:`OnnxNetwork` takes the tensors the PyTorch network takes and returns the keys of its output that
+inference writes (``depth``, ``confidence``, ``confidence_product``, ``mono_depth``), so that
+``test.py ... runtime=onnxruntime onnx_model=model.onnx`` writes the same output layout. It needs
+``onnxruntime`` (the ``onnx`` extra), imported only when a model is opened.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import ModelConfig
+from .errors import UserError
+from .export import INPUT_NAMES, SIDECAR_FORMAT
+
+
+def import_onnxruntime():
+    """``onnxruntime``, or a UserError with the install command."""
+    try:
+        import onnxruntime
+    except ImportError:
+        raise UserError(
+            'runtime=onnxruntime needs onnxruntime, which is not installed: pip install "monomvsnet[onnx]"'
+        ) from None
+    return onnxruntime
+
+
+def read_sidecar(model_path: str | Path) -> dict:
+    """The sidecar ``model.json`` next to ``model.onnx`` (UserError naming the file when unusable)."""
+    path = Path(model_path).with_suffix(".json")
+    if not Path(model_path).is_file():
+        raise UserError(f"onnx_model={model_path}: no such file (export one with monomvsnet-export)")
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path}: cannot read the sidecar written by monomvsnet-export ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != SIDECAR_FORMAT:
+        raise UserError(f"{path}: not a {SIDECAR_FORMAT} sidecar")
+    return meta
+
+
+class OnnxNetwork:
+    """An ONNX Runtime session of an exported MonoMVSNet, called like the PyTorch network.
+
+    Args:
+        path: the ``.onnx`` file; its sidecar ``.json`` must lie beside it.
+        threads: intra-op threads (0 = ONNX Runtime's default).
+        providers: execution providers (default: CPU).
+    """
+
+    def __init__(self, path: str | Path, threads: int = 0, providers: list[str] | None = None) -> None:
+        ort = import_onnxruntime()
+        self.meta = read_sidecar(path)
+        self.config = ModelConfig.from_dict(self.meta["model_config"])
+        self.views, self.height, self.width = self.meta["views"], self.meta["height"], self.meta["width"]
+        options = ort.SessionOptions()
+        if threads:
+            options.intra_op_num_threads = threads
+            options.inter_op_num_threads = 1
+        self.session = ort.InferenceSession(
+            os.fspath(path), options, providers=providers or ["CPUExecutionProvider"]
+        )
+        self.output_names = [o.name for o in self.session.get_outputs()]
+
+    def to(self, device: torch.device | str) -> OnnxNetwork:
+        """Kept for the PyTorch network's interface; the session's providers decide the device."""
+        return self
+
+    def check_inputs(self, images: torch.Tensor, depth_range: torch.Tensor) -> None:
+        """UserError unless the batch fits the export (V, H, W fixed) and the depth range is valid."""
+        V, _, H, W = images.shape[1:]
+        if (V, H, W) != (self.views, self.height, self.width):
+            raise UserError(
+                f"the ONNX model was exported for {self.views} views of {self.height}x{self.width}, got "
+                f"{V} views of {H}x{W}: set dataset.num_views={self.views} and a dataset size that gives "
+                f"{self.height}x{self.width}, or export for this one (monomvsnet-export --views {V} "
+                f"--height {H} --width {W})"
+            )
+        if not bool((depth_range[:, 0] > 0).all() and (depth_range[:, 1] > depth_range[:, 0]).all()):
+            raise ValueError(f"depth_range: need 0 < d_min < d_max per sample, got {depth_range.tolist()}")
+
+    def __call__(
+        self,
+        images: torch.Tensor,
+        intrinsics: torch.Tensor,
+        extrinsics: torch.Tensor,
+        depth_range: torch.Tensor,
+        edge_images: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """The network's inputs (any batch size: one session run per sample) -> ``[B, H, W]`` outputs.
+
+        The graph feeds the edge network the reference image itself; ``edge_images`` is accepted only
+        when it is that image (as the test loaders give it).
+        """
+        if edge_images is not None and not torch.equal(edge_images, images[:, 0]):
+            raise ValueError("the exported graph feeds TEED images[:, 0]; edge_images differs from it")
+        self.check_inputs(images, depth_range)
+        feeds = [t.detach().float().cpu().numpy() for t in (images, intrinsics, extrinsics, depth_range)]
+        runs = [
+            self.session.run(
+                None, {n: np.ascontiguousarray(x[b : b + 1]) for n, x in zip(INPUT_NAMES, feeds)}
+            )
+            for b in range(images.shape[0])
+        ]
+        return {
+            name: torch.from_numpy(np.concatenate([r[i] for r in runs]))
+            for i, name in enumerate(self.output_names)
+        }
