@@ -86,6 +86,7 @@ from .visualize import colorize
 logger = logging.getLogger(__name__)
 
 CONFIDENCE_MODES = ("final", "product")
+RUNTIMES = ("torch", "onnxruntime")
 AUTOCAST_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 # Pair file of a scan, per loader (fusion reads {output_dir}/{scan}/pair.txt).
 PAIR_FILES = {
@@ -156,6 +157,10 @@ class InferenceConfig:
         write_png: also write the colour-mapped PNGs.
         overwrite: replace the earlier run in a non-empty ``output_dir`` (as a whole, once this run has
             succeeded); without it such a folder is an error.
+        runtime: "torch" (the PyTorch network) or "onnxruntime": ``onnx_model``, an export of
+            ``monomvsnet-export``, in ONNX Runtime (CPU; needs the ``onnx`` extra). The output layout is the
+            same; the weights and model config are the export's (``checkpoint`` etc. are not read).
+        onnx_model: the ``.onnx`` file for ``runtime=onnxruntime`` (its ``.json`` sidecar beside it).
     """
 
     dataset: InferenceDataConfig = field(default_factory=InferenceDataConfig)
@@ -175,6 +180,8 @@ class InferenceConfig:
     num_threads: int = 0
     write_png: bool = True
     overwrite: bool = False
+    runtime: str = "torch"
+    onnx_model: str | None = None
 
     def validate(self) -> None:
         """Raise ConfigError for a missing required field or an impossible value."""
@@ -189,6 +196,15 @@ class InferenceConfig:
             raise ConfigError("batch_size must be >= 1, num_workers and num_threads >= 0")
         if self.dataset.name not in PAIR_FILES:
             raise ConfigError(f"dataset.name={self.dataset.name!r}; test sets: {sorted(PAIR_FILES)}")
+        if self.runtime not in RUNTIMES:
+            raise ConfigError(f"runtime={self.runtime!r}; expected one of {RUNTIMES}")
+        if (self.runtime == "onnxruntime") != (self.onnx_model is not None):
+            raise ConfigError("runtime=onnxruntime and onnx_model=/path/to/model.onnx go together")
+        if self.runtime == "onnxruntime":
+            from .onnx_runner import import_onnxruntime
+
+            import_onnxruntime()  # a missing extra is an error before any data is read
+            return  # the weights are the export's
         if self.checkpoint is not None and self.random_weights:
             raise ConfigError("checkpoint and random_weights=true exclude each other")
         if self.checkpoint is None and not self.random_weights:
@@ -268,6 +284,20 @@ def build_model(cfg: InferenceConfig, explicit_model_keys: set[str] | None = Non
     if cfg.edge_weights is not None:
         model.load_edge_weights(cfg.edge_weights)
     return model.eval()
+
+
+def build_runner(cfg: InferenceConfig, explicit_model_keys: set[str] | None = None):
+    """What ``cfg.runtime`` runs: the PyTorch network (:func:`build_model`) or an ONNX Runtime session of
+    ``cfg.onnx_model`` (:class:`monomvsnet.onnx_runner.OnnxNetwork`, same call and output keys)."""
+    if cfg.runtime == "onnxruntime":
+        if cfg.device == "cuda":
+            raise ConfigError(
+                "runtime=onnxruntime runs on the CPU (ONNX Runtime's CPU provider): set device=cpu"
+            )
+        from .onnx_runner import OnnxNetwork
+
+        return OnnxNetwork(cfg.onnx_model, threads=cfg.num_threads)
+    return build_model(cfg, explicit_model_keys)
 
 
 BACKBONES = (  # (attribute, run-config field, official file name)
@@ -397,6 +427,8 @@ def final_confidence(out: dict, mode: str) -> torch.Tensor:
     """[B, H, W] confidence: the stage-4 map ("final") or the product of all four, upsampled ("product")."""
     if mode == "final":
         return out["confidence"].float()
+    if "confidence_product" in out:  # an exported graph computes it (monomvsnet.export)
+        return out["confidence_product"].float()
     H, W = out["confidence"].shape[-2:]
     product = None
     for stage in out["stages"]:
@@ -517,7 +549,7 @@ def _run(
         torch.cuda.reset_peak_memory_stats(device)
 
     dataset = build_test_dataset(cfg.dataset)
-    model = build_model(cfg, explicit_model_keys).to(device)
+    model = build_runner(cfg, explicit_model_keys).to(device)
     scans = scan_order(dataset)
     if ranks.rank == 0:
         for scan in scans:
@@ -617,6 +649,12 @@ def _infer_batch(
     return seconds
 
 
+def _weights_label(cfg: InferenceConfig) -> str:
+    if cfg.runtime == "onnxruntime":
+        return str(cfg.onnx_model)
+    return "random" if cfg.random_weights else str(cfg.checkpoint)
+
+
 def timing_summary(
     cfg: InferenceConfig,
     device: torch.device,
@@ -642,7 +680,8 @@ def timing_summary(
         "world_size": world,
         "batch_size": cfg.batch_size,
         "autocast": cfg.autocast if device.type == "cuda" else "none",
-        "weights": "random" if cfg.random_weights else str(cfg.checkpoint),
+        "weights": _weights_label(cfg),
+        "runtime": cfg.runtime,
         "views": views,
         "seconds_per_view": sum(b[3] for b in later) / max(sum(b[2] for b in later), 1),
         "seconds_per_view_all": sum(b[3] for b in batches) / max(views, 1),

@@ -1,0 +1,187 @@
+"""ONNX export (monomvsnet.export) and the ONNX Runtime backend of inference (runtime=onnxruntime).
+
+The end-to-end tests (slow: an export takes about a minute on a loaded 2-core machine) export on the
+CPU with random weights: the small one the network without its monocular, edge and attention parts,
+the other the whole network with 5 views. Agreement thresholds are the ones the README reports: >= 99.5 % of the depth
+pixels within 0.1 % and of the confidences within 1 % of PyTorch.
+"""
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from monomvsnet import ModelConfig, MonoMVSNet
+from monomvsnet.checkpoint import save_model_checkpoint
+from monomvsnet.data.io import read_pfm
+from monomvsnet.data.synthetic import render_scene
+from monomvsnet.export import cli_main as export_cli
+from monomvsnet.export import export_onnx
+from monomvsnet.export_check import agreement, scene_inputs, sharpen_untrained, torch_outputs
+from monomvsnet.inference import load_inference_config, run_inference
+from monomvsnet.onnx_runner import OnnxNetwork
+
+REPO = Path(__file__).resolve().parents[1]
+HAVE_ONNX = all(importlib.util.find_spec(name) for name in ("onnx", "onnxscript", "onnxruntime"))
+needs_onnx = pytest.mark.skipif(not HAVE_ONNX, reason='needs the onnx extra: pip install -e ".[onnx]"')
+
+SMALL = ModelConfig(
+    use_mono_feature=False,
+    mono_sampling=False,
+    return_mono_depth=False,
+    use_attention=False,
+    use_cvpe=False,
+)
+
+
+def assert_agrees(result: dict) -> None:
+    assert result["depth_within"] >= 0.995, result
+    assert result["confidence_within"] >= 0.995, result
+    assert result["confidence_product_within"] >= 0.995, result
+
+
+def run_export(model: MonoMVSNet, path: Path, inputs: tuple[torch.Tensor, ...]) -> dict:
+    """Export for the shape of ``inputs``; the agreement of ONNX Runtime with PyTorch on them."""
+    V, _, H, W = inputs[0].shape[1:]
+    meta = export_onnx(model, path, V, H, W)
+    assert (meta["views"], meta["height"], meta["width"]) == (V, H, W)
+    session = OnnxNetwork(path, threads=1)
+    exported = {k: v.numpy() for k, v in session(*inputs).items()}
+    assert set(exported) == set(meta["outputs"])
+    return agreement(torch_outputs(model, inputs), exported)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    render_scene(root, seed=0, num_views=3, width=64, height=64, layouts=("generic",))
+    return root / "generic"
+
+
+@needs_onnx
+@pytest.mark.slow
+def test_small_export_agrees_and_test_py_writes_the_same_layout(scene, tmp_path, one_torch_thread):
+    """A 3-view 64x64 export runs in ONNX Runtime with PyTorch's depth and confidence, and
+    ``runtime=onnxruntime`` writes the files of the PyTorch run (depth within 0.1 %)."""
+    torch.manual_seed(0)
+    model = MonoMVSNet(SMALL).eval()
+    inputs = scene_inputs(3, 64, 64)
+    sharpen_untrained(model, inputs)
+    ckpt, onnx_path = tmp_path / "small.ckpt", tmp_path / "small.onnx"
+    save_model_checkpoint(model, ckpt)
+    assert_agrees(run_export(model, onnx_path, inputs))
+
+    common = [f"dataset.root={scene}", "dataset.num_views=3", "num_workers=0", "num_threads=1"]
+    common.append("confidence=product")
+    runs = {}
+    for name, extra in (
+        ("torch", [f"checkpoint={ckpt}"]),
+        ("onnx", ["runtime=onnxruntime", f"onnx_model={onnx_path}"]),
+    ):
+        out = tmp_path / name
+        cfg, keys = load_inference_config(
+            REPO / "configs" / "generic_test.yaml", [*common, f"output_dir={out}", *extra]
+        )
+        run_inference(cfg, keys)
+        runs[name] = out
+    files = sorted(p.relative_to(runs["torch"]) for p in runs["torch"].rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(runs["onnx"]) for p in runs["onnx"].rglob("*") if p.is_file())
+    depths = [p for p in files if len(p.parts) == 3 and p.parts[1] == "depth_est" and p.suffix == ".pfm"]
+    assert depths
+    for rel in depths:
+        a, b = read_pfm(runs["onnx"] / rel), read_pfm(runs["torch"] / rel)
+        assert (np.abs(a - b) <= 1e-3 * np.abs(b)).mean() >= 0.995
+        conf = Path(*rel.parts[:1], "confidence", rel.name)
+        a, b = read_pfm(runs["onnx"] / conf), read_pfm(runs["torch"] / conf)
+        assert (np.abs(a - b) <= 1e-2 * np.abs(b)).mean() >= 0.995
+        cams = Path(*rel.parts[:1], "cams", rel.stem + "_cam.txt")
+        assert (runs["onnx"] / cams).read_bytes() == (runs["torch"] / cams).read_bytes()
+
+
+@needs_onnx
+@pytest.mark.slow
+def test_whole_network_five_view_export_agrees(tmp_path, one_torch_thread):
+    """The whole network (Depth Anything, TEED, CVPE attention, mono-guided sampling with its top-k
+    least-squares alignment), 5 views of the synthetic scene at 128x128: ONNX Runtime agrees."""
+    torch.manual_seed(0)
+    model = MonoMVSNet().eval()
+    inputs = scene_inputs(5, 128, 128)
+    sharpen_untrained(model, inputs)
+    result = run_export(model, tmp_path / "model.onnx", inputs)
+    assert_agrees(result)
+    assert result["mono_depth_max_abs_diff"] < 1e-4
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize(
+    "args,expected",
+    [
+        (["--views", "1"], "--views 1: need a reference and at least one source"),
+        (["--views", "40"], "at most 16"),
+        (["--height", "500"], "multiples of 64 (e.g. 448x640"),
+        (["--width", "0"], "positive multiples of 64"),
+    ],
+)
+def test_bad_export_shape_is_a_one_line_error(args, expected, capsys, tmp_path):
+    """An unsupported V or a size that is not a multiple of 64 is refused before any weights are read."""
+    assert export_cli([*args, "--out", str(tmp_path / "m.onnx")]) == 2
+    err = _error_line(capsys)
+    assert err.startswith("monomvsnet-export: error: ") and expected in err
+    assert not (tmp_path / "m.onnx").exists()
+
+
+@needs_onnx
+def test_checkpoint_that_does_not_fit_is_a_one_line_error(capsys, tmp_path):
+    """An authors'-format checkpoint (no stored config) of another stage layout names the keys and fields;
+    a file that is not a checkpoint names the file."""
+    torch.manual_seed(0)
+    state = MonoMVSNet(ModelConfig(group_channels=(8, 8, 8, 8))).state_dict()
+    ckpt = tmp_path / "other.ckpt"
+    torch.save({"epoch": 1, "model": state}, ckpt)
+    assert export_cli(["--checkpoint", str(ckpt), "--out", str(tmp_path / "m.onnx")]) == 2
+    err = _error_line(capsys)
+    assert "reg.2.conv0.conv.weight" in err and "model.group_channels" in err
+    text = tmp_path / "notes.ckpt"
+    text.write_text("not a checkpoint")
+    assert export_cli(["--checkpoint", str(text)]) == 2
+    assert "notes.ckpt" in _error_line(capsys)
+    assert export_cli(["model.nviews=5"]) == 2
+    assert "nviews" in _error_line(capsys)
+
+
+def test_package_works_without_onnx_and_says_what_to_install(tmp_path):
+    """With onnx, onnxscript and onnxruntime unimportable the package (inference, export CLI, runner)
+    imports; runtime=onnxruntime and monomvsnet-export fail with one line naming the extra."""
+    model = tmp_path / "m.onnx"
+    model.touch()
+    out = tmp_path / "out"
+    script = f"""
+import sys
+for name in ("onnx", "onnxruntime", "onnxscript"):
+    sys.modules[name] = None  # "import name" raises ImportError
+import monomvsnet, monomvsnet.inference, monomvsnet.export, monomvsnet.onnx_runner
+from monomvsnet.inference import cli_main
+from monomvsnet.export import cli_main as export_main
+run = ["dataset.root={tmp_path}", "output_dir={out}", "runtime=onnxruntime", "onnx_model={model}"]
+print(cli_main(["--config", "generic_test", *run], prog="test.py"), export_main(["--out", "{model}"]))
+"""
+    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    proc = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, env=env, cwd=tmp_path
+    )
+    assert proc.stdout.split() == ["2", "2"], proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if "error:" in line]
+    assert len(errors) == 2, proc.stderr
+    assert errors[0].startswith("test.py: error: runtime=onnxruntime needs onnxruntime")
+    assert errors[1].startswith("monomvsnet-export: error: exporting needs the onnx extra")
+    assert all('pip install "monomvsnet[onnx]"' in e for e in errors)
