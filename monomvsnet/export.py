@@ -207,7 +207,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default="model.onnx", help="the .onnx file; the sidecar goes beside it")
     parser.add_argument("overrides", nargs="*", help="model.KEY=VALUE, e.g. model.cvpe_camera=legacy")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    # Our progress lines; the exporter's own INFO lines (one per pass and initializer) would drown them.
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("monomvsnet").setLevel(logging.INFO)
     check_export_shape(args.views, args.height, args.width)  # before the weights are read
     try:
         import onnx  # noqa: F401

@@ -4,6 +4,7 @@ per-module split.
     python scripts/benchmark.py --height 832 --width 1152 --views 5 --runs 3 --breakdown --json out.json
     python scripts/benchmark.py --device cuda --dtype bf16 ...
     python scripts/benchmark.py ... --fusion        # also time dynamic fusion per reference view
+    python scripts/benchmark.py --runtime onnxruntime --onnx-model model.onnx ...  # an export (ORT, CPU)
 
 Random weights (the cost is independent of the weights). Inputs: by default a view set of the
 built-in synthetic scene rendered at the requested size (``--scene synthetic``, a few seconds);
@@ -17,6 +18,10 @@ weights the probabilities are near uniform, so the WTA depth flips on tiny diffe
 probability difference means much; pass ``--checkpoint`` for a meaningful depth difference.
 ``--fusion`` runs scripts/benchmark_fusion.py's measurement afterwards (1152x832-sized depth maps of
 its own surface with ``--fusion-sources`` sources), in the same process and printed table.
+``--runtime onnxruntime`` times an export of ``monomvsnet-export`` (for the same views and size) in ONNX
+Runtime's CPU provider instead, in a process that builds no PyTorch network, so that its peak RSS is the
+session's (plus the torch import, as in the PyTorch runs); the Depth Anything yardstick, ``--breakdown``,
+``--train-step`` and ``--dtype`` are PyTorch-only. Compare the runtimes by alternating runs of both.
 
 Ratios that survive a change of machine: the frozen Depth Anything V2 forward is the same computation in
 every implementation of the method, so it is timed in every run and each figure is also reported as a
@@ -163,6 +168,58 @@ def peak_memory_gb(device: torch.device) -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
 
 
+def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict:
+    """``--runtime onnxruntime``: seconds per view and peak RSS of an exported model (module docstring)."""
+    from monomvsnet.onnx_runner import OnnxNetwork
+
+    if args.onnx_model is None:
+        parser.error("--runtime onnxruntime needs --onnx-model (export one with monomvsnet-export)")
+    if args.device != "cpu" or args.dtype != "fp32" or args.breakdown or args.train_step or args.fusion:
+        parser.error("--runtime onnxruntime: CPU float32 forward only (no --breakdown/--train-step/--fusion)")
+    fixed_mmap_threshold()  # as for the PyTorch runs
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cpu")
+    if args.scene == "synthetic":
+        inputs = synthetic_inputs(args.views, args.height, args.width, device)
+    else:
+        inputs = dtu_like_inputs(1, args.views, args.height, args.width, device)
+    load_before = load_average()
+    start = time.perf_counter()
+    network = OnnxNetwork(args.onnx_model, threads=args.threads)
+    session_seconds = time.perf_counter() - start
+    times = []
+    for i in range(args.warmup + args.runs):
+        t = time.perf_counter()
+        network(*inputs)
+        if i >= args.warmup:
+            times.append(time.perf_counter() - t)
+    result = {
+        "runtime": "onnxruntime",
+        "onnxruntime": __import__("onnxruntime").__version__,
+        "machine": machine_description(device),
+        "load_average_before": load_before,
+        "threads": args.threads or "onnxruntime default",
+        "size": f"{args.width}x{args.height}",
+        "views": args.views,
+        "scene": args.scene,
+        "session_load_seconds": session_seconds,
+        "seconds_per_view_median": statistics.median(times),
+        "seconds_per_view_min": min(times),
+        "seconds_per_view_max": max(times),
+        "runs": len(times),
+        "peak_memory_gb": round(peak_memory_gb(device), 3),
+        "peak_memory_kind": "process_peak_rss",
+        "load_average_after": load_average(),
+    }
+    print(f"{'metric':<42}value")
+    for k, v in result.items():
+        print(f"{k:<42}{v:.3f}" if isinstance(v, float) else f"{k:<42}{v}")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2))
+    return result
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--height", type=int, default=832)
@@ -182,8 +239,12 @@ def main(argv=None) -> dict:
     p.add_argument("--fusion", action="store_true", help="also time dynamic fusion per reference view")
     p.add_argument("--fusion-sources", type=int, default=10)
     p.add_argument("--photo-fraction", type=float, default=1.0, help="fusion: share of checked pixels")
+    p.add_argument("--runtime", choices=("torch", "onnxruntime"), default="torch")
+    p.add_argument("--onnx-model", type=Path, help="--runtime onnxruntime: the exported model.onnx")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
+    if args.runtime == "onnxruntime":
+        return benchmark_onnxruntime(p, args)
     if args.threads:
         torch.set_num_threads(args.threads)
     fixed_mmap_threshold()  # as test.py does
@@ -234,6 +295,7 @@ def main(argv=None) -> dict:
     param_bytes = sum(t.numel() * t.element_size() for t in model.state_dict().values())
     input_bytes = sum(t.numel() * t.element_size() for t in inputs)
     result = {
+        "runtime": "torch",
         "device": torch.cuda.get_device_name(device)
         if device.type == "cuda"
         else platform.processor() or "cpu",

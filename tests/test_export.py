@@ -2,8 +2,8 @@
 
 The end-to-end tests (slow: an export takes about a minute on a loaded 2-core machine) export on the
 CPU with random weights: the small one the network without its monocular, edge and attention parts,
-the other the whole network with 5 views. Agreement thresholds are the ones the README reports: >= 99.5 % of the depth
-pixels within 0.1 % and of the confidences within 1 % of PyTorch.
+the other the whole network with 5 views. Agreement thresholds are the ones the README reports:
+>= 99.5 % of the depth pixels within 0.1 % and of the confidences within 1 % of PyTorch.
 """
 
 import importlib.util
