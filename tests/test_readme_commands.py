@@ -489,6 +489,11 @@ NOT_RUN = {
     'pip install -e ".[colmap]"': "installation (the dev extra that the tests run with includes pycolmap)",
     "bash scripts/gpu_check.sh OUT_DIR": "CUDA only",
     'python -m pytest -q -m "not slow"': "a subset of this suite, which CI runs whole",
+    'pip install -e ".[onnx]"': "installation (the onnx extra; tests/test_export.py runs with it)",
+    "monomvsnet-export --checkpoint /path/to/model.ckpt --views 5 --height 512 --width 640 "
+    "--out model.onnx": "an export takes minutes; tests/test_export.py exports and runs test.py with it",
+    "python test.py --config configs/generic_test.yaml dataset.root=/path/to/my_scene runtime=onnxruntime "
+    "onnx_model=model.onnx output_dir=outputs/my_scene_onnx": "needs the export above (tests/test_export.py)",
 }
 
 HANDLERS = [
