@@ -37,7 +37,7 @@ from .errors import UserError, run_cli
 from .inference import final_confidence
 from .models.monomvsnet import MonoMVSNet
 
-logger = logging.getLogger(__name__)
+logger = logging.getLogger("monomvsnet.export")  # also under python -m
 
 OPSET = 18
 SIDECAR_FORMAT = "monomvsnet-onnx/1"
