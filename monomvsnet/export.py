@@ -25,13 +25,13 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
-import json
 import logging
 from pathlib import Path
 
 import torch
 import torch.nn as nn
 
+from .atomic import atomic_write_bytes, atomic_write_json
 from .config import SIZE_MULTIPLE, ModelConfig
 from .errors import UserError, run_cli
 from .inference import final_confidence
@@ -119,10 +119,11 @@ def export_onnx(model: MonoMVSNet, path: str | Path, views: int, height: int, wi
             custom_translation_table=table,
             verbose=False,
         )
-    program.save(str(path))
-    onnx.checker.check_model(str(path))
+    proto = program.model_proto
+    onnx.checker.check_model(proto)
+    atomic_write_bytes(path, proto.SerializeToString())  # no truncated model after a crash
     meta = sidecar(model.config, views, height, width, wrapper.output_names())
-    path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
+    atomic_write_json(path.with_suffix(".json"), meta)
     return meta
 
 
