@@ -316,12 +316,19 @@ class SourceEnhancer(nn.Module):
         # is the same maths; it stays one call because small matrix products (the camera MLP, the 1x1
         # convs at low resolution) round differently for other batch sizes. The warps go straight into
         # that call's input, one source at a time (no concatenated copy of all of them).
-        volumes = None
-        for k, (volume, _) in enumerate(calls()):
-            if volumes is None:
-                volumes = volume.new_empty((2, B, S, *volume.shape[1:]))
-            volumes[k % 2, :, k // 2] = volume  # direction, batch element, source
-            del volume
+        if torch.compiler.is_exporting():
+            # In an exported graph the writes below would be scatters over the whole buffer: the same
+            # values, stacked (direction, batch element, source).
+            warps = [volume for volume, _ in calls()]
+            volumes = torch.stack([torch.stack(warps[0::2], 1), torch.stack(warps[1::2], 1)])
+            del warps
+        else:
+            volumes = None
+            for k, (volume, _) in enumerate(calls()):
+                if volumes is None:
+                    volumes = volume.new_empty((2, B, S, *volume.shape[1:]))
+                volumes[k % 2, :, k // 2] = volume  # direction, batch element, source
+                del volume
         cameras = torch.cat(
             [i2w[:, 1:].reshape(B * S, 4, 4), i2w[:, :1].expand(B, S, 4, 4).reshape(B * S, 4, 4)]
         )

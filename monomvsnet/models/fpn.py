@@ -109,7 +109,8 @@ def _lateral_add(inner: nn.Conv2d, fine: torch.Tensor, coarse: torch.Tensor) -> 
     ``BAND_BYTES``) added in place onto the upsampled map, so only one full-size map exists (a 1x1
     conv is per pixel and float addition commutes: the same values).
     """
-    if torch.is_grad_enabled():
+    if torch.is_grad_enabled() or torch.compiler.is_exporting():
+        # Exported graphs: band writes would become scatters over the whole map (ONNX has no views).
         return inner(fine).add_(_up2(coarse))
     out = _up2(coarse)
     rows = _band_rows(inner.out_channels, fine)
@@ -127,7 +128,7 @@ def _conv3x3_rows(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
     """
     H = x.shape[-2]
     rows = _band_rows(x.shape[1], x)
-    if torch.is_grad_enabled() or H <= rows:
+    if torch.is_grad_enabled() or H <= rows or torch.compiler.is_exporting():
         return conv(x)
     out = x.new_empty(x.shape[0], conv.out_channels, H, x.shape[-1])
     for r in range(0, H, rows):
