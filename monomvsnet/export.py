@@ -90,11 +90,13 @@ def export_onnx(model: MonoMVSNet, path: str | Path, views: int, height: int, wi
 
     Uses ``torch.onnx.export(dynamo=True)`` (``torch.export`` + onnxscript), opset :data:`OPSET`.
     The graph is traced under ``torch.no_grad()``, so it is the lean inference path that
-    ``test.py`` runs (row-banded convolutions, one FPN image at a time above 256x256 pixels).
+    ``test.py`` runs (one FPN image at a time above 256x256 pixels), but with whole-map convolutions
+    instead of row bands and a stacked CVPE input (``torch.compiler.is_exporting()``; the same values):
+    partial writes would be scatters over the whole tensor in ONNX.
     ``torch.inverse`` is translated by :mod:`monomvsnet.onnx_ops`; every other operator exports as
     it is. The size is fixed: the Depth Anything branch derives Python integers from it (the
-    14-pixel patch grid, the bicubic resize of its position table, the row bands), and the
-    top-k of the monocular alignment keeps ``floor(0.8 h w)`` pixels.
+    14-pixel patch grid, the bicubic resize of its position table), and the top-k of the monocular
+    alignment keeps ``floor(0.8 h w)`` pixels.
 
     Returns:
         the sidecar (also written next to ``path`` as ``.json``).
