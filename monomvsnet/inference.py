@@ -46,7 +46,6 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
@@ -59,6 +58,7 @@ from .data.common import MVSDataConfig, MVSDataset
 from .data.registry import DATASETS, dataset_config, loader_error
 from .models.checkpoint import build_model
 from .models.monomvsnet import MonoMVSNet
+from .models.stage import final_confidence
 from .outputs import ScanOutputs, write_view
 from .utils.atomic import (
     aside_dir_for,
@@ -77,6 +77,7 @@ from .utils.malloc import fixed_mmap_threshold, peak_memory_gb
 logger = logging.getLogger(__name__)
 
 CONFIDENCE_MODES = ("final", "product")
+RUNTIMES = ("torch", "onnxruntime")
 AUTOCAST_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 # Pair file of a scan, per loader (copied to the scan's ScanOutputs.pair, which fusion reads).
 PAIR_FILES = {
@@ -130,6 +131,10 @@ class InferenceConfig:
         write_png: also write the colour-mapped PNGs.
         overwrite: replace the earlier run in a non-empty ``output_dir`` (as a whole, once this run has
             succeeded); without it such a folder is an error.
+        runtime: "torch" (the PyTorch network) or "onnxruntime": ``onnx_model``, an export of
+            ``monomvsnet-export``, in ONNX Runtime (CPU; needs the ``onnx`` extra). The output layout is the
+            same; the weights and model config are the export's (``checkpoint`` etc. are not read).
+        onnx_model: the ``.onnx`` file for ``runtime=onnxruntime`` (its ``.json`` sidecar beside it).
     """
 
     RENAMED: ClassVar[dict[str, str]] = RENAMED
@@ -146,6 +151,8 @@ class InferenceConfig:
     num_workers: int = 2
     write_png: bool = True
     overwrite: bool = False
+    runtime: str = "torch"
+    onnx_model: str | None = None
 
     def validate(self) -> None:
         """Raise ConfigError for a missing required field or an impossible value."""
@@ -162,6 +169,17 @@ class InferenceConfig:
                 f"dataset.name={self.dataset.name!r}; test sets: {sorted(PAIR_FILES)}", "dataset.name"
             )
         inference_dataset_config(self.dataset)
+        if self.runtime not in RUNTIMES:
+            raise ConfigError(f"runtime={self.runtime!r}; expected one of {RUNTIMES}", "runtime")
+        if (self.runtime == "onnxruntime") != (self.onnx_model is not None):
+            raise ConfigError(
+                "runtime=onnxruntime and onnx_model=/path/to/model.onnx go together", "onnx_model"
+            )
+        if self.runtime == "onnxruntime":
+            from .onnx_runner import import_onnxruntime
+
+            import_onnxruntime()  # a missing extra is an error before any data is read
+            return  # the weights are the export's
         if self.weights.checkpoint is not None and self.weights.random:
             raise ConfigError(
                 "weights.checkpoint and weights.random=true exclude each other", "weights.random"
@@ -212,6 +230,24 @@ def model_keys(cfg: InferenceConfig, explicit_model_keys: set[str] | None = None
         for f in dataclasses.fields(ModelConfig)
         if getattr(cfg.model, f.name) != getattr(defaults, f.name)
     }
+
+
+def build_runner(cfg: InferenceConfig, explicit_model_keys: set[str] | None = None):
+    """What ``cfg.runtime`` runs: the PyTorch network (:func:`monomvsnet.models.checkpoint.build_model`, in
+    eval mode) or an ONNX Runtime session of ``cfg.onnx_model`` (:class:`monomvsnet.onnx_runner.OnnxNetwork`,
+    the same call and output keys)."""
+    if cfg.runtime == "onnxruntime":
+        if cfg.compute.device == "cuda":
+            raise ConfigError(
+                "runtime=onnxruntime runs on the CPU (ONNX Runtime's CPU provider): set compute.device=cpu",
+                "compute.device",
+            )
+        from .onnx_runner import OnnxNetwork
+
+        return OnnxNetwork(cfg.onnx_model, threads=cfg.compute.threads)
+    keys = model_keys(cfg, explicit_model_keys)
+    model = build_model(cfg.model, cfg.weights, seed=cfg.seed, model_keys=keys, need_checkpoint=True)
+    return model.eval()
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -302,20 +338,6 @@ def confidence_mode(cfg: InferenceConfig, scan: str) -> str:
     return "final" if scan in cfg.confidence_final_scenes else cfg.confidence
 
 
-def final_confidence(out: dict, mode: str) -> torch.Tensor:
-    """[B, H, W] confidence: the stage-4 map ("final") or the product of all four, upsampled ("product")."""
-    if mode == "final":
-        return out["confidence"].float()
-    H, W = out["confidence"].shape[-2:]
-    product = None
-    for stage in out["stages"]:
-        c = stage["confidence"].float()
-        if c.shape[-2:] != (H, W):
-            c = F.interpolate(c.unsqueeze(1), size=(H, W), mode="bilinear", align_corners=False).squeeze(1)
-        product = c if product is None else product * c
-    return product
-
-
 def to_uint8_image(x: torch.Tensor) -> np.ndarray:
     """[3, H, W] float in [0, 1] -> [H, W, 3] uint8, rounded (the loaders' images come from uint8 exactly)."""
     return (x.float().clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).cpu().numpy()
@@ -379,9 +401,7 @@ def _run(
         torch.cuda.reset_peak_memory_stats(device)
 
     dataset = build_test_dataset(cfg.dataset)
-    keys = model_keys(cfg, explicit_model_keys)
-    model = build_model(cfg.model, cfg.weights, seed=cfg.seed, model_keys=keys, need_checkpoint=True)
-    model = model.eval().to(device)
+    model = build_runner(cfg, explicit_model_keys).to(device)
     scans = scan_order(dataset)
     if ranks.rank == 0:
         for scan in scans:
@@ -480,6 +500,12 @@ def _infer_batch(
     return seconds
 
 
+def _weights_label(cfg: InferenceConfig) -> str:
+    if cfg.runtime == "onnxruntime":
+        return str(cfg.onnx_model)
+    return "random" if cfg.weights.random else str(cfg.weights.checkpoint)
+
+
 def timing_summary(
     cfg: InferenceConfig,
     device: torch.device,
@@ -505,7 +531,8 @@ def timing_summary(
         "world_size": world,
         "batch_size": cfg.batch_size,
         "autocast": cfg.compute.autocast if device.type == "cuda" else "none",
-        "weights": "random" if cfg.weights.random else str(cfg.weights.checkpoint),
+        "weights": _weights_label(cfg),
+        "runtime": cfg.runtime,
         "views": views,
         "seconds_per_view": sum(b[3] for b in later) / max(sum(b[2] for b in later), 1),
         "seconds_per_view_all": sum(b[3] for b in batches) / max(views, 1),

@@ -22,9 +22,12 @@ LAYERS = [
     ["monomvsnet.eval"],  # metrics and benchmarks' evaluation
     ["monomvsnet.synthetic"],  # the synthetic scene renderer
     ["monomvsnet.training", "monomvsnet.fusion"],
+    ["monomvsnet.onnx_ops"],  # ONNX translations of operators the exporter lacks
+    ["monomvsnet.export"],  # checkpoint -> model.onnx + sidecar
+    ["monomvsnet.onnx_runner"],  # an export in ONNX Runtime (inference's runtime=onnxruntime)
     ["monomvsnet.inference"],
     ["monomvsnet.sfm"],  # COLMAP conversion and the photos-to-cloud pipeline (runs inference and fusion)
-    ["monomvsnet.demo", "monomvsnet"],  # the demo and the package root
+    ["monomvsnet.demo", "monomvsnet.export_check", "monomvsnet"],  # the demo and the package root
 ]
 
 # Files over MAX_LINES, each with the reason it is not split (yet).

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from ..geometry import plane_sweep_warp
 
@@ -122,3 +123,19 @@ def run_stage(
     out = depth_readout(prob, hypotheses)
     out.update(hypotheses=hypotheses, prob_volume=prob)
     return out
+
+
+def final_confidence(out: dict, mode: str) -> torch.Tensor:
+    """[B, H, W] confidence: the stage-4 map ("final") or the product of all four, upsampled ("product")."""
+    if mode == "final":
+        return out["confidence"].float()
+    if "confidence_product" in out:  # an exported graph computes it (monomvsnet.export)
+        return out["confidence_product"].float()
+    H, W = out["confidence"].shape[-2:]
+    product = None
+    for stage in out["stages"]:
+        c = stage["confidence"].float()
+        if c.shape[-2:] != (H, W):
+            c = F.interpolate(c.unsqueeze(1), size=(H, W), mode="bilinear", align_corners=False).squeeze(1)
+        product = c if product is None else product * c
+    return product
