@@ -163,6 +163,16 @@ def load_average() -> list[float]:
         return []
 
 
+def report(result: dict, json_path: Path | None) -> dict:
+    """Print ``result`` as a table (and write it as JSON to ``json_path``); return it."""
+    print(f"{'metric':<42}value")
+    for k, v in result.items():
+        print(f"{k:<42}{v:.3f}" if isinstance(v, float) else f"{k:<42}{v}")
+    if json_path:
+        json_path.write_text(json.dumps(result, indent=2))
+    return result
+
+
 def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict:
     """``--runtime onnxruntime``: seconds per view and peak RSS of an exported model (module docstring)."""
     from monomvsnet.onnx_runner import OnnxNetwork
@@ -207,12 +217,7 @@ def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namesp
         "peak_memory_kind": peak_memory_gb(device)[1],
         "load_average_after": load_average(),
     }
-    print(f"{'metric':<42}value")
-    for k, v in result.items():
-        print(f"{k:<42}{v:.3f}" if isinstance(v, float) else f"{k:<42}{v}")
-    if args.json:
-        args.json.write_text(json.dumps(result, indent=2))
-    return result
+    return report(result, args.json)
 
 
 def main(argv=None) -> dict:
@@ -371,12 +376,7 @@ def main(argv=None) -> dict:
         result["fusion_setting"] = f"dynamic, {args.fusion_sources} sources, {fusion['device']}"
         result["fusion_photo_fraction"] = args.photo_fraction
     result["load_average_after"] = load_average()
-    print(f"{'metric':<42}value")
-    for k, v in result.items():
-        print(f"{k:<42}{v:.3f}" if isinstance(v, float) else f"{k:<42}{v}")
-    if args.json:
-        args.json.write_text(json.dumps(result, indent=2))
-    return result
+    return report(result, args.json)
 
 
 if __name__ == "__main__":
