@@ -44,9 +44,9 @@ from .utils.malloc import fixed_mmap_threshold
 
 logger = logging.getLogger("monomvsnet.demo")
 
-# W, H: multiples of 64. At 256x192 a training step costs 0.6x one at 320x256, and 200 steps there beat the
-# baseline by more (DTU overall 2.52 vs 7.97 mm, 3.2x) than 200 steps at 320x256 did (2.62 vs 7.84, 3.0x).
-SCENE_SIZE = (256, 192)
+# W, H: multiples of 64. A 256x192 scene trains 0.6x as long per step, but its score depends on the rounding
+# of the run (200 steps: 3.2x the baseline with one thread, 2.3x with two); 320x256 gave 2.9-3.0x.
+SCENE_SIZE = (320, 256)
 SCENE_VIEWS = 16
 GT_SCAN = 1  # the renderer writes the DTU-evaluation files as scan 1
 LR = 2e-3  # a single small scene: a higher rate than DTU's 1e-3 overfits it within the time budget
@@ -294,7 +294,7 @@ def _main(argv: list[str]) -> None:
         "--steps",
         type=int,
         default=defaults["steps"].default,
-        help="training steps (about 1.5 s each on 2 cores)",
+        help="training steps (about 2.8 s each on 2 cores)",
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
