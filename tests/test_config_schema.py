@@ -55,7 +55,7 @@ def test_training_and_inference_share_the_sections_under_the_same_names():
         "num_threads",
     }
     assert not old_test & {f.name for f in dataclasses.fields(InferenceConfig)}
-    assert "runtime" not in {f.name for f in dataclasses.fields(InferenceConfig)}  # left free for ONNX
+    assert test["runtime"] is str  # "torch" or "onnxruntime" (the export's backend), not a compute field
 
 
 def test_the_same_keys_set_the_same_values_in_training_and_inference():
