@@ -17,6 +17,7 @@ import torch
 
 from .config.model import ModelConfig
 from .export import INPUT_NAMES, SIDECAR_FORMAT
+from .models.monomvsnet import check_depth_range
 from .utils.errors import UserError
 
 
@@ -82,8 +83,7 @@ class OnnxNetwork:
                 f"{self.height}x{self.width}, or export for this one (monomvsnet-export --views {V} "
                 f"--height {H} --width {W})"
             )
-        if not bool((depth_range[:, 0] > 0).all() and (depth_range[:, 1] > depth_range[:, 0]).all()):
-            raise ValueError(f"depth_range: need 0 < d_min < d_max per sample, got {depth_range.tolist()}")
+        check_depth_range(depth_range)
 
     def __call__(
         self,

@@ -24,6 +24,12 @@ logger = logging.getLogger(__name__)
 CHUNK_MIN_PIXELS = 256 * 256
 
 
+def check_depth_range(depth_range: torch.Tensor) -> None:
+    """ValueError unless ``0 < d_min < d_max`` in every row of ``depth_range`` ``[B, 2]``."""
+    if not bool((depth_range[:, 0] > 0).all() and (depth_range[:, 1] > depth_range[:, 0]).all()):
+        raise ValueError(f"depth_range: need 0 < d_min < d_max per sample, got {depth_range.tolist()}")
+
+
 class MonoMVSNet(nn.Module):
     """Monocular-prior-guided cascade MVS network (random weights; no file I/O here).
 
@@ -250,8 +256,7 @@ class MonoMVSNet(nn.Module):
         check_shape(depth_range, [B, 2], "depth_range")
         if torch.compiler.is_exporting():
             return  # a value check cannot be traced; the ONNX runner checks the range on the host
-        if not bool((depth_range[:, 0] > 0).all() and (depth_range[:, 1] > depth_range[:, 0]).all()):
-            raise ValueError(f"depth_range: need 0 < d_min < d_max per sample, got {depth_range.tolist()}")
+        check_depth_range(depth_range)
 
     # ------------------------------------------------------------------ freezing
     def frozen_modules(self) -> list[nn.Module]:
