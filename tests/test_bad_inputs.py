@@ -745,10 +745,24 @@ def _corrupt(folder: Path, what: str) -> Path:
     return path
 
 
+@pytest.fixture
+def quick_worker_shutdown(monkeypatch):
+    """PyTorch joins each worker of a loader that stopped on an error with a timeout of
+    MP_STATUS_CHECK_INTERVAL (5 s) when the iterator is collected: 10 s per case with 2 workers, paid
+    by whichever test runs when the garbage collector gets to it. Shorten it, and collect here."""
+    import gc
+
+    import torch.utils.data._utils as loader_utils
+
+    monkeypatch.setattr(loader_utils, "MP_STATUS_CHECK_INTERVAL", 0.2)
+    yield
+    gc.collect()
+
+
 @pytest.mark.parametrize(
     "what", ["cam_rotation", "cam_no_depth_line", "image_too_small", "image_truncated", "pfm_truncated"]
 )
-def test_worker_errors_are_user_errors_with_the_same_message(generic, what):
+def test_worker_errors_are_user_errors_with_the_same_message(generic, what, quick_worker_shutdown):
     """A corrupt cam, image or GT PFM read in a DataLoader worker (num_workers=2) reaches the main
     process as a UserError whose one_line() is the message of the num_workers=0 case (and names the
     file)."""
@@ -762,6 +776,7 @@ def test_worker_errors_are_user_errors_with_the_same_message(generic, what):
                 pass
         assert isinstance(info.value, UserError), type(info.value)
         messages.append(one_line(info.value))
+        del info  # its traceback holds the loader's iterator and so its workers
     assert messages[0] == messages[1] and str(path) in messages[0]
 
 
