@@ -167,3 +167,19 @@ def test_tracing_takes_the_plain_ops(monkeypatch):
         assert not torch.equal(conv3d(layer, x), layer(x))  # eager: oneDNN, another summation order
         monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
         assert torch.equal(conv3d(layer, x), layer(x))
+
+
+def test_export_flag_is_false_on_a_torch_without_it(monkeypatch):
+    """torch.compiler.is_exporting came with torch 2.7, above the package's torch floor: without it the
+    model's export branches report False (eager paths) instead of failing with AttributeError; with it,
+    the flag is torch's own."""
+    from monomvsnet.models import kernels
+
+    assert kernels.is_exporting() is False
+    monkeypatch.setattr(torch.compiler, "is_exporting", lambda: True)
+    assert kernels.is_exporting() is True and kernels._tracing() is True
+    monkeypatch.delattr(torch.compiler, "is_exporting")
+    assert kernels.is_exporting() is False
+    fpn = FPN4().eval()
+    with torch.no_grad():  # the FPN's export checks (row bands, in-place sums) run on such a torch
+        fpn.decode(fpn.encode(torch.rand(1, 3, 64, 64)), chunk=1)

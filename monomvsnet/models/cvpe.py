@@ -28,6 +28,7 @@ import torch.nn.functional as F
 
 from ..geometry import plane_sweep_warp, projection_matrix, relative_projection
 from ..sampling import inverse_hypotheses
+from .kernels import is_exporting
 
 logger = logging.getLogger(__name__)
 
@@ -316,7 +317,7 @@ class SourceEnhancer(nn.Module):
         # is the same maths; it stays one call because small matrix products (the camera MLP, the 1x1
         # convs at low resolution) round differently for other batch sizes. The warps go straight into
         # that call's input, one source at a time (no concatenated copy of all of them).
-        if torch.compiler.is_exporting():
+        if is_exporting():
             # In an exported graph the writes below would be scatters over the whole buffer: the same
             # values, stacked (direction, batch element, source).
             warps = [volume for volume, _ in calls()]

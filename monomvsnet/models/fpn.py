@@ -6,7 +6,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .kernels import use_onednn
+from .kernels import is_exporting, use_onednn
 
 
 class ConvBnReLU(nn.Module):
@@ -118,7 +118,7 @@ def _lateral_add(inner: nn.Conv2d, fine: torch.Tensor, coarse: torch.Tensor) -> 
     ``BAND_BYTES``) added in place onto the upsampled map, so only one full-size map exists (a 1x1
     conv is per pixel and float addition commutes: the same values).
     """
-    if torch.is_grad_enabled() or torch.compiler.is_exporting():
+    if torch.is_grad_enabled() or is_exporting():
         # Exported graphs: band writes would become scatters over the whole map (ONNX has no views).
         return inner(fine).add_(_up2(coarse))
     out = _up2(coarse)
@@ -138,7 +138,7 @@ def _conv3x3_rows(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
     """
     H = x.shape[-2]
     rows = _band_rows(x.shape[1], x)
-    if torch.is_grad_enabled() or H <= rows or torch.compiler.is_exporting():
+    if torch.is_grad_enabled() or H <= rows or is_exporting():
         return conv(x)
     layout = torch.channels_last if _is_channels_last(x) else torch.contiguous_format
     out = torch.empty(

@@ -29,14 +29,21 @@ def _cpu_autocast() -> bool:
         return torch.is_autocast_cpu_enabled()
 
 
+def _compiler_flag(name: str) -> bool:
+    """``torch.compiler.<name>()``, False on a torch that lacks it (is_exporting came after the
+    package's torch floor; the ONNX export itself needs a torch that has it)."""
+    check = getattr(getattr(torch, "compiler", None), name, None)
+    return bool(check is not None and check())
+
+
+def is_exporting() -> bool:
+    """True while torch.export (and so the ONNX export) traces the model."""
+    return _compiler_flag("is_exporting")
+
+
 def _tracing() -> bool:
     """True under torch.onnx, torch.export or torch.compile: they trace the plain, portable ops."""
-    compiler = getattr(torch, "compiler", None)
-    for name in ("is_exporting", "is_compiling"):
-        check = getattr(compiler, name, None)
-        if check is not None and check():
-            return True
-    return torch.onnx.is_in_onnx_export()
+    return is_exporting() or _compiler_flag("is_compiling") or torch.onnx.is_in_onnx_export()
 
 
 def use_onednn(x: torch.Tensor, weight: torch.Tensor) -> bool:

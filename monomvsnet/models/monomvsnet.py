@@ -14,6 +14,7 @@ from ..sampling import initial_hypotheses, refined_hypotheses
 from .cvpe import SourceEnhancer
 from .edge import TEED, load_teed_weights, prepare_edge_input
 from .fpn import FPN4, vit_down
+from .kernels import is_exporting
 from .mono import DepthAnythingV2, load_depth_anything_weights, mono_prior
 from .regularizer import CostRegularizer
 from .stage import next_inverse_range, run_stage
@@ -254,7 +255,7 @@ class MonoMVSNet(nn.Module):
         check_shape(intrinsics, [B, V, 3, 3], "intrinsics")
         check_shape(extrinsics, [B, V, 4, 4], "extrinsics")
         check_shape(depth_range, [B, 2], "depth_range")
-        if torch.compiler.is_exporting():
+        if is_exporting():
             return  # a value check cannot be traced; the ONNX runner checks the range on the host
         check_depth_range(depth_range)
 
