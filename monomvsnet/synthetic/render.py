@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
+import torch
 
-from .scene import _CELL_SIZES_MM, Scene, affine
+from .. import geometry
+from .scene import _CELL_SIZES_MM, Scene
 
 DTU_CROP = (80, 44)  # DTU training: columns/rows cut from each side of the /2 raw depth (640x512 images)
 
@@ -151,8 +153,11 @@ def to_uint8(radiance: np.ndarray, gain: float = 1.0) -> np.ndarray:
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, E: np.ndarray) -> np.ndarray:
-    """World points [N, 3] of the pixels with depth > 0 (row-major order), pixel-centre convention."""
-    v, u = np.nonzero(depth > 0)
-    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))], -1)
-    R, t = E[:3, :3], E[:3, 3]
-    return depth[v, u].astype(np.float64)[:, None] * affine(d_cam, R.T) - R.T @ t
+    """World points [N, 3] (float64) of the pixels with depth > 0, in row-major order: the network's
+    :func:`monomvsnet.geometry.backproject` (pixel-centre convention) computed in float64."""
+    world = geometry.backproject(
+        torch.from_numpy(np.asarray(depth, dtype=np.float64))[None],
+        torch.from_numpy(np.asarray(K, dtype=np.float64))[None],
+        torch.from_numpy(np.asarray(E, dtype=np.float64))[None],
+    )[0]
+    return world[torch.from_numpy(np.asarray(depth) > 0)].numpy()
