@@ -35,8 +35,9 @@ from .eval.depth import evaluate_folder
 from .eval.dtu import evaluate_scan
 from .fusion.config import load_fusion_config
 from .fusion.scan import fuse_scan
-from .inference import load_inference_config, run_inference
-from .outputs import ScanOutputs, copy_cams_and_images, write_maps
+from .inference.config import load_inference_config
+from .inference.layout import ScanOutputs, copy_cams_and_images, write_maps
+from .inference.runner import run_inference
 from .synthetic.layouts import render_scene
 from .utils.atomic import atomic_write_json
 from .utils.errors import run_cli
@@ -80,7 +81,7 @@ def write_plane_baseline(scene: Path, depth_dir: Path, out_dir: Path) -> None:
 
     Each view's depth is a fronto-parallel plane at its median GT depth, with confidence 1; cams,
     images and pair.txt are those the network's run wrote (``depth_dir``, a scan folder of
-    :mod:`monomvsnet.outputs`).
+    :mod:`monomvsnet.inference.layout`).
     """
     network, baseline = ScanOutputs(depth_dir), ScanOutputs(out_dir)
     baseline.make_dirs()

@@ -11,11 +11,13 @@ import pytest
 import torch
 import yaml
 
-from monomvsnet import ModelConfig, MonoMVSNet, inference
+from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.config.io import ConfigError, load_config, merge_dicts, parse_overrides, save_yaml, to_dict
 from monomvsnet.config.sections import ComputeSection, DatasetSection, WeightsSection
 from monomvsnet.data.io import MVSFormatError
-from monomvsnet.inference import InferenceConfig, load_inference_config
+from monomvsnet.inference import config as inference_config
+from monomvsnet.inference import runner as inference_runner
+from monomvsnet.inference.config import InferenceConfig, load_inference_config
 from monomvsnet.models import checkpoint
 from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training import run
@@ -193,7 +195,7 @@ def test_old_inference_yaml_with_null_loader_fields_loads(tmp_path):
     path = tmp_path / "old.yaml"
     path.write_text(yaml.safe_dump(old))
     cfg, _ = load_inference_config(path)
-    name, ds_cfg = inference.inference_dataset_config(cfg.dataset)
+    name, ds_cfg = inference_config.inference_dataset_config(cfg.dataset)
     assert name == "tanks" and ds_cfg.max_h == 896 and ds_cfg.split == "intermediate"
     assert ds_cfg.pad_sources is True and ds_cfg.mode == "test" and cfg.compute.threads == 1
 
@@ -261,7 +263,8 @@ def test_loader_errors_carry_their_field_as_data(tmp_path):
 def test_every_caller_builds_the_network_with_the_one_builder():
     """trainer, inference and the benchmark script use checkpoint.build_model; the model package imports
     nothing above it and MonoMVSNet has no loader of its own."""
-    assert run.build_model is checkpoint.build_model and inference.build_model is checkpoint.build_model
+    assert run.build_model is checkpoint.build_model
+    assert inference_runner.build_model is checkpoint.build_model
     assert not hasattr(MonoMVSNet, "from_checkpoint")
     for path in (PACKAGE / "models").glob("*.py"):
         if path.name != "checkpoint.py":  # the builder itself, on top of the network

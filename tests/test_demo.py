@@ -30,7 +30,7 @@ from monomvsnet.demo import (
     write_plane_baseline,
 )
 from monomvsnet.fusion.scan import fuse_scan
-from monomvsnet.outputs import ScanOutputs, write_maps
+from monomvsnet.inference.layout import ScanOutputs, write_maps
 from monomvsnet.synthetic.layouts import render_scene
 
 pytestmark = (

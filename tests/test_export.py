@@ -21,7 +21,8 @@ from monomvsnet.data.io import read_pfm
 from monomvsnet.export import cli_main as export_cli
 from monomvsnet.export import export_onnx
 from monomvsnet.export_check import agreement, scene_inputs, sharpen_untrained, torch_outputs
-from monomvsnet.inference import load_inference_config, run_inference
+from monomvsnet.inference.config import load_inference_config
+from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.checkpoint import save_model_checkpoint
 from monomvsnet.onnx_runner import OnnxNetwork
 from monomvsnet.synthetic import render_scene

@@ -34,7 +34,7 @@ from monomvsnet.fusion.config import (
 from monomvsnet.fusion.kernel import LevelCounter, LevelIndex, fuse_view
 from monomvsnet.fusion.scan import fuse_scan, run_fusion
 from monomvsnet.geometry import projection_matrix
-from monomvsnet.outputs import ScanOutputs, write_maps
+from monomvsnet.inference.layout import ScanOutputs, write_maps
 
 REPO = Path(__file__).resolve().parents[1]
 W, H, V = 160, 128, 16

@@ -23,17 +23,17 @@ from monomvsnet.config.io import ConfigError, load_config
 from monomvsnet.data.cams import read_cam_file
 from monomvsnet.data.io import read_image, read_pfm
 from monomvsnet.data.pairs import read_pair_file
-from monomvsnet.inference import (
+from monomvsnet.inference.cli import cli_main
+from monomvsnet.inference.config import (
     InferenceConfig,
     build_test_dataset,
-    cli_main,
     confidence_mode,
-    final_confidence,
     load_inference_config,
     model_keys,
-    run_inference,
 )
+from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.checkpoint import build_model, save_model_checkpoint
+from monomvsnet.models.stage import final_confidence
 from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.synthetic.scene import build_scene, scene_mesh
 

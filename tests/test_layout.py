@@ -1,8 +1,11 @@
 """The package layout follows the pipeline: every module imports only from its own subpackage or from a
-layer below it, every ``monomvsnet`` import in the project names a module that exists, and files stay
-short enough to read in one sitting."""
+layer below it, a subpackage's ``__init__`` loads nothing above its lowest module, every ``monomvsnet``
+import in the project names a module that exists, and files stay short enough to read in one sitting."""
 
 import ast
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -18,14 +21,14 @@ LAYERS = [
     ["monomvsnet.geometry", "monomvsnet.sampling"],  # camera maths and depth hypotheses
     ["monomvsnet.models"],  # the network and its builder
     ["monomvsnet.data"],  # file formats and loaders
-    ["monomvsnet.outputs"],  # the inference-to-fusion file layout
+    ["monomvsnet.inference.layout"],  # the inference-to-fusion file layout (fusion and eval read it)
     ["monomvsnet.eval"],  # metrics and benchmarks' evaluation
     ["monomvsnet.synthetic"],  # the synthetic scene renderer
     ["monomvsnet.training", "monomvsnet.fusion"],
     ["monomvsnet.onnx_ops"],  # ONNX translations of operators the exporter lacks
     ["monomvsnet.export"],  # checkpoint -> model.onnx + sidecar
     ["monomvsnet.onnx_runner"],  # an export in ONNX Runtime (inference's runtime=onnxruntime)
-    ["monomvsnet.inference"],
+    ["monomvsnet.inference"],  # the run config, the runner and test.py's CLI
     ["monomvsnet.sfm"],  # COLMAP conversion and the photos-to-cloud pipeline (runs inference and fusion)
     ["monomvsnet.demo", "monomvsnet.export_check", "monomvsnet"],  # the demo and the package root
 ]
@@ -33,7 +36,6 @@ LAYERS = [
 # Files over MAX_LINES, each with the reason it is not split (yet).
 MAX_LINES = 450
 LONG_FILES = {
-    "monomvsnet/inference.py": "moves to an inference/ subpackage (and is split) after the ONNX export merge",
     "monomvsnet/training/trainer.py": "one class, the Trainer loop, whose methods share its state",
     "monomvsnet/sfm/colmap.py": "COLMAP model to MVSNet scene; not split in the layout round",
     "monomvsnet/sfm/reconstruct.py": "the eight steps of photos-to-cloud; not split in the layout round",
@@ -124,3 +126,28 @@ def test_files_stay_short():
     long = {name for name, n in lengths.items() if n > MAX_LINES}
     assert long <= set(LONG_FILES), {name: lengths[name] for name in long - set(LONG_FILES)}
     assert {name for name in LONG_FILES if lengths.get(name, 0) <= MAX_LINES} == set()
+
+
+# A module, the modules importing it must not load with it, and names it must still give on first use.
+LIGHT_IMPORTS = [
+    (
+        "monomvsnet.inference.layout",  # fusion and eval, below the runner, import it
+        ["torch", "monomvsnet.inference.config", "monomvsnet.inference.runner", "monomvsnet.inference.cli"],
+        "from monomvsnet.inference import InferenceConfig, build_runner, cli_main, load_inference_config, "
+        "run_inference",
+    ),
+]
+
+
+@pytest.mark.parametrize("module, absent, names", LIGHT_IMPORTS, ids=[m for m, *_ in LIGHT_IMPORTS])
+def test_a_subpackage_init_loads_nothing_above_its_lowest_module(module, absent, names):
+    """Importing a low module of a subpackage runs the subpackage's ``__init__.py`` first: that loads none
+    of the subpackage's higher modules, and the names it re-exports resolve on first use."""
+    code = (
+        f"import sys\nimport {module}\n"
+        f"loaded = [m for m in {absent!r} if m in sys.modules]\n"
+        f"assert not loaded, loaded\n{names}\n"
+    )
+    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr

@@ -1,4 +1,4 @@
-"""The inference-to-fusion file layout (monomvsnet.outputs): paths, and one view written and read back."""
+"""The inference-to-fusion file layout (monomvsnet.inference.layout): paths; one view written, read back."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,7 @@ import pytest
 from monomvsnet.data.cams import CAM_NUM_DEPTH
 from monomvsnet.data.io import MVSFormatError, write_pfm
 from monomvsnet.data.pairs import write_pair_file
-from monomvsnet.outputs import (
+from monomvsnet.inference.layout import (
     ScanOutputs,
     copy_cams_and_images,
     is_scan_dir,

@@ -17,7 +17,7 @@ from monomvsnet.config.io import ConfigError
 from monomvsnet.data.common import read_scan_list
 from monomvsnet.eval.tanks.submission import split_scenes
 from monomvsnet.fusion.config import load_fusion_config
-from monomvsnet.inference import load_inference_config
+from monomvsnet.inference.config import load_inference_config
 from monomvsnet.training.config import load_run_config
 
 REPO = Path(__file__).resolve().parents[1]

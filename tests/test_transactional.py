@@ -25,7 +25,8 @@ from conftest import cpu_run_overrides
 from monomvsnet.config.io import ConfigError
 from monomvsnet.fusion.config import load_fusion_config
 from monomvsnet.fusion.scan import run_fusion
-from monomvsnet.inference import load_inference_config, run_inference
+from monomvsnet.inference.config import load_inference_config
+from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.weights import load_torch_file
 from monomvsnet.sfm.colmap import ColmapError, ConvertConfig, convert_model
 from monomvsnet.sfm.reconstruct import ReconstructConfig, ReconstructError, reconstruct
@@ -376,9 +377,9 @@ def test_failing_test_py_run_with_overwrite_keeps_the_earlier_run(
     config.yaml) byte-identical and removes its staging folder."""
     out = tmp_path / "out"
     before = earlier_output(infer_reference, out)
-    import monomvsnet.inference as inference
+    import monomvsnet.inference.runner as runner
 
-    real, calls = inference._infer_batch, []
+    real, calls = runner._infer_batch, []
 
     def fail_second_batch(*args, **kwargs):
         calls.append(1)
@@ -386,7 +387,7 @@ def test_failing_test_py_run_with_overwrite_keeps_the_earlier_run(
             raise RuntimeError("simulated failure after the first view")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(inference, "_infer_batch", fail_second_batch)
+    monkeypatch.setattr(runner, "_infer_batch", fail_second_batch)
     cfg = load_inference_config(
         REPO / "configs" / "generic_test.yaml", infer_overrides(infer_scene, out, "overwrite=true")
     )

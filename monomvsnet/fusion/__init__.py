@@ -2,9 +2,9 @@
 
 A separate stage after inference, re-runnable on its outputs (``python fusion.py --config
 configs/fusion_dtu.yaml --input OUT_DIR [KEY=VALUE ...]``). Input: the scan folders ``OUT_DIR/{scan}`` that
-test.py writes (:mod:`monomvsnet.outputs`: per view the final depth and its confidence at the processed
-resolution, E (world-to-camera) and K of that resolution, the reference image for the point colours),
-and per scan ``OUT_DIR/{scan}/pair.txt`` or ``{pair_dir}/{scan}/{pair_name}``.
+test.py writes (:mod:`monomvsnet.inference.layout`: per view the final depth and its confidence at the
+processed resolution, E (world-to-camera) and K of that resolution, the reference image for the point
+colours), and per scan ``OUT_DIR/{scan}/pair.txt`` or ``{pair_dir}/{scan}/{pair_name}``.
 
 Output: ``{output}/{ply_name}`` per scan (binary PLY, float32 xyz + uint8 rgb, vertices in pair-file
 order of the references and row-major within a view) and, with ``save_masks``,

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 from ..config.io import ConfigError, check_required, load_config, merge, parse_overrides
 from ..config.resources import preset_path
-from ..outputs import (
+from ..inference.layout import (
     PAIR_NAME,
 )
 from ..utils.errors import UserError

@@ -19,7 +19,7 @@ from ..data.io import imwrite_atomic
 from ..data.pairs import read_pair_file
 from ..eval.pointcloud import write_ply
 from ..geometry import backproject, projection_matrix
-from ..outputs import (
+from ..inference.layout import (
     ScanOutputs,
     is_scan_dir,
     read_cam,
@@ -55,7 +55,7 @@ def resolve_device(name: str) -> torch.device:
 
 
 def find_scans(input_dir: Path) -> list[str]:
-    """Sorted names of the scan folders of ``input_dir`` (:func:`monomvsnet.outputs.is_scan_dir`)."""
+    """Sorted names of the scan folders of ``input_dir`` (:func:`monomvsnet.inference.layout.is_scan_dir`)."""
     if not input_dir.is_dir():
         raise FusionError(f"input folder not found: {input_dir}")
     scans = sorted(p.name for p in input_dir.iterdir() if is_scan_dir(p))

@@ -10,7 +10,7 @@ or :func:`reconstruct`. The steps, each logged with its time:
 5. undistortion to PINHOLE cameras (``pycolmap.undistort_images``);
 6. conversion to a generic MVSNet scene (:mod:`monomvsnet.sfm.colmap`: view ids by name, half-pixel shift,
    percentile depth ranges, MVSNet view selection);
-7. MonoMVSNet depth maps (:func:`monomvsnet.inference.run_inference` with the generic-scene preset
+7. MonoMVSNet depth maps (:func:`monomvsnet.inference.runner.run_inference` with the generic-scene preset
    ``configs/generic_test.yaml``; ``--inference-config`` and ``--infer KEY=VALUE`` change it);
 8. depth-map fusion to a PLY (:func:`monomvsnet.fusion.scan.fuse_scan` with ``configs/fusion_tnt.yaml``,
    whose base setting is the one meant for scenes outside its table; ``--fusion-config`` and
@@ -334,7 +334,7 @@ def inference_config(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig):
     The preset and the ``--infer`` overrides, then the scene, the output folder and the weights given to
     this command (a weight the command does not give keeps the preset's or override's).
     """
-    from ..inference import load_inference_config
+    from ..inference.config import load_inference_config
 
     preset = _preset(cfg.inference_config, "generic_test.yaml", "--inference-config")
     try:
@@ -370,7 +370,7 @@ def run_depth(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig) -> dict:
     Returns:
         The inference timing summary.
     """
-    from ..inference import run_inference
+    from ..inference.runner import run_inference
 
     return run_inference(*inference_config(scene_dir, depth_dir, cfg))
 

@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .data.cams import CAM_NUM_DEPTH, CamFile, read_cam_file, write_cam_file
-from .data.io import check_depth_values, imwrite_atomic, read_image, read_pfm, write_image, write_pfm
-from .utils.atomic import atomic_copy
-from .utils.visualize import colorize
+from ..data.cams import CAM_NUM_DEPTH, CamFile, read_cam_file, write_cam_file
+from ..data.io import check_depth_values, imwrite_atomic, read_image, read_pfm, write_image, write_pfm
+from ..utils.atomic import atomic_copy
+from ..utils.visualize import colorize
 
 PathLike = str | os.PathLike
 

@@ -1,0 +1,41 @@
+"""The command line of inference: ``test.py`` and the console script ``monomvsnet-test``."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+
+from ..utils.errors import run_cli
+from ..utils.malloc import fixed_mmap_threshold
+from .config import load_inference_config
+from .runner import run_inference
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``test.py`` / ``monomvsnet-test``: load the config and run inference (errors are raised)."""
+    parser = argparse.ArgumentParser(
+        description="Depth inference on a test set: per-view depth, confidence, cams and images."
+    )
+    parser.add_argument(
+        "--config", required=True, help="YAML file or shipped preset, e.g. dtu_test or configs/dtu_test.yaml"
+    )
+    parser.add_argument("overrides", nargs="*", help="dotted KEY=VALUE overrides, e.g. dataset.root=/x")
+    args = parser.parse_args(argv)
+    rank = int(os.environ.get("RANK", "0"))
+    logging.basicConfig(
+        level=logging.INFO if rank == 0 else logging.WARNING,
+        format=f"%(asctime)s %(levelname)s [rank {rank}] %(name)s: %(message)s",
+    )
+    cfg, model_keys = load_inference_config(args.config, args.overrides)
+    run_inference(cfg, model_keys)
+
+
+def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-test") -> int:
+    """:func:`main` under the CLI error contract (:func:`monomvsnet.utils.errors.run_cli`): the exit status.
+
+    Fixes glibc's mmap threshold for the whole process first
+    (:func:`monomvsnet.utils.malloc.fixed_mmap_threshold`).
+    """
+    fixed_mmap_threshold()
+    return run_cli(main, argv, prog=prog)
