@@ -18,13 +18,13 @@ import torch
 
 from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.data.io import read_pfm
-from monomvsnet.export import cli_main as export_cli
-from monomvsnet.export import export_onnx
-from monomvsnet.export_check import agreement, scene_inputs, sharpen_untrained, torch_outputs
+from monomvsnet.export.check import agreement, scene_inputs, sharpen_untrained, torch_outputs
+from monomvsnet.export.cli import cli_main as export_cli
+from monomvsnet.export.exporter import export_onnx
+from monomvsnet.export.runtime import OnnxNetwork
 from monomvsnet.inference.config import load_inference_config
 from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.checkpoint import save_model_checkpoint
-from monomvsnet.onnx_runner import OnnxNetwork
 from monomvsnet.synthetic import render_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -170,9 +170,9 @@ def test_package_works_without_onnx_and_says_what_to_install(tmp_path):
 import sys
 for name in ("onnx", "onnxruntime", "onnxscript"):
     sys.modules[name] = None  # "import name" raises ImportError
-import monomvsnet, monomvsnet.inference, monomvsnet.export, monomvsnet.onnx_runner
-from monomvsnet.inference import cli_main
-from monomvsnet.export import cli_main as export_main
+import monomvsnet, monomvsnet.inference.runner, monomvsnet.export.exporter, monomvsnet.export.runtime
+from monomvsnet.inference.cli import cli_main
+from monomvsnet.export.cli import cli_main as export_main
 run = ["dataset.root={tmp_path}", "output_dir={out}", "runtime=onnxruntime", "onnx_model={model}"]
 print(cli_main(["--config", "generic_test", *run], prog="test.py"), export_main(["--out", "{model}"]))
 """

@@ -1,6 +1,6 @@
 """The package layout follows the pipeline: every module imports only from its own subpackage or from a
-layer below it, a subpackage's ``__init__`` loads nothing above its lowest module, every ``monomvsnet``
-import in the project names a module that exists, and files stay short enough to read in one sitting."""
+layer below it, a low module of a subpackage loads none of its higher ones, every ``monomvsnet`` import
+in the project names a module that exists, and files stay short enough to read in one sitting."""
 
 import ast
 import os
@@ -25,12 +25,13 @@ LAYERS = [
     ["monomvsnet.eval"],  # metrics and benchmarks' evaluation
     ["monomvsnet.synthetic"],  # the synthetic scene renderer
     ["monomvsnet.training", "monomvsnet.fusion"],
-    ["monomvsnet.onnx_ops"],  # ONNX translations of operators the exporter lacks
-    ["monomvsnet.export"],  # checkpoint -> model.onnx + sidecar
-    ["monomvsnet.onnx_runner"],  # an export in ONNX Runtime (inference's runtime=onnxruntime)
+    ["monomvsnet.export.onnx_ops"],  # ONNX translations of operators the exporter lacks
+    ["monomvsnet.export"],  # checkpoint -> model.onnx + sidecar (the exporter and its CLI)
+    ["monomvsnet.export.runtime"],  # an export in ONNX Runtime (inference's runtime=onnxruntime)
     ["monomvsnet.inference"],  # the run config, the runner and test.py's CLI
     ["monomvsnet.sfm"],  # COLMAP conversion and the photos-to-cloud pipeline (runs inference and fusion)
-    ["monomvsnet.demo", "monomvsnet.export_check", "monomvsnet"],  # the demo and the package root
+    # the demo, the export's agreement check (it renders a scene and runs both runtimes), the package root
+    ["monomvsnet.demo", "monomvsnet.export.check", "monomvsnet"],
 ]
 
 # Files over MAX_LINES, each with the reason it is not split (yet).
@@ -136,13 +137,23 @@ LIGHT_IMPORTS = [
         "from monomvsnet.inference import InferenceConfig, build_runner, cli_main, load_inference_config, "
         "run_inference",
     ),
+    (
+        "monomvsnet.export.runtime",  # inference's runtime=onnxruntime, below inference
+        [
+            "monomvsnet.export.cli",
+            "monomvsnet.export.check",
+            "monomvsnet.export.onnx_ops",
+            "monomvsnet.inference",
+        ],
+        "from monomvsnet.export import cli_main, export_onnx",
+    ),
 ]
 
 
 @pytest.mark.parametrize("module, absent, names", LIGHT_IMPORTS, ids=[m for m, *_ in LIGHT_IMPORTS])
-def test_a_subpackage_init_loads_nothing_above_its_lowest_module(module, absent, names):
-    """Importing a low module of a subpackage runs the subpackage's ``__init__.py`` first: that loads none
-    of the subpackage's higher modules, and the names it re-exports resolve on first use."""
+def test_a_low_module_of_a_subpackage_loads_nothing_above_it(module, absent, names):
+    """Importing a low module of a subpackage runs the subpackage's ``__init__.py`` first: neither loads
+    the subpackage's higher modules, and the names the ``__init__`` re-exports resolve on first use."""
     code = (
         f"import sys\nimport {module}\n"
         f"loaded = [m for m in {absent!r} if m in sys.modules]\n"

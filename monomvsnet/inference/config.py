@@ -117,7 +117,7 @@ class InferenceConfig:
                 "runtime=onnxruntime and onnx_model=/path/to/model.onnx go together", "onnx_model"
             )
         if self.runtime == "onnxruntime":
-            from ..onnx_runner import import_onnxruntime
+            from ..export.runtime import import_onnxruntime
 
             import_onnxruntime()  # a missing extra is an error before any data is read
             return  # the weights are the export's

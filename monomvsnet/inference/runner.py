@@ -50,15 +50,15 @@ AUTOCAST_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 def build_runner(cfg: InferenceConfig, explicit_model_keys: set[str] | None = None):
     """What ``cfg.runtime`` runs: the PyTorch network (:func:`monomvsnet.models.checkpoint.build_model`, in
-    eval mode) or an ONNX Runtime session of ``cfg.onnx_model`` (:class:`monomvsnet.onnx_runner.OnnxNetwork`,
-    the same call and output keys)."""
+    eval mode) or an ONNX Runtime session of ``cfg.onnx_model``
+    (:class:`monomvsnet.export.runtime.OnnxNetwork`, the same call and output keys)."""
     if cfg.runtime == "onnxruntime":
         if cfg.compute.device == "cuda":
             raise ConfigError(
                 "runtime=onnxruntime runs on the CPU (ONNX Runtime's CPU provider): set compute.device=cpu",
                 "compute.device",
             )
-        from ..onnx_runner import OnnxNetwork
+        from ..export.runtime import OnnxNetwork
 
         return OnnxNetwork(cfg.onnx_model, threads=cfg.compute.threads)
     keys = model_keys(cfg, explicit_model_keys)

@@ -60,8 +60,8 @@ def inverse(A):
     return op.CastLike(op.Div(op.Concat(*rows, axis=-2), det), A)
 
 
-# What :func:`monomvsnet.export.export_onnx` passes as ``torch.onnx.export(custom_translation_table=...)``,
-# keyed by the name of the ATen operator.
+# What :func:`monomvsnet.export.exporter.export_onnx` passes as
+# ``torch.onnx.export(custom_translation_table=...)``, keyed by the name of the ATen operator.
 TRANSLATIONS = {
     "aten::inverse": inverse,
 }

@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config.model import ModelConfig
-from .export import INPUT_NAMES, SIDECAR_FORMAT
-from .models.monomvsnet import check_depth_range
-from .utils.errors import UserError
+from ..config.model import ModelConfig
+from ..models.monomvsnet import check_depth_range
+from ..utils.errors import UserError
+from .exporter import INPUT_NAMES, SIDECAR_FORMAT
 
 
 def import_onnxruntime():

@@ -1,6 +1,6 @@
-"""How closely an exported model follows the PyTorch network: ``python -m monomvsnet.export_check``.
+"""How closely an exported model follows the PyTorch network: ``python -m monomvsnet.export.check``.
 
-    python -m monomvsnet.export_check --views 5 --height 256 --width 320 [--checkpoint /path/to/model.ckpt]
+    python -m monomvsnet.export.check --views 5 --height 256 --width 320 [--checkpoint /path/to/model.ckpt]
 
 exports the network (random weights unless a checkpoint is given), runs ONNX Runtime and PyTorch on the
 same view set of the built-in synthetic scene (``--scene synthetic``, rendered at the export size) or
@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config.model import ModelConfig
-from .models.monomvsnet import MonoMVSNet
+from ..config.model import ModelConfig
+from ..models.monomvsnet import MonoMVSNet
 
 DEPTH_RTOL = 1e-3  # "depth within 0.1 %"
 CONFIDENCE_RTOL = 1e-2  # "confidence within 1 %"
@@ -77,7 +77,7 @@ def agreement(reference: dict[str, np.ndarray], exported: dict[str, np.ndarray])
 
 def torch_outputs(model: MonoMVSNet, inputs: tuple[torch.Tensor, ...]) -> dict[str, np.ndarray]:
     """The PyTorch network's outputs under the names of the exported graph (inference mode)."""
-    from .models.stage import final_confidence
+    from ..models.stage import final_confidence
 
     with torch.inference_mode():
         out = model(*inputs)
@@ -90,8 +90,8 @@ def torch_outputs(model: MonoMVSNet, inputs: tuple[torch.Tensor, ...]) -> dict[s
 
 def scene_inputs(views: int, height: int, width: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
     """View 0 of the synthetic scene rendered at ``width`` x ``height`` and its best ``views - 1`` sources."""
-    from .data.registry import build_dataset
-    from .synthetic import render_scene
+    from ..data.registry import build_dataset
+    from ..synthetic import render_scene
 
     with tempfile.TemporaryDirectory(prefix="monomvsnet_export_check_") as tmp:
         render_scene(
@@ -103,10 +103,10 @@ def scene_inputs(views: int, height: int, width: int, seed: int = 0) -> tuple[to
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from .config.sections import WeightsSection
-    from .export import example_inputs, export_onnx
-    from .models.checkpoint import build_model
-    from .onnx_runner import OnnxNetwork
+    from ..config.sections import WeightsSection
+    from ..models.checkpoint import build_model
+    from .exporter import example_inputs, export_onnx
+    from .runtime import OnnxNetwork
 
     p = argparse.ArgumentParser(description="Agreement of an ONNX export with the PyTorch network.")
     p.add_argument("--views", type=int, default=5)

@@ -1,43 +1,19 @@
-"""Export MonoMVSNet to ONNX: ``monomvsnet-export`` / ``python -m monomvsnet.export``.
-
-    monomvsnet-export --checkpoint /path/to/model.ckpt --views 5 --height 512 --width 640 --out model.onnx
-    monomvsnet-export --checkpoint /path/to/dtu_best.ckpt \\
-        --mono-weights /path/to/depth_anything_v2_vits.pth --edge-weights /path/to/TEED_model.pth \\
-        model.cvpe_camera=legacy --views 10 --out model10.onnx
-
-writes ``model.onnx`` and ``model.json`` (the sidecar: :func:`sidecar`). The graph (batch 1):
-
-    inputs   images       [1, V, 3, H, W] float32  RGB in [0, 1], view 0 = reference (normalised inside)
-             intrinsics   [1, V, 3, 3]   float32  K of the H x W images
-             extrinsics   [1, V, 4, 4]   float32  world-to-camera (OpenCV: x right, y down, z forward)
-             depth_range  [1, 2]         float32  (d_min, d_max) of the reference, 0 < d_min < d_max
-    outputs  depth        [1, H, W]      final (stage-4) winner-take-all depth, unit of the translations
-             confidence   [1, H, W]      its probability (inference's confidence "final")
-             confidence_product [1, H, W]  product of the four stage confidences ("product")
-             mono_depth   [1, H, W]      min-max normalised relative inverse depth (1 = nearest)
-
-V, H and W are fixed per export (see :func:`export_onnx` for why); the sidecar names them.
-``test.py ... runtime=onnxruntime onnx_model=model.onnx`` runs the exported model
-(:mod:`monomvsnet.onnx_runner`). Needs the ``onnx`` extra: ``pip install "monomvsnet[onnx]"``.
-"""
+"""The exporter: the network with the graph's inputs and outputs (:mod:`monomvsnet.export`), its export
+with ``torch.onnx`` and the JSON sidecar beside ``model.onnx``."""
 
 from __future__ import annotations
 
-import argparse
 import importlib.metadata
-import logging
 from pathlib import Path
 
 import torch
 import torch.nn as nn
 
-from .config.model import SIZE_MULTIPLE, ModelConfig
-from .models.monomvsnet import MonoMVSNet
-from .models.stage import final_confidence
-from .utils.atomic import atomic_write_bytes, atomic_write_json
-from .utils.errors import UserError, run_cli
-
-logger = logging.getLogger("monomvsnet.export")  # also under python -m
+from ..config.model import SIZE_MULTIPLE, ModelConfig
+from ..models.monomvsnet import MonoMVSNet
+from ..models.stage import final_confidence
+from ..utils.atomic import atomic_write_bytes, atomic_write_json
+from ..utils.errors import UserError
 
 OPSET = 18
 SIDECAR_FORMAT = "monomvsnet-onnx/1"
@@ -46,7 +22,7 @@ MAX_VIEWS = 16  # the cost volume loops over the sources: the graph grows with V
 
 
 class ExportedNetwork(nn.Module):
-    """The network with the exported graph's inputs and outputs (module docstring): one tuple out."""
+    """The network with the exported graph's inputs and outputs (:mod:`monomvsnet.export`): one tuple out."""
 
     def __init__(self, model: MonoMVSNet) -> None:
         super().__init__()
@@ -93,7 +69,7 @@ def export_onnx(model: MonoMVSNet, path: str | Path, views: int, height: int, wi
     ``test.py`` runs (one FPN image at a time above 256x256 pixels), but with whole-map convolutions
     instead of row bands and a stacked CVPE input (``torch.compiler.is_exporting()``; the same values):
     partial writes would be scatters over the whole tensor in ONNX.
-    ``torch.inverse`` is translated by :mod:`monomvsnet.onnx_ops`; every other operator exports as
+    ``torch.inverse`` is translated by :mod:`.onnx_ops`; every other operator exports as
     it is. The size is fixed: the Depth Anything branch derives Python integers from it (the
     14-pixel patch grid, the bicubic resize of its position table), and the top-k of the monocular
     alignment keeps ``floor(0.8 h w)`` pixels.
@@ -137,7 +113,7 @@ def _version(package: str) -> str | None:
 
 
 def sidecar(config: ModelConfig, views: int, height: int, width: int, outputs: list[str]) -> dict:
-    """What a user of ``model.onnx`` needs besides the graph (read back by :mod:`monomvsnet.onnx_runner`)."""
+    """What a user of ``model.onnx`` needs besides the graph (read back by :mod:`.runtime`)."""
     norm = "imagenet mean/std, applied inside the graph" if config.input_norm == "imagenet" else "none"
     return {
         "format": SIDECAR_FORMAT,
@@ -166,69 +142,3 @@ def sidecar(config: ModelConfig, views: int, height: int, width: int, outputs: l
             "onnx": _version("onnx"),
         },
     }
-
-
-# ------------------------------------------------------------------------------------------ command line
-
-
-def _build_model(args: argparse.Namespace, overrides: list[str]) -> MonoMVSNet:
-    """The network the arguments name, loaded as ``test.py`` loads it (errors are ConfigErrors)."""
-    from .config.io import ConfigError, parse_overrides
-    from .config.sections import WeightsSection
-    from .models.checkpoint import build_model
-
-    model_fields = parse_overrides(overrides)
-    unknown = sorted(set(model_fields) - {"model"})
-    if unknown:
-        raise ConfigError(f"unknown override(s) {unknown}: only model.KEY=VALUE is accepted here")
-    explicit = dict(model_fields.get("model") or {})
-    try:
-        model_cfg = ModelConfig.from_dict(explicit)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(str(exc)) from None
-    weights = WeightsSection(
-        checkpoint=args.checkpoint,
-        mono=args.mono_weights,
-        edge=args.edge_weights,
-        random=args.checkpoint is None,
-    )
-    return build_model(model_cfg, weights, seed=args.seed, model_keys=set(explicit)).eval()
-
-
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
-        prog="monomvsnet-export", description="Export a MonoMVSNet checkpoint to ONNX (+ a JSON sidecar)."
-    )
-    parser.add_argument("--checkpoint", help="ours or the authors' dtu_best.ckpt (default: random weights)")
-    parser.add_argument("--mono-weights", help="depth_anything_v2_vits.pth, if the checkpoint lacks it")
-    parser.add_argument("--edge-weights", help="TEED_model.pth, if the checkpoint lacks it")
-    parser.add_argument("--views", type=int, default=5, help="V, reference + sources (fixed per export)")
-    parser.add_argument("--height", type=int, default=512, help="H, a multiple of 64 (fixed per export)")
-    parser.add_argument("--width", type=int, default=640, help="W, a multiple of 64 (fixed per export)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of random weights")
-    parser.add_argument("--out", default="model.onnx", help="the .onnx file; the sidecar goes beside it")
-    parser.add_argument("overrides", nargs="*", help="model.KEY=VALUE, e.g. model.cvpe_camera=legacy")
-    args = parser.parse_args(argv)
-    # Our progress lines; the exporter's own INFO lines (one per pass and initializer) would drown them.
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    logging.getLogger("monomvsnet").setLevel(logging.INFO)
-    check_export_shape(args.views, args.height, args.width)  # before the weights are read
-    try:
-        import onnx  # noqa: F401
-        import onnxscript  # noqa: F401
-    except ImportError as exc:
-        raise UserError(
-            f'exporting needs the onnx extra ({exc.name} missing): pip install "monomvsnet[onnx]"'
-        ) from None
-    model = _build_model(args, args.overrides)
-    meta = export_onnx(model, args.out, args.views, args.height, args.width)
-    logger.info("wrote %s and %s (%s)", args.out, Path(args.out).with_suffix(".json"), meta["size_rule"])
-
-
-def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-export") -> int:
-    """:func:`main` under the CLI error contract (:func:`monomvsnet.errors.run_cli`): the exit status."""
-    return run_cli(main, argv, prog=prog)
-
-
-if __name__ == "__main__":
-    raise SystemExit(cli_main())
