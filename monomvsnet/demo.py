@@ -59,9 +59,9 @@ def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
     The run is the shipped ``synthetic`` preset with the scene as its data. No validation pass (it would
     cost as much as the training on this scene): the last step is used.
     """
+    from .training.checkpoints import list_checkpoints
     from .training.config import check_run_config, load_run_config
     from .training.run import train
-    from .training.trainer import list_checkpoints
 
     cfg = load_run_config(shipped_preset("synthetic"))
     data = DatasetSection("generic", {"root": str(scene), "num_views": 3, "mode": "train", "augment": "dtu"})

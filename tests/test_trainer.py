@@ -17,11 +17,12 @@ from monomvsnet.eval.metrics import depth_error_metrics, mvs_metrics
 from monomvsnet.models.checkpoint import build_model
 from monomvsnet.models.weights import load_torch_file
 from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.training.checkpoints import list_checkpoints
 from monomvsnet.training.config import RunConfig, check_run_config, load_run_config
 from monomvsnet.training.losses import MonoMVSLoss
 from monomvsnet.training.run import build_datasets, build_trainer, main, prepare
 from monomvsnet.training.run import main as train_main
-from monomvsnet.training.trainer import MODEL_INPUTS, Trainer, list_checkpoints, warmup_multistep
+from monomvsnet.training.trainer import MODEL_INPUTS, Trainer, warmup_multistep
 
 SIZE = 64
 

@@ -31,9 +31,9 @@ from monomvsnet.models.weights import load_torch_file
 from monomvsnet.sfm.colmap import ColmapError, ConvertConfig, convert_model
 from monomvsnet.sfm.reconstruct import ReconstructConfig, ReconstructError, reconstruct
 from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.training.checkpoints import list_checkpoints
 from monomvsnet.training.run import main as train_main
 from monomvsnet.training.run import prepare
-from monomvsnet.training.trainer import list_checkpoints
 from monomvsnet.utils.atomic import is_temporary, json_text, remove_stale_temporaries, staging_dir_for
 from monomvsnet.utils.errors import CheckpointError
 

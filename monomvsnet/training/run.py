@@ -26,6 +26,7 @@ from ..utils.distributed import (
     init_distributed,
 )
 from ..utils.errors import CheckpointError, UserError, one_line, run_cli
+from .checkpoints import STEP_CHECKPOINT, list_checkpoints
 from .config import (
     RunConfig,
     check_run_config,
@@ -33,7 +34,7 @@ from .config import (
     load_run_config,
 )
 from .losses import MonoMVSLoss
-from .trainer import MODEL_INPUTS, STEP_CHECKPOINT, Trainer, list_checkpoints
+from .trainer import MODEL_INPUTS, Trainer
 
 logger = logging.getLogger(__name__)
 
