@@ -41,8 +41,9 @@ from monomvsnet.eval.tanks.evaluate import (
 from monomvsnet.eval.tanks.submission import SubmissionError, package_submission, split_scenes
 from monomvsnet.fusion.config import load_fusion_config
 from monomvsnet.fusion.scan import run_fusion
-from monomvsnet.sfm.colmap import ColmapError, ConvertConfig, SparseScene, write_scene
-from monomvsnet.sfm.reconstruct import ReconstructError, list_images
+from monomvsnet.sfm.colmap import ConvertConfig, write_scene
+from monomvsnet.sfm.colmap_model import ColmapError, SparseScene
+from monomvsnet.sfm.steps import ReconstructError, list_images
 from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.utils.errors import UserError, one_line
 

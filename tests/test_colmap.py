@@ -20,8 +20,10 @@ from monomvsnet.data.generic import GenericConfig, GenericDataset
 from monomvsnet.data.io import read_pfm
 from monomvsnet.data.pairs import read_pair_file
 from monomvsnet.sfm import colmap
-from monomvsnet.sfm.colmap import ColmapError, ConvertConfig, SparseScene, convert_model
-from monomvsnet.sfm.reconstruct import ReconstructConfig, ReconstructError, list_images, main, reconstruct
+from monomvsnet.sfm.colmap import ConvertConfig, convert_model
+from monomvsnet.sfm.colmap_model import ColmapError, SparseScene
+from monomvsnet.sfm.reconstruct import main, reconstruct
+from monomvsnet.sfm.steps import ReconstructConfig, ReconstructError, list_images
 
 pycolmap = pytest.importorskip(
     "pycolmap", minversion="4.0", reason="pycolmap >= 4.0 is not installed (pip install 'pycolmap>=4')"

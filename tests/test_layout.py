@@ -37,8 +37,6 @@ LAYERS = [
 # Files over MAX_LINES, each with the reason it is not split (yet).
 MAX_LINES = 450
 LONG_FILES = {
-    "monomvsnet/sfm/colmap.py": "COLMAP model to MVSNet scene; not split in the layout round",
-    "monomvsnet/sfm/reconstruct.py": "the eight steps of photos-to-cloud; not split in the layout round",
     "monomvsnet/data/common.py": "the loaders' shared base; not split in the layout round",
 }
 

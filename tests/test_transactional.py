@@ -28,8 +28,10 @@ from monomvsnet.fusion.scan import run_fusion
 from monomvsnet.inference.config import load_inference_config
 from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.weights import load_torch_file
-from monomvsnet.sfm.colmap import ColmapError, ConvertConfig, convert_model
-from monomvsnet.sfm.reconstruct import ReconstructConfig, ReconstructError, reconstruct
+from monomvsnet.sfm.colmap import ConvertConfig, convert_model
+from monomvsnet.sfm.colmap_model import ColmapError
+from monomvsnet.sfm.reconstruct import reconstruct
+from monomvsnet.sfm.steps import ReconstructConfig, ReconstructError
 from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training.checkpoints import list_checkpoints
 from monomvsnet.training.run import main as train_main

@@ -297,7 +297,8 @@ def test_reconstruct_matches_the_source_checkout(installed):
     checkout = (
         "import json, monomvsnet\n"
         "from pathlib import Path\n"
-        "from monomvsnet.sfm.reconstruct import SCENE, ReconstructConfig, run_depth, run_fusion_step\n"
+        "from monomvsnet.sfm.reconstruct import SCENE, run_depth, run_fusion_step\n"
+        "from monomvsnet.sfm.steps import ReconstructConfig\n"
         "from monomvsnet.config.sections import WeightsSection\n"
         f"cfg = ReconstructConfig(weights=WeightsSection('model.ckpt'), inference_overrides={infer!r}, "
         f"fusion_overrides={fuse!r})\n"
