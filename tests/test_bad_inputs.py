@@ -411,7 +411,7 @@ def test_reference_without_sources_is_an_error(generic):
 def test_reference_without_sources_warns_with_padding(generic, caplog):
     """With pad_sources, a reference without sources is left out with a warning naming the view."""
     _drop_sources(generic / "pair.txt", 2, 0)
-    with caplog.at_level(logging.WARNING, logger="monomvsnet.data.common"):
+    with caplog.at_level(logging.WARNING, logger="monomvsnet.data.views"):
         dataset = build_dataset("generic", root=generic, num_views=3, pad_sources=True)
     assert [meta[1] for meta in dataset.metas] == [0, 1, 3]
     assert "view 2 (0)" in caplog.text and "left out" in caplog.text
@@ -421,7 +421,7 @@ def test_reference_without_sources_warns_with_padding(generic, caplog):
 def test_too_many_views_warns_when_padding(scene, generic, caplog, name):
     """num_views=50 with 3 sources: padding (generic pad_sources, the DTU-test rule) repeats the first
     source with a warning naming the views, their source counts and num_views (not 46 silent repeats)."""
-    with caplog.at_level(logging.WARNING, logger="monomvsnet.data.common"):
+    with caplog.at_level(logging.WARNING, logger="monomvsnet.data.views"):
         if name == "generic":
             dataset = build_dataset("generic", root=generic, num_views=50, pad_sources=True)
         else:

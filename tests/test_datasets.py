@@ -23,11 +23,12 @@ from monomvsnet.data.augment import (
     motion_blur_kernel,
 )
 from monomvsnet.data.cams import read_cam_file, write_cam_file
-from monomvsnet.data.common import fit_size, nearest_resize, read_scan_list
 from monomvsnet.data.dtu import crop_raw_to_image, dtu_test_size
 from monomvsnet.data.io import MVSFormatError, read_image, read_pfm, write_image
 from monomvsnet.data.registry import DATASETS, build_dataset
+from monomvsnet.data.sizes import fit_size, nearest_resize
 from monomvsnet.data.tanks import center_crop_to_multiple
+from monomvsnet.data.views import read_scan_list
 from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training.losses import MonoMVSLoss
 

@@ -36,9 +36,7 @@ LAYERS = [
 
 # Files over MAX_LINES, each with the reason it is not split (yet).
 MAX_LINES = 450
-LONG_FILES = {
-    "monomvsnet/data/common.py": "the loaders' shared base; not split in the layout round",
-}
+LONG_FILES: dict[str, str] = {}
 
 
 def module_name(path: Path) -> str:

@@ -14,7 +14,7 @@ import pytest
 
 from monomvsnet.config import resources
 from monomvsnet.config.io import ConfigError
-from monomvsnet.data.common import read_scan_list
+from monomvsnet.data.views import read_scan_list
 from monomvsnet.eval.tanks.submission import split_scenes
 from monomvsnet.fusion.config import load_fusion_config
 from monomvsnet.inference.config import load_inference_config

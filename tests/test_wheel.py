@@ -153,7 +153,7 @@ def test_installed_package_is_imported_and_resolves_every_preset_and_split_list(
     result = installed.python_json(
         "import json, sys, yaml, monomvsnet\n"
         "from monomvsnet.config import resources\n"
-        "from monomvsnet.data.common import read_scan_list\n"
+        "from monomvsnet.data.views import read_scan_list\n"
         "from monomvsnet.eval.tanks.submission import split_scenes\n"
         "files, named = {}, []\n"
         "def walk(v):\n"

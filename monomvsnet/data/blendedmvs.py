@@ -29,23 +29,10 @@ import numpy as np
 
 from .augment import brightness_contrast_jitter, motion_blur
 from .cams import read_cam_file
-from .common import (
-    MVSDataConfig,
-    MVSDataset,
-    check_same_size,
-    check_size_multiple,
-    choose_views,
-    depth_range_of,
-    fit_sources,
-    make_sample,
-    nearest_resize,
-    read_depth,
-    read_pairs,
-    read_scan_list,
-    to_float_image,
-    view_ids_in,
-)
+from .common import MVSDataConfig, MVSDataset, depth_range_of, make_sample, read_depth, to_float_image
 from .io import MVSFormatError, read_image
+from .sizes import check_same_size, check_size_multiple, nearest_resize
+from .views import choose_views, fit_sources, read_pairs, read_scan_list, view_ids_in
 
 logger = logging.getLogger(__name__)
 

@@ -33,24 +33,22 @@ from .common import (
     MVSDataConfig,
     MVSDataset,
     PathLike,
-    check_network_size,
-    check_same_size,
-    check_size_multiple,
-    choose_views,
     depth_range_of,
-    fit_sources,
-    floor_to_multiple,
     make_sample,
     read_depth,
     read_mask_png,
-    read_pairs,
-    read_scan_list,
-    resize_view,
-    scale_intrinsics_xy,
     to_float_image,
-    view_ids_in,
 )
 from .io import MVSFormatError, read_image
+from .sizes import (
+    check_network_size,
+    check_same_size,
+    check_size_multiple,
+    floor_to_multiple,
+    resize_view,
+    scale_intrinsics_xy,
+)
+from .views import choose_views, fit_sources, read_pairs, read_scan_list, view_ids_in
 
 
 def crop_raw_to_image(raw: np.ndarray, height: int, width: int, path: PathLike) -> np.ndarray:

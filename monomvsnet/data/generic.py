@@ -11,11 +11,11 @@ Layout of a scene folder::
 ``root`` is one scene (``scans`` None) or a folder of scenes named by ``scans``.
 
 Size rule: every view is resized (bilinear, cv2) to the reference's target size, found by
-:func:`~monomvsnet.data.common.fit_size`: one aspect-preserving scale under (max_w, max_h) if the image
+:func:`~monomvsnet.data.sizes.fit_size`: one aspect-preserving scale under (max_w, max_h) if the image
 exceeds it, then each side floored to a multiple of 64 (without a maximum a 1000x750 image becomes
 960x704). K rows 0 and 1 are scaled by the x and y factors; resizing rather than cropping keeps the
 whole field of view. GT maps are resized with the K-consistent nearest rule of
-:func:`~monomvsnet.data.common.nearest_resize`.
+:func:`~monomvsnet.data.sizes.nearest_resize`.
 
 Depth range ("auto"): the file's d_max when the depth line has one, else the DTU test rule
 d_min + (num_depth - 1) * interval * interval_scale.
@@ -42,21 +42,15 @@ from .cams import CAM_NUM_DEPTH, read_cam_file
 from .common import (
     MVSDataConfig,
     MVSDataset,
-    choose_views,
     depth_range_of,
-    fit_size,
-    fit_sources,
     make_sample,
-    nearest_resize,
     read_depth,
     read_mask_png,
-    read_pairs,
-    read_scan_list,
-    resize_view,
     to_float_image,
-    view_ids_in,
 )
 from .io import read_image
+from .sizes import fit_size, nearest_resize, resize_view
+from .views import choose_views, fit_sources, read_pairs, read_scan_list, view_ids_in
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 AUGMENTS = ("none", "dtu", "blendedmvs")

@@ -27,25 +27,10 @@ import numpy as np
 
 from ..config.model import SIZE_MULTIPLE
 from .cams import read_cam_file
-from .common import (
-    MVSDataConfig,
-    MVSDataset,
-    PathLike,
-    check_network_size,
-    check_same_size,
-    choose_views,
-    depth_range_of,
-    fit_size,
-    fit_sources,
-    floor_to_multiple,
-    make_sample,
-    read_pairs,
-    read_scan_list,
-    resize_view,
-    to_float_image,
-    view_ids_in,
-)
+from .common import MVSDataConfig, MVSDataset, PathLike, depth_range_of, make_sample, to_float_image
 from .io import read_image
+from .sizes import check_network_size, check_same_size, fit_size, floor_to_multiple, resize_view
+from .views import choose_views, fit_sources, read_pairs, read_scan_list, view_ids_in
 
 
 def center_crop_to_multiple(

@@ -47,9 +47,9 @@ import cv2
 import numpy as np
 
 from ..data.cams import CAM_NUM_DEPTH, write_cam_file
-from ..data.common import view_selection_score
 from ..data.io import MVSFormatError, imread_checked, imwrite_atomic
 from ..data.pairs import write_pair_file
+from ..data.views import view_selection_score
 from ..utils.atomic import (
     atomic_copy,
     atomic_write_text,
@@ -88,7 +88,7 @@ class ConvertConfig:
         min_view_points: below this many observed points a view falls back to all points in front of it.
         num_sources: source views kept per reference in pair.txt.
         theta0, sigma1, sigma2: MVSNet view-selection score parameters (degrees,
-            :func:`monomvsnet.data.common.view_selection_score`).
+            :func:`monomvsnet.data.views.view_selection_score`).
         overwrite: replace a non-empty output folder (as a whole, once the conversion has succeeded);
             without it such a folder is an error.
     """

@@ -11,8 +11,8 @@ from pathlib import Path
 
 from ...config.io import ConfigError
 from ...config.resources import shipped_split_list
-from ...data.common import read_scan_list
 from ...data.io import MVSFormatError
+from ...data.views import read_scan_list
 from ...utils.atomic import atomic_copy, atomic_write_text
 from ...utils.errors import UserError
 from ..pointcloud import ply_vertex_count
