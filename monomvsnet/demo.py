@@ -35,8 +35,9 @@ from .eval.depth import evaluate_folder
 from .eval.dtu import evaluate_scan
 from .fusion.config import load_fusion_config
 from .fusion.scan import fuse_scan
-from .inference import load_inference_config, run_inference
-from .outputs import ScanOutputs, copy_cams_and_images, write_maps
+from .inference.config import load_inference_config
+from .inference.layout import ScanOutputs, copy_cams_and_images, write_maps
+from .inference.runner import run_inference
 from .synthetic.layouts import render_scene
 from .utils.atomic import atomic_write_json
 from .utils.errors import run_cli
@@ -58,9 +59,9 @@ def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
     The run is the shipped ``synthetic`` preset with the scene as its data. No validation pass (it would
     cost as much as the training on this scene): the last step is used.
     """
+    from .training.checkpoints import list_checkpoints
     from .training.config import check_run_config, load_run_config
     from .training.run import train
-    from .training.trainer import list_checkpoints
 
     cfg = load_run_config(shipped_preset("synthetic"))
     data = DatasetSection("generic", {"root": str(scene), "num_views": 3, "mode": "train", "augment": "dtu"})
@@ -80,7 +81,7 @@ def write_plane_baseline(scene: Path, depth_dir: Path, out_dir: Path) -> None:
 
     Each view's depth is a fronto-parallel plane at its median GT depth, with confidence 1; cams,
     images and pair.txt are those the network's run wrote (``depth_dir``, a scan folder of
-    :mod:`monomvsnet.outputs`).
+    :mod:`monomvsnet.inference.layout`).
     """
     network, baseline = ScanOutputs(depth_dir), ScanOutputs(out_dir)
     baseline.make_dirs()

@@ -25,14 +25,17 @@ from conftest import cpu_run_overrides
 from monomvsnet.config.io import ConfigError
 from monomvsnet.fusion.config import load_fusion_config
 from monomvsnet.fusion.scan import run_fusion
-from monomvsnet.inference import load_inference_config, run_inference
+from monomvsnet.inference.config import load_inference_config
+from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.weights import load_torch_file
-from monomvsnet.sfm.colmap import ColmapError, ConvertConfig, convert_model
-from monomvsnet.sfm.reconstruct import ReconstructConfig, ReconstructError, reconstruct
+from monomvsnet.sfm.colmap import ConvertConfig, convert_model
+from monomvsnet.sfm.colmap_model import ColmapError
+from monomvsnet.sfm.reconstruct import reconstruct
+from monomvsnet.sfm.steps import ReconstructConfig, ReconstructError
 from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.training.checkpoints import list_checkpoints
 from monomvsnet.training.run import main as train_main
 from monomvsnet.training.run import prepare
-from monomvsnet.training.trainer import list_checkpoints
 from monomvsnet.utils.atomic import is_temporary, json_text, remove_stale_temporaries, staging_dir_for
 from monomvsnet.utils.errors import CheckpointError
 
@@ -376,9 +379,9 @@ def test_failing_test_py_run_with_overwrite_keeps_the_earlier_run(
     config.yaml) byte-identical and removes its staging folder."""
     out = tmp_path / "out"
     before = earlier_output(infer_reference, out)
-    import monomvsnet.inference as inference
+    import monomvsnet.inference.runner as runner
 
-    real, calls = inference._infer_batch, []
+    real, calls = runner._infer_batch, []
 
     def fail_second_batch(*args, **kwargs):
         calls.append(1)
@@ -386,7 +389,7 @@ def test_failing_test_py_run_with_overwrite_keeps_the_earlier_run(
             raise RuntimeError("simulated failure after the first view")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(inference, "_infer_batch", fail_second_batch)
+    monkeypatch.setattr(runner, "_infer_batch", fail_second_batch)
     cfg = load_inference_config(
         REPO / "configs" / "generic_test.yaml", infer_overrides(infer_scene, out, "overwrite=true")
     )

@@ -153,7 +153,7 @@ def test_installed_package_is_imported_and_resolves_every_preset_and_split_list(
     result = installed.python_json(
         "import json, sys, yaml, monomvsnet\n"
         "from monomvsnet.config import resources\n"
-        "from monomvsnet.data.common import read_scan_list\n"
+        "from monomvsnet.data.views import read_scan_list\n"
         "from monomvsnet.eval.tanks.submission import split_scenes\n"
         "files, named = {}, []\n"
         "def walk(v):\n"
@@ -297,7 +297,8 @@ def test_reconstruct_matches_the_source_checkout(installed):
     checkout = (
         "import json, monomvsnet\n"
         "from pathlib import Path\n"
-        "from monomvsnet.sfm.reconstruct import SCENE, ReconstructConfig, run_depth, run_fusion_step\n"
+        "from monomvsnet.sfm.reconstruct import SCENE, run_depth, run_fusion_step\n"
+        "from monomvsnet.sfm.steps import ReconstructConfig\n"
         "from monomvsnet.config.sections import WeightsSection\n"
         f"cfg = ReconstructConfig(weights=WeightsSection('model.ckpt'), inference_overrides={infer!r}, "
         f"fusion_overrides={fuse!r})\n"
