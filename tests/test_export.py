@@ -141,6 +141,18 @@ def test_bad_export_shape_is_a_one_line_error(args, expected, capsys, tmp_path):
     assert not (tmp_path / "m.onnx").exists()
 
 
+def test_torch_without_is_exporting_is_a_one_line_error(capsys, tmp_path, monkeypatch):
+    """On a torch older than 2.7 (no torch.compiler.is_exporting) the exporter would trace the eager
+    paths: monomvsnet-export refuses with one line naming the version it needs, before reading weights."""
+    monkeypatch.delattr(torch.compiler, "is_exporting")
+    assert (
+        export_cli(["--checkpoint", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path / "m.onnx")]) == 2
+    )
+    err = _error_line(capsys)
+    assert "needs torch >= 2.7" in err and torch.__version__ in err
+    assert not (tmp_path / "m.onnx").exists()
+
+
 @needs_onnx
 def test_checkpoint_that_does_not_fit_is_a_one_line_error(capsys, tmp_path):
     """An authors'-format checkpoint (no stored config) of another stage layout names the keys and fields;

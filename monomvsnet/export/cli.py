@@ -9,7 +9,7 @@ from pathlib import Path
 from ..config.model import ModelConfig
 from ..models.monomvsnet import MonoMVSNet
 from ..utils.errors import UserError, run_cli
-from .exporter import check_export_shape, export_onnx
+from .exporter import check_export_shape, check_exporter_torch, export_onnx
 
 logger = logging.getLogger("monomvsnet.export")  # also under python -m
 
@@ -56,6 +56,7 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("monomvsnet").setLevel(logging.INFO)
     check_export_shape(args.views, args.height, args.width)  # before the weights are read
+    check_exporter_torch()
     try:
         import onnx  # noqa: F401
         import onnxscript  # noqa: F401

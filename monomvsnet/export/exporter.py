@@ -50,6 +50,16 @@ def check_export_shape(views: int, height: int, width: int) -> None:
         )
 
 
+def check_exporter_torch() -> None:
+    """Raise UserError (one line) on a torch whose exporter would trace the eager paths: the graph's
+    export branches need ``torch.compiler.is_exporting`` (torch 2.7)."""
+    if getattr(getattr(torch, "compiler", None), "is_exporting", None) is None:
+        raise UserError(
+            "the ONNX export needs torch >= 2.7 (torch.compiler.is_exporting); "
+            f"this is torch {torch.__version__}"
+        )
+
+
 def example_inputs(views: int, height: int, width: int) -> tuple[torch.Tensor, ...]:
     """Plausible inputs of the given shape to trace with (cameras on a line, DTU-like depth range)."""
     g = torch.Generator().manual_seed(0)
@@ -67,7 +77,7 @@ def export_onnx(model: MonoMVSNet, path: str | Path, views: int, height: int, wi
     Uses ``torch.onnx.export(dynamo=True)`` (``torch.export`` + onnxscript), opset :data:`OPSET`.
     The graph is traced under ``torch.no_grad()``, so it is the lean inference path that
     ``test.py`` runs (one FPN image at a time above 256x256 pixels), but with whole-map convolutions
-    instead of row bands and a stacked CVPE input (``torch.compiler.is_exporting()``; the same values):
+    instead of row bands and a stacked CVPE input (``models.kernels.is_exporting()``; the same values):
     partial writes would be scatters over the whole tensor in ONNX.
     ``torch.inverse`` is translated by :mod:`.onnx_ops`; every other operator exports as
     it is. The size is fixed: the Depth Anything branch derives Python integers from it (the
@@ -82,6 +92,7 @@ def export_onnx(model: MonoMVSNet, path: str | Path, views: int, height: int, wi
     from .onnx_ops import TRANSLATIONS
 
     check_export_shape(views, height, width)
+    check_exporter_torch()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = ExportedNetwork(model.eval()).eval()
