@@ -45,19 +45,30 @@ from .utils.malloc import fixed_mmap_threshold
 
 logger = logging.getLogger("monomvsnet.demo")
 
-# W, H: multiples of 64. A 256x192 scene trains 0.6x as long per step, but its score depends on the rounding
-# of the run (200 steps: 3.2x the baseline with one thread, 2.3x with two); 320x256 gave 2.9-3.0x.
-SCENE_SIZE = (320, 256)
-SCENE_VIEWS = 16
+# The training budget, chosen by measurement on a 2-core CPU machine (each setting from seed 0, one thread,
+# DTU overall against the baseline's): 320x256 with batch 2 and a constant rate needs about 200 steps
+# (9-10 minutes) for 2.9x; 120 steps with a late decay give 2.0x; training at a lower resolution than the
+# scene's (max_w/max_h) about 1.4x. Batch 1 learns more per image than batch 2, and the 256x192 scene costs
+# about 0.6x per step: 260 steps of batch 1 with the rate cut at 80 % gave 2.7-3.x in a quarter of the time.
+SCENE_SIZE = (256, 192)  # W, H: multiples of 64
+SCENE_VIEWS = 16  # one training sample per view (the generic loader takes every view as a reference)
 GT_SCAN = 1  # the renderer writes the DTU-evaluation files as scan 1
-LR = 2e-3  # a single small scene: a higher rate than DTU's 1e-3 overfits it within the time budget
+BATCH_SIZE = 1
+LR = 2e-3  # a single small scene: a higher rate than DTU's 1e-3 fits it within the time budget
+DECAY_AT, DECAY_GAMMA = 0.8, 0.2  # the rate drops to 0.2x after 80 % of the steps (the last ones settle)
+
+
+def decay_epoch(steps: int) -> int:
+    """The epoch (of SCENE_VIEWS // BATCH_SIZE steps) after which the rate drops: DECAY_AT of ``steps``."""
+    return max(1, round(DECAY_AT * steps / (SCENE_VIEWS // BATCH_SIZE)))
 
 
 def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
     """Train on the scene's generic layout (train mode, DTU-style colour jitter); return the last checkpoint.
 
-    The run is the shipped ``synthetic`` preset with the scene as its data. No validation pass (it would
-    cost as much as the training on this scene): the last step is used.
+    The run is the shipped ``synthetic`` preset with the scene as its data, batch BATCH_SIZE, rate LR cut to
+    DECAY_GAMMA x after DECAY_AT of the steps. No validation pass (it would cost as much as the training on
+    this scene): the last step is used.
     """
     from .training.checkpoints import list_checkpoints
     from .training.config import check_run_config, load_run_config
@@ -68,7 +79,16 @@ def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
     cfg = replace(
         cfg,
         data=replace(cfg.data, train=data, val=None, num_workers=0),
-        train=replace(cfg.train, max_steps=steps, epochs=1000, milestones=(1000,), lr=LR, seed=seed),
+        train=replace(
+            cfg.train,
+            max_steps=steps,
+            epochs=max(decay_epoch(steps) + 1, 1000),
+            batch_size=BATCH_SIZE,
+            milestones=(decay_epoch(steps),),
+            lr_gamma=DECAY_GAMMA,
+            lr=LR,
+            seed=seed,
+        ),
         log=replace(cfg.log, run_dir=str(run_dir), overwrite=True),
     )
     check_run_config(cfg)
@@ -125,8 +145,8 @@ def score_cloud(name: str, ply: Path | None, gt_dir: Path, seed: int) -> dict:
 
 
 # What the stages after training cost, in training steps of this scene (inference of all views, fusion,
-# scoring): measured on a 2-core CPU machine (inference about 7 steps, fusion and scoring about 1).
-AFTER_TRAINING_IN_STEPS = {"inference": 7.0, "fusion": 0.25, "evaluation": 0.75}
+# scoring): measured on a 2-core CPU machine (inference about 6 steps, fusion and scoring about 0.6).
+AFTER_TRAINING_IN_STEPS = {"inference": 6.0, "fusion": 0.15, "evaluation": 0.45}
 
 
 def _clock(seconds: float) -> str:
@@ -152,7 +172,7 @@ class _Progress:
         return text
 
 
-def run_demo(out: Path, seed: int = 0, steps: int = 200) -> dict:
+def run_demo(out: Path, seed: int = 0, steps: int = 320) -> dict:
     """Run the five steps of the module docstring into ``out``; return the metrics (also ``metrics.json``).
 
     It leaves glibc's malloc policy to the caller; :func:`main` fixes the mmap threshold once for the
@@ -295,7 +315,7 @@ def _main(argv: list[str]) -> None:
         "--steps",
         type=int,
         default=defaults["steps"].default,
-        help="training steps (about 2.8 s each on 2 cores)",
+        help="training steps (about 1 s each on 2 cores)",
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
