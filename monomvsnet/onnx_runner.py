@@ -46,6 +46,38 @@ def read_sidecar(model_path: str | Path) -> dict:
     return meta
 
 
+# How the session holds its memory. Measured on the CPU provider, one thread, at 1152x832 with 5 views
+# (README, "Speed and memory"); both leave the outputs bit for bit as they were and cost no CPU time.
+# - No memory pattern: after the first run ONNX Runtime plans one block for the whole run's tensors and
+#   allocates it beside what its arena already holds, so from the second run on the peak RSS was 4.8 GB
+#   instead of the first run's 2.8 GB.
+# - The arena shrinks at the end of every run (returns the regions no tensor uses to the system): without
+#   it the arena's fragmentation adds up, 3.6 GB at the second run.
+# The arena itself stays: without it every tensor is a malloc, and under the mmap threshold that the entry
+# points set (monomvsnet.utils.malloc) the heap fragments to a higher peak (3.1 GB) and runs ~10 % slower.
+MEMORY_PATTERN = False
+RUN_CONFIG = {"memory.enable_memory_arena_shrinkage": "cpu:0"}
+
+
+def session_options(ort, threads: int = 0):
+    """The ``SessionOptions`` of :class:`OnnxNetwork`: ``threads`` intra-op threads (0 = ONNX Runtime's
+    default), sequential execution, all graph optimisations, the memory settings above."""
+    options = ort.SessionOptions()
+    if threads:
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+    options.enable_mem_pattern = MEMORY_PATTERN
+    return options
+
+
+def run_options(ort):
+    """The ``RunOptions`` of every :class:`OnnxNetwork` run (:data:`RUN_CONFIG`)."""
+    options = ort.RunOptions()
+    for key, value in RUN_CONFIG.items():
+        options.add_run_config_entry(key, value)
+    return options
+
+
 class OnnxNetwork:
     """An ONNX Runtime session of an exported MonoMVSNet, called like the PyTorch network.
 
@@ -60,13 +92,10 @@ class OnnxNetwork:
         self.meta = read_sidecar(path)
         self.config = ModelConfig.from_dict(self.meta["model_config"])
         self.views, self.height, self.width = self.meta["views"], self.meta["height"], self.meta["width"]
-        options = ort.SessionOptions()
-        if threads:
-            options.intra_op_num_threads = threads
-            options.inter_op_num_threads = 1
         self.session = ort.InferenceSession(
-            os.fspath(path), options, providers=providers or ["CPUExecutionProvider"]
+            os.fspath(path), session_options(ort, threads), providers=providers or ["CPUExecutionProvider"]
         )
+        self.run_options = run_options(ort)
         self.output_names = [o.name for o in self.session.get_outputs()]
 
     def to(self, device: torch.device | str) -> OnnxNetwork:
@@ -104,7 +133,9 @@ class OnnxNetwork:
         feeds = [t.detach().float().cpu().numpy() for t in (images, intrinsics, extrinsics, depth_range)]
         runs = [
             self.session.run(
-                None, {n: np.ascontiguousarray(x[b : b + 1]) for n, x in zip(INPUT_NAMES, feeds)}
+                None,
+                {n: np.ascontiguousarray(x[b : b + 1]) for n, x in zip(INPUT_NAMES, feeds)},
+                self.run_options,
             )
             for b in range(images.shape[0])
         ]

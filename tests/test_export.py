@@ -123,6 +123,33 @@ def _error_line(capsys) -> str:
     return err
 
 
+@needs_onnx
+def test_runner_session_memory_settings(tmp_path):
+    """The runner's session holds no memory pattern and shrinks its arena after every run (the peak RSS
+    of repeated runs, README "Speed and memory"); graph optimisations and threads as ONNX Runtime's
+    defaults otherwise. A one-node graph with a sidecar stands in for an export."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    from monomvsnet.export import sidecar
+    from monomvsnet.utils.atomic import atomic_write_json
+
+    x = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1])
+    y = helper.make_tensor_value_info("depth", TensorProto.FLOAT, [1])
+    graph = helper.make_graph([helper.make_node("Identity", ["images"], ["depth"])], "g", [x], [y])
+    path = tmp_path / "m.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), path)
+    atomic_write_json(path.with_suffix(".json"), sidecar(ModelConfig(), 2, 64, 64, ["depth"]))
+    network = OnnxNetwork(path, threads=1)
+    options = network.session.get_session_options()
+    assert not options.enable_mem_pattern
+    assert options.enable_cpu_mem_arena
+    assert options.graph_optimization_level == ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    assert (options.intra_op_num_threads, options.inter_op_num_threads) == (1, 1)
+    assert network.run_options.get_run_config_entry("memory.enable_memory_arena_shrinkage") == "cpu:0"
+
+
 @pytest.mark.parametrize(
     "args,expected",
     [
