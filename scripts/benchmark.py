@@ -175,7 +175,7 @@ def report(result: dict, json_path: Path | None) -> dict:
 
 def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict:
     """``--runtime onnxruntime``: seconds per view and peak RSS of an exported model (module docstring)."""
-    from monomvsnet.onnx_runner import OnnxNetwork
+    from monomvsnet.onnx_runner import RUN_CONFIG, OnnxNetwork
 
     if args.onnx_model is None:
         parser.error("--runtime onnxruntime needs --onnx-model (export one with monomvsnet-export)")
@@ -193,12 +193,14 @@ def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namesp
     start = time.perf_counter()
     network = OnnxNetwork(args.onnx_model, threads=args.threads)
     session_seconds = time.perf_counter() - start
-    times = []
+    times, cpu_times = [], []
     for i in range(args.warmup + args.runs):
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         network(*inputs)
         if i >= args.warmup:
             times.append(time.perf_counter() - t)
+            cpu_times.append(time.process_time() - cpu)
+    options = network.session.get_session_options()
     result = {
         "runtime": "onnxruntime",
         "onnxruntime": __import__("onnxruntime").__version__,
@@ -209,9 +211,17 @@ def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namesp
         "views": args.views,
         "scene": args.scene,
         "session_load_seconds": session_seconds,
+        "session_memory": {
+            "enable_mem_pattern": options.enable_mem_pattern,
+            "enable_cpu_mem_arena": options.enable_cpu_mem_arena,
+            "graph_optimization_level": str(options.graph_optimization_level).rsplit(".", 1)[-1],
+            "run_config": RUN_CONFIG,
+        },
         "seconds_per_view_median": statistics.median(times),
         "seconds_per_view_min": min(times),
         "seconds_per_view_max": max(times),
+        # CPU time of all the process's threads, as in the PyTorch runs
+        "cpu_seconds_per_view_median": statistics.median(cpu_times),
         "runs": len(times),
         "peak_memory_gb": round(peak_memory_gb(device)[0], 3),
         "peak_memory_kind": peak_memory_gb(device)[1],
