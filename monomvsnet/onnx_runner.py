@@ -47,14 +47,15 @@ def read_sidecar(model_path: str | Path) -> dict:
 
 
 # How the session holds its memory. Measured on the CPU provider, one thread, at 1152x832 with 5 views
-# (README, "Speed and memory"); both leave the outputs bit for bit as they were and cost no CPU time.
+# (README, "Speed and memory"); neither changes a bit of the outputs.
 # - No memory pattern: after the first run ONNX Runtime plans one block for the whole run's tensors and
-#   allocates it beside what its arena already holds, so from the second run on the peak RSS was 4.8 GB
-#   instead of the first run's 2.8 GB.
-# - The arena shrinks at the end of every run (returns the regions no tensor uses to the system): without
-#   it the arena's fragmentation adds up, 3.6 GB at the second run.
+#   allocates it beside what its arena already holds, so from the second run on the peak RSS was 4.7 GiB
+#   instead of the first run's 2.8 GiB.
+# - The arena shrinks at the end of every run (returns the regions no tensor uses): without it the arena's
+#   fragmentation adds up, to 3.6 GiB at the second run. Both together: 2.8 GiB at every run, for 25.7 CPU
+#   seconds per run against 25.0 with the defaults (within the spread of the runs).
 # The arena itself stays: without it every tensor is a malloc, and under the mmap threshold that the entry
-# points set (monomvsnet.utils.malloc) the heap fragments to a higher peak (3.1 GB) and runs ~10 % slower.
+# points set (monomvsnet.utils.malloc) the heap fragments to a higher peak (3.1 GiB), 12 % slower.
 MEMORY_PATTERN = False
 RUN_CONFIG = {"memory.enable_memory_arena_shrinkage": "cpu:0"}
 
