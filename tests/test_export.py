@@ -133,7 +133,7 @@ def test_runner_session_memory_settings(tmp_path):
     import onnxruntime as ort
     from onnx import TensorProto, helper
 
-    from monomvsnet.export import sidecar
+    from monomvsnet.export.exporter import sidecar
     from monomvsnet.utils.atomic import atomic_write_json
 
     x = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1])
