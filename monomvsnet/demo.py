@@ -45,11 +45,8 @@ from .utils.malloc import fixed_mmap_threshold
 
 logger = logging.getLogger("monomvsnet.demo")
 
-# The training budget, chosen by measurement on a 2-core CPU machine (each setting from seed 0, one thread,
-# DTU overall against the baseline's): 320x256 with batch 2 and a constant rate needs about 200 steps
-# (9-10 minutes) for 2.9x; 120 steps with a late decay give 2.0x; training at a lower resolution than the
-# scene's (max_w/max_h) about 1.4x. Batch 1 learns more per image than batch 2, and the 256x192 scene costs
-# about 0.6x per step: 260 steps of batch 1 with the rate cut at 80 % gave 2.7-3.x in a quarter of the time.
+# The training budget (scene size, batch, steps, the rate and its cut) is the fastest setting measured that
+# still clearly beats the baseline; the README's Quick start gives the measurements behind it.
 SCENE_SIZE = (256, 192)  # W, H: multiples of 64
 SCENE_VIEWS = 16  # one training sample per view (the generic loader takes every view as a reference)
 GT_SCAN = 1  # the renderer writes the DTU-evaluation files as scan 1
