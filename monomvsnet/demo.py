@@ -79,7 +79,7 @@ def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
         train=replace(
             cfg.train,
             max_steps=steps,
-            epochs=max(decay_epoch(steps) + 1, 1000),
+            epochs=1000,  # max_steps ends the run
             batch_size=BATCH_SIZE,
             milestones=(decay_epoch(steps),),
             lr_gamma=DECAY_GAMMA,
@@ -142,8 +142,8 @@ def score_cloud(name: str, ply: Path | None, gt_dir: Path, seed: int) -> dict:
 
 
 # What the stages after training cost, in training steps of this scene (inference of all views, fusion,
-# scoring): measured on a 2-core CPU machine (inference about 6 steps, fusion and scoring about 0.6).
-AFTER_TRAINING_IN_STEPS = {"inference": 6.0, "fusion": 0.15, "evaluation": 0.45}
+# scoring): measured on a 2-core CPU machine (inference about 8 steps, fusion and scoring under 1).
+AFTER_TRAINING_IN_STEPS = {"inference": 8.0, "fusion": 0.2, "evaluation": 0.65}
 
 
 def _clock(seconds: float) -> str:
