@@ -10,6 +10,7 @@ import torch
 import torch.nn as nn
 
 from ..config.model import SIZE_MULTIPLE, ModelConfig
+from ..models.kernels import has_export_flag
 from ..models.monomvsnet import MonoMVSNet
 from ..models.stage import final_confidence
 from ..utils.atomic import atomic_write_bytes, atomic_write_json
@@ -53,7 +54,7 @@ def check_export_shape(views: int, height: int, width: int) -> None:
 def check_exporter_torch() -> None:
     """Raise UserError (one line) on a torch whose exporter would trace the eager paths: the graph's
     export branches need ``torch.compiler.is_exporting`` (torch 2.7)."""
-    if getattr(getattr(torch, "compiler", None), "is_exporting", None) is None:
+    if not has_export_flag():
         raise UserError(
             "the ONNX export needs torch >= 2.7 (torch.compiler.is_exporting); "
             f"this is torch {torch.__version__}"

@@ -29,11 +29,22 @@ def _cpu_autocast() -> bool:
         return torch.is_autocast_cpu_enabled()
 
 
+def _compiler_check(name: str):
+    """``torch.compiler.<name>``, or None on a torch that lacks it (is_exporting came with torch 2.7,
+    after the package's torch floor)."""
+    return getattr(getattr(torch, "compiler", None), name, None)
+
+
 def _compiler_flag(name: str) -> bool:
-    """``torch.compiler.<name>()``, False on a torch that lacks it (is_exporting came after the
-    package's torch floor; the ONNX export itself needs a torch that has it)."""
-    check = getattr(getattr(torch, "compiler", None), name, None)
+    """``torch.compiler.<name>()``, False on a torch that lacks it."""
+    check = _compiler_check(name)
     return bool(check is not None and check())
+
+
+def has_export_flag() -> bool:
+    """Whether this torch tells the model it is being exported (the ONNX export needs it: without it the
+    export branches of the model are not taken)."""
+    return _compiler_check("is_exporting") is not None
 
 
 def is_exporting() -> bool:
