@@ -2,8 +2,9 @@
 
 oneDNN 3-D convolutions, (1, 3, 3) convolutions folded into 2-D ones over the depth slices, and the
 channels-last FPN: forward, backward and BatchNorm statistics agree with the plain path to float
-rounding, the slow batch-1 conv3d kernel is really avoided, and 20 training steps of the synthetic
-config follow the plain path's loss curve.
+rounding, the slow batch-1 conv3d kernel is really avoided (forward and backward), narrow
+channels-last maps are normalised in the standard layout in training, and 20 training steps of the
+synthetic config follow the plain path's loss curve.
 """
 
 import pytest
@@ -14,7 +15,7 @@ from torch.profiler import ProfilerActivity, profile
 
 from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.models.fpn import FPN4
-from monomvsnet.models.kernels import conv3d
+from monomvsnet.models.kernels import batch_norm, conv3d
 from monomvsnet.models.regularizer import CostRegularizer
 from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training.run import main as train_main
@@ -84,6 +85,75 @@ def test_fast_regulariser_avoids_the_slow_batch1_conv3d_kernel():
         names = _kernel_names(lambda: fast(x))
         assert not {"aten::slow_conv3d_forward", "aten::slow_conv_transpose3d"} & names
         assert _close(fast(x), plain(x))
+
+
+def test_training_backward_of_batch1_conv3d_runs_on_onednn(monkeypatch):
+    """Training, batch 1: every 3x3x3 gradient of the regulariser is computed by a call that PyTorch
+    sends to oneDNN, where the direct call's backend is the slow reference kernel (the reason for
+    the reversed axes); at a size oneDNN serves, a layer's gradients equal the module's to rounding."""
+    from monomvsnet.models import kernels
+
+    backends = []
+
+    def watched(grad, x, w, bias, stride, padding, dilation, transposed, out_pad, groups, need):
+        args = (stride, padding, dilation, transposed, out_pad, groups, None)
+        direct = [a[::-1] if isinstance(a, list) else a for a in args[:3]] + list(args[3:])
+        un = (0, 1, 4, 3, 2)
+        backends.append(
+            (
+                torch._C._select_conv_backend(x, w, None, *args),
+                torch._C._select_conv_backend(x.permute(un), w.permute(un), None, *direct),
+            )
+        )
+        return torch.ops.aten.convolution_backward(
+            grad, x, w, bias, stride, padding, dilation, transposed, out_pad, groups, need
+        )
+
+    monkeypatch.setattr(kernels, "_convolution_backward", watched)
+    torch.manual_seed(0)
+    net = CostRegularizer(4, fast_kernels=True).train()
+    net(torch.randn(1, 4, 4, 192, 256)).square().mean().backward()
+    assert len(backends) == 3  # conv2, conv4, conv6
+    assert all(b == (torch._C._ConvBackend.Mkldnn, torch._C._ConvBackend.Slow3d) for b in backends), backends
+
+    layer = nn.Conv3d(16, 16, 3, padding=1, bias=False)
+    x = torch.randn(1, 16, 4, 96, 128, requires_grad=True)
+    x_plain = x.detach().clone().requires_grad_()
+    g = torch.randn(1, 16, 4, 96, 128)
+    conv3d(layer, x).backward(g)
+    w_grad, layer.weight.grad = layer.weight.grad, None
+    layer(x_plain).backward(g)
+    assert len(backends) == 4 and backends[-1][0] == torch._C._ConvBackend.Mkldnn
+    assert _close(x.grad, x_plain.grad) and _close(w_grad, layer.weight.grad)
+
+
+@pytest.mark.parametrize("channels", [8, 16])
+def test_training_batchnorm_of_narrow_channels_last_maps_matches_module(channels):
+    """kernels.batch_norm in training on a channels-last map: output, input gradient, parameter
+    gradients and running statistics as the module's own call, and the output channels-last; eval mode
+    is the module's own call."""
+    torch.manual_seed(0)
+    bn, ref = nn.BatchNorm3d(channels), nn.BatchNorm3d(channels)
+    with torch.no_grad():
+        bn.weight.uniform_(0.5, 1.5), bn.bias.uniform_(-0.5, 0.5)
+    ref.load_state_dict(bn.state_dict())
+    x = torch.randn(1, channels, 4, 24, 32).contiguous(memory_format=torch.channels_last_3d)
+    x = x.requires_grad_()
+    x_ref = x.detach().clone().requires_grad_()
+    seen = []
+    hook = bn.register_forward_pre_hook(lambda _, args: seen.append(args[0].is_contiguous()))
+    y, y_ref = batch_norm(bn, x), ref(x_ref)
+    hook.remove()
+    assert seen == [channels < 16]  # the module normalised the standard layout under 16 channels
+    assert y.is_contiguous(memory_format=torch.channels_last_3d)
+    g = torch.randn_like(y_ref)
+    y.backward(g), y_ref.backward(g)
+    assert _close(y, y_ref) and _close(x.grad, x_ref.grad)
+    assert _close(bn.weight.grad, ref.weight.grad) and _close(bn.bias.grad, ref.bias.grad)
+    assert _close(bn.running_mean, ref.running_mean) and _close(bn.running_var, ref.running_var)
+    bn.eval(), ref.eval()
+    with torch.no_grad():
+        assert torch.equal(batch_norm(bn, x), bn(x))
 
 
 def test_fast_fpn_matches_plain_in_train_and_eval():

@@ -6,7 +6,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .kernels import is_exporting, use_onednn
+from .kernels import batch_norm, is_exporting, use_onednn
 
 
 class ConvBnReLU(nn.Module):
@@ -18,7 +18,7 @@ class ConvBnReLU(nn.Module):
         self.bn = nn.BatchNorm2d(cout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(self.bn(self.conv(x)), inplace=True)
+        return F.relu(batch_norm(self.bn, self.conv(x)), inplace=True)
 
 
 def _down_block(cin: int, cout: int) -> nn.Sequential:

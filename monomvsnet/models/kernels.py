@@ -11,6 +11,13 @@ apply to float32 CPU tensors in eager mode outside autocast; other devices and d
   slices of a channels-last volume (a view, no copy); the 3x3x3 ones call oneDNN directly.
 - 2-D maps in channels-last memory (the FPN): oneDNN convolves them without first reordering the
   whole input into its blocked layout, about 2x faster on the full-resolution maps.
+- Training. The backward of a batch-1 3x3x3 convolution meets the same heuristic (PyTorch's
+  ``convolution_backward`` picks its backend by the same element count), so it computes both
+  gradients with the spatial axes reversed, (D, H, W) -> (W, H, D): the same convolution, whose count
+  now includes W, which oneDNN serves (5-7x faster). BatchNorm's CPU backward on a channels-last
+  map with fewer than 16 channels (the 8-channel maps at full resolution) is 2-5x slower than on
+  the standard layout, so training normalises those maps in the standard layout (and hands them
+  on channels-last).
 
 The summation order differs from the plain call, by about 1e-6 relative.
 """
@@ -69,6 +76,46 @@ def use_onednn(x: torch.Tensor, weight: torch.Tensor) -> bool:
     )
 
 
+_REVERSED = (0, 1, 4, 3, 2)  # [B, C, D, H, W] -> [B, C, W, H, D]
+_convolution_backward = torch.ops.aten.convolution_backward  # a name of its own, for tests to watch
+
+
+class _OneDNNConv3d(torch.autograd.Function):
+    """oneDNN's 3-D convolution, with a backward that oneDNN serves too (module docstring)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, stride, padding, dilation, groups):
+        ctx.save_for_backward(x, weight)
+        ctx.conv_args = (stride, padding, dilation, groups)
+        return torch.ops.aten.mkldnn_convolution(x, weight, None, padding, stride, dilation, groups)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        stride, padding, dilation, groups = ctx.conv_args
+        need = [ctx.needs_input_grad[0], ctx.needs_input_grad[1], False]
+        r = _REVERSED
+        grad_x, grad_w, _ = _convolution_backward(
+            grad.permute(r), x.permute(r), weight.permute(r), None,
+            stride[::-1], padding[::-1], dilation[::-1], False, [0, 0, 0], groups, need,
+        )  # fmt: skip
+        grad_x = grad_x.permute(r) if grad_x is not None else None
+        grad_w = grad_w.permute(r) if grad_w is not None else None
+        return grad_x, grad_w, None, None, None, None
+
+
+def batch_norm(bn: nn.modules.batchnorm._BatchNorm, x: torch.Tensor, fast: bool = True) -> torch.Tensor:
+    """``bn(x)`` in ``x``'s memory layout. In training, a channels-last map of fewer than 16 channels is
+    normalised in the standard layout (the faster CPU backward, module docstring) and returned
+    channels-last. Same maths; eval mode is the module's own call."""
+    if not (fast and bn.training and x.shape[1] < 16 and x.requires_grad and use_onednn(x, x)):
+        return bn(x)
+    layout = {4: torch.channels_last, 5: torch.channels_last_3d}.get(x.dim())
+    if layout is None or x.is_contiguous() or not x.is_contiguous(memory_format=layout):
+        return bn(x)
+    return bn(x.contiguous()).contiguous(memory_format=layout)
+
+
 def conv3d(conv: nn.Conv3d | nn.ConvTranspose3d, x: torch.Tensor, fast: bool = True) -> torch.Tensor:
     """``conv(x)`` for the bias-free 3-D (transposed) convolutions of :class:`CostRegularizer`.
 
@@ -96,4 +143,7 @@ def conv3d(conv: nn.Conv3d | nn.ConvTranspose3d, x: torch.Tensor, fast: bool = T
     if isinstance(conv, nn.ConvTranspose3d):
         return conv(x)
     pad, stride, dil = list(conv.padding), list(conv.stride), list(conv.dilation)
+    # Batch >= 2: PyTorch's own backward already takes oneDNN (measured slower through the reversal).
+    if x.shape[0] == 1 and torch.is_grad_enabled() and (x.requires_grad or conv.weight.requires_grad):
+        return _OneDNNConv3d.apply(x, conv.weight, stride, pad, dil, conv.groups)
     return torch.ops.aten.mkldnn_convolution(x, conv.weight, None, pad, stride, dil, conv.groups)

@@ -9,7 +9,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .kernels import conv3d
+from .kernels import batch_norm, conv3d
 
 
 class ConvBnReLU3D(nn.Module):
@@ -22,7 +22,7 @@ class ConvBnReLU3D(nn.Module):
         self.fast = fast
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(self.bn(conv3d(self.conv, x, self.fast)), inplace=True)
+        return F.relu(batch_norm(self.bn, conv3d(self.conv, x, self.fast), self.fast), inplace=True)
 
 
 class UpBnReLU3D(nn.Sequential):
@@ -48,7 +48,7 @@ class UpBnReLU3D(nn.Sequential):
         self.fast = fast
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self[2](self[1](conv3d(self[0], x, self.fast)))
+        return self[2](batch_norm(self[1], conv3d(self[0], x, self.fast), self.fast))
 
 
 def _skip(skip: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
