@@ -86,7 +86,8 @@ def train_on_scene(scene: Path, run_dir: Path, steps: int, seed: int) -> Path:
             lr=LR,
             seed=seed,
         ),
-        log=replace(cfg.log, run_dir=str(run_dir), overwrite=True),
+        # A rerun of the demo trains afresh, so the epoch-end checkpoints (about 0.5 s each) would go unused.
+        log=replace(cfg.log, run_dir=str(run_dir), overwrite=True, epoch_checkpoints=False),
     )
     check_run_config(cfg)
     train(cfg)

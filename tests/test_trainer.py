@@ -276,6 +276,14 @@ def test_checkpoints_config_and_best(full_run):
     assert best["step"] == 4 and math.isfinite(best["best"])
 
 
+def test_epoch_checkpoints_off_saves_only_at_the_stop(scene, tmp_path):
+    """log.epoch_checkpoints=false (no validation): the epoch end at step 4 writes no checkpoint, the
+    stop at step 6 does; the default writes both (test_checkpoints_config_and_best)."""
+    argv = overrides(scene, tmp_path, "train.epochs=2", "train.max_steps=6", "log.epoch_checkpoints=false")
+    train_main([*argv, "data.val=null"])
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["step_00000006.pt"]
+
+
 def test_tensorboard_scalars_images_and_warning(full_run):
     """TensorBoard holds the loss/metric scalars of train and val, the six images at the final stage's
     resolution, and the random-backbone warning as text."""

@@ -83,6 +83,7 @@ class LogConfig:
     summary_every: int = 100  # steps between scalar summaries
     image_every: int = 1000  # steps between image summaries (0 = never; validation logs images too)
     checkpoint_every: int = 0  # steps between extra checkpoints (0 = at epoch ends and at the stop only)
+    epoch_checkpoints: bool = True  # a checkpoint at every epoch end (false: only when best.pt improves)
     keep_last: int = 3  # step checkpoints kept (best.pt is kept apart)
     best_metric: str = "abs_depth_error"  # validation key that selects best.pt
     best_mode: str = "min"

@@ -266,7 +266,8 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
                 improved = self._update_best(self.validate())
             stop = self.step >= max_steps
             every = cfg.log.checkpoint_every
-            if epoch_done or stop or (every and self.step % every == 0):
+            at_epoch_end = epoch_done and (cfg.log.epoch_checkpoints or improved)
+            if at_epoch_end or stop or (every and self.step % every == 0):
                 self.save_checkpoint(improved)
             if self._stop_requested():  # SIGINT/SIGTERM on any rank
                 self._interrupt(improved)
