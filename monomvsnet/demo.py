@@ -5,7 +5,7 @@
 1. render the synthetic scene (exact ground truth),
 2. train MonoMVSNet briefly on it, with **random frozen backbones** (Depth Anything V2 and TEED
    weights cannot be downloaded here, so the monocular prior is untrained noise),
-3. infer depth and confidence for every view (``test.py``'s code),
+3. infer depth and confidence for every view with its INFER_VIEWS - 1 sources (``test.py``'s code),
 4. fuse them into a point cloud (``fusion.py``'s dynamic fusion),
 5. score the cloud with the DTU protocol against the scene's ground truth, next to a naive
    baseline: every view's pixels back-projected onto a fronto-parallel plane at that view's median
@@ -49,6 +49,9 @@ logger = logging.getLogger("monomvsnet.demo")
 # still clearly beats the baseline; the README's Quick start gives the measurements behind it.
 SCENE_SIZE = (256, 192)  # W, H: multiples of 64
 SCENE_VIEWS = 16  # one training sample per view (the generic loader takes every view as a reference)
+# Inference: each view with all 10 sources the scene's pair.txt lists (the DTU test protocol takes 5 views;
+# on this scene 11 gave clouds about 1.2x closer to the ground truth than 5, measured with the same weights).
+INFER_VIEWS = 11
 GT_SCAN = 1  # the renderer writes the DTU-evaluation files as scan 1
 BATCH_SIZE = 1
 LR = 2e-3  # a single small scene: a higher rate than DTU's 1e-3 fits it within the time budget
@@ -143,8 +146,9 @@ def score_cloud(name: str, ply: Path | None, gt_dir: Path, seed: int) -> dict:
 
 
 # What the stages after training cost, in training steps of this scene (inference of all views, fusion,
-# scoring): measured on a 2-core CPU machine (inference about 8 steps, fusion and scoring under 1).
-AFTER_TRAINING_IN_STEPS = {"inference": 8.0, "fusion": 0.2, "evaluation": 0.65}
+# scoring): measured on a 2-core CPU machine (inference with 11 views about 16 steps, fusion and scoring
+# under 1).
+AFTER_TRAINING_IN_STEPS = {"inference": 16.0, "fusion": 0.2, "evaluation": 0.65}
 
 
 def _clock(seconds: float) -> str:
@@ -170,7 +174,7 @@ class _Progress:
         return text
 
 
-def run_demo(out: Path, seed: int = 0, steps: int = 320) -> dict:
+def run_demo(out: Path, seed: int = 0, steps: int = 360) -> dict:
     """Run the five steps of the module docstring into ``out``; return the metrics (also ``metrics.json``).
 
     It leaves glibc's malloc policy to the caller; :func:`main` fixes the mmap threshold once for the
@@ -216,7 +220,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 320) -> dict:
     cfg, explicit = load_inference_config(shipped_preset("generic_test"), check=False)
     cfg = replace(
         cfg,
-        dataset=cfg.dataset.replace(root=str(scene), num_views=5),
+        dataset=cfg.dataset.replace(root=str(scene), num_views=INFER_VIEWS),
         weights=replace(cfg.weights, checkpoint=str(checkpoint)),
         output_dir=str(out / "depth"),
         overwrite=True,  # the demo's own folder: a rerun replaces it
@@ -313,7 +317,7 @@ def _main(argv: list[str]) -> None:
         "--steps",
         type=int,
         default=defaults["steps"].default,
-        help="training steps (about 1 s each on 2 cores)",
+        help="training steps (about 0.7 s each on 2 cores)",
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
