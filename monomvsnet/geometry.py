@@ -27,6 +27,8 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
+from .utils.tracing import is_exporting
+
 # Projected depths exactly equal to zero are replaced by this before the perspective division.
 _Z_EPS = 1e-9
 
@@ -127,8 +129,59 @@ def sample_at_pixels(src: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     # align_corners=True puts pixel centres at the integer coordinates (module docstring).
     norm = uv.new_tensor([(Ws - 1) / 2, (Hs - 1) / 2])
     grid = (uv / norm - 1).reshape(B, D * H, W, 2)
+    if is_exporting() and C >= GATHER_MIN_CHANNELS:
+        return gather_bilinear(src, grid).view(B, C, D, H, W)
     out = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     return out.view(B, C, D, H, W)
+
+
+# While exporting, maps of at least this many channels are warped by gather_bilinear: in ONNX Runtime
+# (CPU, one thread) it took 0.5-0.6x the time of GridSample on the cost-volume and CVPE warps of 16, 32 and
+# 64 channels, but 1.1x on the 8-channel full-resolution ones (its per-point weight products dominate).
+GATHER_MIN_CHANNELS = 16
+
+
+def gather_bilinear(src: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """``grid_sample(src, grid, "bilinear", "zeros", align_corners=True)`` from four gathers.
+
+    The exported form of :func:`sample_at_pixels` (ONNX Runtime's CPU GridSample is slow on wide maps):
+    the map gets a zero border, the coordinates are clamped onto it, and the four corners of each
+    point are gathered as rows of the channels-last map (integer floor, no masks: a corner outside the
+    map reads the border) and weighted. The same values as ``grid_sample`` to float rounding.
+
+    Args:
+        src: ``[B, C, Hs, Ws]`` map.
+        grid: ``[B, H, W, 2]`` normalised coordinates ``(x, y)``, -1 and 1 at the corner pixels' centres.
+
+    Returns:
+        ``[B, C, H, W]``.
+    """
+    B, C, Hs, Ws = src.shape
+    _, H, W, _ = grid.shape
+    # grid_sample's unnormalisation for align_corners=True; the clamp keeps every corner on the border,
+    # where a point outside gets the weight 0 or reads zeros (NaN and infinite coordinates read zeros
+    # where grid_sample gives NaN).
+    x = ((grid[..., 0] + 1) * ((Ws - 1) / 2)).reshape(B, H * W)
+    y = ((grid[..., 1] + 1) * ((Hs - 1) / 2)).reshape(B, H * W)
+    x = torch.where(torch.isnan(x), -1.0, x).clamp(-1, Ws)
+    y = torch.where(torch.isnan(y), -1.0, y).clamp(-1, Hs)
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = (x - x0).unsqueeze(2), (y - y0).unsqueeze(2)  # B,HW,1
+    gx, gy = 1 - fx, 1 - fy
+    Wp = Ws + 3  # one zero column on the left, two on the right (x = Ws has its x0 + 1 there)
+    rows = F.pad(src, (1, 2, 1, 2)).flatten(2).transpose(1, 2)  # B,(Hs+3)*Wp,C
+    i00 = ((y0 + 1) * Wp + (x0 + 1)).long()  # B,HW; exact below 2^24 pixels
+    out = []
+    for b in range(B):
+        i, m = i00[b], rows[b]
+        s = m.index_select(0, i) * (gx[b] * gy[b]) + m.index_select(0, i + 1) * (fx[b] * gy[b])
+        s = (
+            s
+            + m.index_select(0, i + Wp) * (gx[b] * fy[b])
+            + m.index_select(0, i + (Wp + 1)) * (fx[b] * fy[b])
+        )
+        out.append(s.transpose(0, 1))  # C,HW
+    return torch.stack(out).view(B, C, H, W)
 
 
 def plane_sweep_warp(src: torch.Tensor, src_P_ref: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:

@@ -9,10 +9,12 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from monomvsnet.geometry import (
     backproject,
     check_shape,
+    gather_bilinear,
     plane_sweep_grid,
     plane_sweep_warp,
     project,
@@ -303,3 +305,26 @@ def test_plane_sweep_warp_no_gradient_to_depth():
     src.requires_grad_(True)
     plane_sweep_warp(src, rel, depth).sum().backward()
     assert src.grad is not None and depth.grad is None and rel.grad is None
+
+
+@pytest.mark.parametrize("dtype, atol", [(torch.float64, 1e-12), (torch.float32, 2e-6)])
+def test_gather_bilinear_equals_grid_sample(dtype, atol):
+    """The exported warp (four gathers) equals grid_sample(bilinear, zeros, align_corners=True) at points
+    inside the map, on its border, on pixel centres, just outside and far outside, for each batch element."""
+    g = torch.Generator().manual_seed(0)
+    B, C, Hs, Ws = 2, 5, 7, 9
+    src = torch.randn(B, C, Hs, Ws, generator=g, dtype=dtype)
+    inside = torch.rand(B, 6, 8, 2, generator=g, dtype=dtype) * 2 - 1
+    border = torch.tensor(
+        [[-1.0, -1.0], [1.0, 1.0], [-1.0, 0.3], [0.2, 1.0], [1.0, -0.7], [0.0, 0.0]], dtype=dtype
+    )
+    centres = torch.tensor([[2 / (Ws - 1) - 1, 4 / (Hs - 1) - 1], [1.0, -1.0]], dtype=dtype)
+    near = torch.tensor(
+        [[-1.1, 0.0], [1.1, 0.5], [0.3, -1.2], [-0.4, 1.15], [1.3, 1.3], [-1.01, -1.01]], dtype=dtype
+    )
+    far = torch.tensor([[-5.0, 0.0], [0.0, 7.0], [40.0, -30.0], [-3.0, -3.0]], dtype=dtype)
+    extra = torch.cat([border, centres, near, far]).expand(B, 1, -1, 2)
+    grid = torch.cat([inside.reshape(B, 1, -1, 2), extra], dim=2)
+    expected = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    torch.testing.assert_close(gather_bilinear(src, grid), expected, rtol=0, atol=atol)
+    assert (gather_bilinear(src, grid)[..., -4:] == 0).all()

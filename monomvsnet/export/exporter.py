@@ -10,11 +10,11 @@ import torch
 import torch.nn as nn
 
 from ..config.model import SIZE_MULTIPLE, ModelConfig
-from ..models.kernels import has_export_flag
 from ..models.monomvsnet import MonoMVSNet
 from ..models.stage import final_confidence
 from ..utils.atomic import atomic_write_bytes, atomic_write_json
 from ..utils.errors import UserError
+from ..utils.tracing import has_export_flag
 
 OPSET = 18
 SIDECAR_FORMAT = "monomvsnet-onnx/1"
@@ -78,7 +78,7 @@ def export_onnx(model: MonoMVSNet, path: str | Path, views: int, height: int, wi
     Uses ``torch.onnx.export(dynamo=True)`` (``torch.export`` + onnxscript), opset :data:`OPSET`.
     The graph is traced under ``torch.no_grad()``, so it is the lean inference path that
     ``test.py`` runs (one FPN image at a time above 256x256 pixels), but with whole-map convolutions
-    instead of row bands and a stacked CVPE input (``models.kernels.is_exporting()``; the same values):
+    instead of row bands and a stacked CVPE input (``utils.tracing.is_exporting()``; the same values):
     partial writes would be scatters over the whole tensor in ONNX.
     ``torch.inverse`` is translated by :mod:`.onnx_ops`; every other operator exports as
     it is. The size is fixed: the Depth Anything branch derives Python integers from it (the

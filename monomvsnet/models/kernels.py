@@ -28,6 +28,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..utils.tracing import compiler_flag, is_exporting
+
 
 def _cpu_autocast() -> bool:
     try:
@@ -36,32 +38,9 @@ def _cpu_autocast() -> bool:
         return torch.is_autocast_cpu_enabled()
 
 
-def _compiler_check(name: str):
-    """``torch.compiler.<name>``, or None on a torch that lacks it (is_exporting came with torch 2.7,
-    after the package's torch floor)."""
-    return getattr(getattr(torch, "compiler", None), name, None)
-
-
-def _compiler_flag(name: str) -> bool:
-    """``torch.compiler.<name>()``, False on a torch that lacks it."""
-    check = _compiler_check(name)
-    return bool(check is not None and check())
-
-
-def has_export_flag() -> bool:
-    """Whether this torch tells the model it is being exported (the ONNX export needs it: without it the
-    export branches of the model are not taken)."""
-    return _compiler_check("is_exporting") is not None
-
-
-def is_exporting() -> bool:
-    """True while torch.export (and so the ONNX export) traces the model."""
-    return _compiler_flag("is_exporting")
-
-
 def _tracing() -> bool:
     """True under torch.onnx, torch.export or torch.compile: they trace the plain, portable ops."""
-    return is_exporting() or _compiler_flag("is_compiling") or torch.onnx.is_in_onnx_export()
+    return is_exporting() or compiler_flag("is_compiling") or torch.onnx.is_in_onnx_export()
 
 
 def use_onednn(x: torch.Tensor, weight: torch.Tensor) -> bool:

@@ -1,0 +1,32 @@
+"""Whether torch is tracing the model for an export: the one lookup of ``torch.compiler``'s flags.
+
+The lowest layer holds it because both the camera maths (:mod:`monomvsnet.geometry`) and the network
+take other, export-friendly forms of the same values while exported.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def _compiler_check(name: str):
+    """``torch.compiler.<name>``, or None on a torch that lacks it (is_exporting came with torch 2.7,
+    after the package's torch floor)."""
+    return getattr(getattr(torch, "compiler", None), name, None)
+
+
+def compiler_flag(name: str) -> bool:
+    """``torch.compiler.<name>()``, False on a torch that lacks it."""
+    check = _compiler_check(name)
+    return bool(check is not None and check())
+
+
+def has_export_flag() -> bool:
+    """Whether this torch tells the model it is being exported (the ONNX export needs it: without it the
+    export branches of the model are not taken)."""
+    return _compiler_check("is_exporting") is not None
+
+
+def is_exporting() -> bool:
+    """True while torch.export (and so the ONNX export) traces the model."""
+    return compiler_flag("is_exporting")
