@@ -88,3 +88,18 @@ def test_banded_lean_decoder_equals_autograd_decoder(monkeypatch):
         for chunk in (0, 1, 2):
             for a, b in zip(fpn.decode(enc, chunk=chunk), plain):
                 assert torch.equal(a, b), chunk
+
+
+def test_exported_fpn_decoder_equals_eager_decoder(monkeypatch):
+    """The export branch of the decoder (the finest lateral 1x1 conv folded into out4, its bias through
+    out4's zero padding) gives the eager features to float rounding, border pixels included."""
+    torch.manual_seed(0)
+    fpn = FPN4().eval()
+    with torch.no_grad():
+        fpn.inner3.bias.normal_()
+        enc = fpn.encode(torch.rand(2, 3, 64, 96))
+        eager = fpn.decode(enc, chunk=1)
+        monkeypatch.setattr("monomvsnet.models.fpn.is_exporting", lambda: True)
+        exported = fpn.decode([e.contiguous() for e in enc], chunk=1)
+    for a, b in zip(eager, exported):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)

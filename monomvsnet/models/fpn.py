@@ -93,6 +93,8 @@ class FPN4(nn.Module):
     def _decode_fine(self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor) -> list[torch.Tensor]:
         t1 = _lateral_add(self.inner2, c1, t2)
         out3 = _conv3x3_rows(self.out3, t1)
+        if is_exporting():
+            return [out3, _lateral_conv3x3(self.inner3, self.out4, c0, t1)]
         t0 = _lateral_add(self.inner3, c0, t1)
         del t1
         return [out3, _conv3x3_rows(self.out4, t0)]
@@ -126,6 +128,25 @@ def _lateral_add(inner: nn.Conv2d, fine: torch.Tensor, coarse: torch.Tensor) -> 
     for r in range(0, fine.shape[-2], rows):
         out[:, :, r : r + rows].add_(inner(fine[:, :, r : r + rows]))
     return out
+
+
+def _lateral_conv3x3(
+    inner: nn.Conv2d, out: nn.Conv2d, fine: torch.Tensor, coarse: torch.Tensor
+) -> torch.Tensor:
+    """``out(inner(fine) + up2(coarse))`` for a 1x1 ``inner`` and a bias-free 3x3 ``out``, as exported.
+
+    An exported graph has no in-place bands, and ONNX Runtime held the lateral map, the upsampled map
+    and their sum at full resolution. Here ``inner`` is folded into ``out`` (one 3x3 convolution of the
+    narrow ``fine`` map, plus the response of ``inner``'s bias under ``out``'s zero padding), so the
+    upsampled map is the only wide full-resolution map, consumed by ``out`` at once: the same values
+    to float rounding (convolutions are linear).
+    """
+    weight = out.weight  # O,M,3,3
+    folded = torch.einsum("omyx,mc->ocyx", weight, inner.weight[:, :, 0, 0])  # O,C,3,3
+    bias = torch.einsum("omyx,m->oyx", weight, inner.bias).unsqueeze(1)  # O,1,3,3: bias through the padding
+    ones = fine.new_ones(1, 1, *fine.shape[-2:])
+    lateral = F.conv2d(fine, folded, padding=1) + F.conv2d(ones, bias, padding=1)
+    return out(_up2(coarse)) + lateral
 
 
 def _conv3x3_rows(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
