@@ -41,10 +41,18 @@ def test_smish_in_place_path_matches_literal_formula():
     """Without autograd, smish's in-place chain gives the literal formula's values (float32 rounding)."""
     from monomvsnet.models.edge import smish
 
-    x = torch.randn(10000) * 20
+    x = torch.randn(10000, generator=torch.Generator().manual_seed(0)) * 20
     literal = x * torch.tanh(torch.log(1 + torch.sigmoid(x)))
     with torch.no_grad():
-        torch.testing.assert_close(smish(x), literal, rtol=2e-7, atol=1e-12)
+        fast = smish(x)
+    worst = int(((fast - literal).abs() / literal.abs().clamp_min(1e-30)).argmax())
+    xw = x[worst : worst + 1]  # the worst element step by step, both ways, for a failure's message
+    steps = [torch.sigmoid(xw), 1 + torch.sigmoid(xw), torch.log(1 + torch.sigmoid(xw))]
+    in_place = [torch.sigmoid(xw), torch.sigmoid(xw).add_(1), torch.sigmoid(xw).add_(1).log_()]
+    detail = (
+        f"x={xw.item()!r}: literal steps {[t.item() for t in steps]}, in place {[t.item() for t in in_place]}"
+    )
+    torch.testing.assert_close(fast, literal, rtol=2e-7, atol=1e-12, msg=lambda m: f"{m}\n{detail}")
     x.requires_grad_(True)
     y = smish(x)
     y.sum().backward()
