@@ -5,7 +5,7 @@
 1. render the synthetic scene (exact ground truth),
 2. train MonoMVSNet briefly on it, with **random frozen backbones** (Depth Anything V2 and TEED
    weights cannot be downloaded here, so the monocular prior is untrained noise),
-3. infer depth and confidence for every view with its INFER_VIEWS - 1 sources (``test.py``'s code),
+3. infer depth and confidence for every view with the 10 sources of the scene's pair list (``test.py``'s code),
 4. fuse them into a point cloud (``fusion.py``'s dynamic fusion),
 5. score the cloud with the DTU protocol against the scene's ground truth, next to a naive
    baseline: every view's pixels back-projected onto a fronto-parallel plane at that view's median
@@ -50,7 +50,7 @@ logger = logging.getLogger("monomvsnet.demo")
 SCENE_SIZE = (256, 192)  # W, H: multiples of 64
 SCENE_VIEWS = 16  # one training sample per view (the generic loader takes every view as a reference)
 # Inference: each view with all 10 sources the scene's pair.txt lists (the DTU test protocol takes 5 views;
-# on this scene 11 gave clouds about 1.2x closer to the ground truth than 5, measured with the same weights).
+# on this scene 11 gave clouds 1.2-1.3x closer to the ground truth than 5, measured with the same weights).
 INFER_VIEWS = 11
 GT_SCAN = 1  # the renderer writes the DTU-evaluation files as scan 1
 BATCH_SIZE = 1
