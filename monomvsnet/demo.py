@@ -5,7 +5,7 @@
 1. render the synthetic scene (exact ground truth),
 2. train MonoMVSNet briefly on it, with **random frozen backbones** (Depth Anything V2 and TEED
    weights cannot be downloaded here, so the monocular prior is untrained noise),
-3. infer depth and confidence for every view with the 10 sources of the scene's pair list (``test.py``'s code),
+3. infer depth and confidence for every view with the 10 sources of its pair list (``test.py``'s code),
 4. fuse them into a point cloud (``fusion.py``'s dynamic fusion),
 5. score the cloud with the DTU protocol against the scene's ground truth, next to a naive
    baseline: every view's pixels back-projected onto a fronto-parallel plane at that view's median
