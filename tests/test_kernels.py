@@ -244,12 +244,13 @@ def test_export_flag_is_false_on_a_torch_without_it(monkeypatch):
     model's export branches report False (eager paths) instead of failing with AttributeError; with it,
     the flag is torch's own."""
     from monomvsnet.models import kernels
+    from monomvsnet.utils import tracing
 
-    assert kernels.is_exporting() is False
+    assert tracing.is_exporting() is False
     monkeypatch.setattr(torch.compiler, "is_exporting", lambda: True)
-    assert kernels.is_exporting() is True and kernels._tracing() is True
+    assert tracing.is_exporting() is True and kernels._tracing() is True
     monkeypatch.delattr(torch.compiler, "is_exporting")
-    assert kernels.is_exporting() is False
+    assert tracing.is_exporting() is False
     fpn = FPN4().eval()
     with torch.no_grad():  # the FPN's export checks (row bands, in-place sums) run on such a torch
         fpn.decode(fpn.encode(torch.rand(1, 3, 64, 64)), chunk=1)

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 
 from ..geometry import plane_sweep_warp, projection_matrix, relative_projection
 from ..sampling import inverse_hypotheses
-from .kernels import is_exporting
+from ..utils.tracing import is_exporting
 
 logger = logging.getLogger(__name__)
 

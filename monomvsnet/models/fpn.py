@@ -6,7 +6,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .kernels import batch_norm, is_exporting, use_onednn
+from ..utils.tracing import is_exporting
+from .kernels import batch_norm, use_onednn
 
 
 class ConvBnReLU(nn.Module):

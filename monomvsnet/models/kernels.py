@@ -43,16 +43,16 @@ def _tracing() -> bool:
     return is_exporting() or compiler_flag("is_compiling") or torch.onnx.is_in_onnx_export()
 
 
+def _eager_cpu_float32(x: torch.Tensor) -> bool:
+    """A float32 CPU tensor in eager mode outside autocast: where the CPU kernel choices of this module
+    apply (tracing, other devices and dtypes keep PyTorch's own calls)."""
+    return x.device.type == "cpu" and x.dtype == torch.float32 and not _cpu_autocast() and not _tracing()
+
+
 def use_onednn(x: torch.Tensor, weight: torch.Tensor) -> bool:
     """oneDNN serves float32 CPU tensors in eager mode; autocast, other devices and tracing (ONNX
     export, torch.compile) keep PyTorch's dispatch."""
-    return (
-        x.device.type == "cpu"
-        and x.dtype == weight.dtype == torch.float32
-        and torch.backends.mkldnn.is_available()
-        and not _cpu_autocast()
-        and not _tracing()
-    )
+    return _eager_cpu_float32(x) and weight.dtype == torch.float32 and torch.backends.mkldnn.is_available()
 
 
 _REVERSED = (0, 1, 4, 3, 2)  # [B, C, D, H, W] -> [B, C, W, H, D]
@@ -87,12 +87,16 @@ def batch_norm(bn: nn.modules.batchnorm._BatchNorm, x: torch.Tensor, fast: bool 
     """``bn(x)`` in ``x``'s memory layout. In training, a channels-last map of fewer than 16 channels is
     normalised in the standard layout (the faster CPU backward, module docstring) and returned
     channels-last. Same maths; eval mode is the module's own call."""
-    if not (fast and bn.training and x.shape[1] < 16 and x.requires_grad and use_onednn(x, x)):
-        return bn(x)
     layout = {4: torch.channels_last, 5: torch.channels_last_3d}.get(x.dim())
-    if layout is None or x.is_contiguous() or not x.is_contiguous(memory_format=layout):
-        return bn(x)
-    return bn(x.contiguous()).contiguous(memory_format=layout)
+    narrow_channels_last = (
+        layout is not None
+        and x.shape[1] < 16
+        and not x.is_contiguous()
+        and x.is_contiguous(memory_format=layout)
+    )
+    if fast and bn.training and x.requires_grad and narrow_channels_last and _eager_cpu_float32(x):
+        return bn(x.contiguous()).contiguous(memory_format=layout)
+    return bn(x)
 
 
 def conv3d(conv: nn.Conv3d | nn.ConvTranspose3d, x: torch.Tensor, fast: bool = True) -> torch.Tensor:

@@ -11,10 +11,10 @@ import torch.nn as nn
 from ..config.model import IMAGENET_MEAN, IMAGENET_STD, SIZE_MULTIPLE, ModelConfig
 from ..geometry import check_shape, projection_matrix, relative_projection, scale_intrinsics
 from ..sampling import initial_hypotheses, refined_hypotheses
+from ..utils.tracing import is_exporting
 from .cvpe import SourceEnhancer
 from .edge import TEED, load_teed_weights, prepare_edge_input
 from .fpn import FPN4, vit_down
-from .kernels import is_exporting
 from .mono import DepthAnythingV2, load_depth_anything_weights, mono_prior
 from .regularizer import CostRegularizer
 from .stage import next_inverse_range, run_stage
