@@ -129,10 +129,53 @@ def sample_at_pixels(src: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     # align_corners=True puts pixel centres at the integer coordinates (module docstring).
     norm = uv.new_tensor([(Ws - 1) / 2, (Hs - 1) / 2])
     grid = (uv / norm - 1).reshape(B, D * H, W, 2)
-    if is_exporting() and C >= GATHER_MIN_CHANNELS:
-        return gather_bilinear(src, grid).view(B, C, D, H, W)
+    if is_exporting():
+        if C >= GATHER_MIN_CHANNELS:
+            return gather_bilinear(src, grid).view(B, C, D, H, W)
+        groups = 1
+    else:
+        groups = cpu_channel_groups(src, grid)
+    if groups > 1:  # channel groups as batch elements: the same numbers, one thread per group
+        src, grid = _channel_groups_as_batch(src, groups), _repeat_per_group(grid, groups)
     out = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     return out.view(B, C, D, H, W)
+
+
+def _channel_groups_as_batch(src: torch.Tensor, groups: int) -> torch.Tensor:
+    """``[B, C, H, W]`` -> ``[B * groups, C / groups, H, W]``, group-major within each batch element; a view
+    of ``src`` (standard layout, or channels-last at batch 1)."""
+    B, C, H, W = src.shape
+    if src.is_contiguous():
+        return src.view(B * groups, C // groups, H, W)
+    return src.permute(0, 2, 3, 1).view(H, W, groups, C // groups).permute(2, 3, 0, 1)
+
+
+def _repeat_per_group(grid: torch.Tensor, groups: int) -> torch.Tensor:
+    """``grid.repeat_interleave(groups, 0)``; a view (no copy) at batch 1."""
+    return grid.unsqueeze(1).expand(-1, groups, -1, -1, -1).flatten(0, 1)
+
+
+def cpu_channel_groups(src: torch.Tensor, grid: torch.Tensor, threads: int | None = None) -> int:
+    """How many channel groups :func:`sample_at_pixels` warps ``src`` in, as separate batch elements.
+
+    PyTorch's CPU ``grid_sample`` (forward and backward) spreads its work over the batch only: at batch 1
+    a warp ran on one thread of two. Channels are sampled independently at the same points, so cutting
+    ``C`` into ``G`` groups of ``C / G`` gives the same output and the same input gradient, bit for bit
+    (each gradient element gets its contributions in the same order), and lets ``G`` threads work. Measured
+    on 2 cores, 2 threads, forward + backward of a channels-last map: the 8-channel stage-4 warp of a
+    256x192 training step 2.2x faster, the 16- to 64-channel ones 1.8x.
+
+    ``G`` is the largest divisor of ``C`` up to ``ceil(threads / B)`` (1 where the batch already fills the
+    threads). Always 1 off the CPU, where the grid needs a gradient (its gradient would be summed over
+    the groups in another order), and where the groups are not a view of ``src``: a layout other than the
+    standard one or channels-last at batch 1.
+    """
+    B, C = src.shape[:2]
+    viewable = src.is_contiguous() or (B == 1 and src.is_contiguous(memory_format=torch.channels_last))
+    if src.device.type != "cpu" or grid.requires_grad or not viewable:
+        return 1
+    want = -(-(torch.get_num_threads() if threads is None else threads) // B)
+    return max(g for g in range(1, min(C, want) + 1) if C % g == 0)
 
 
 # While exporting, maps of at least this many channels are warped by gather_bilinear: in ONNX Runtime

@@ -14,12 +14,14 @@ import torch.nn.functional as F
 from monomvsnet.geometry import (
     backproject,
     check_shape,
+    cpu_channel_groups,
     gather_bilinear,
     plane_sweep_grid,
     plane_sweep_warp,
     project,
     projection_matrix,
     relative_projection,
+    sample_at_pixels,
     scale_intrinsics,
 )
 
@@ -328,3 +330,49 @@ def test_gather_bilinear_equals_grid_sample(dtype, atol):
     expected = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     torch.testing.assert_close(gather_bilinear(src, grid), expected, rtol=0, atol=atol)
     assert (gather_bilinear(src, grid)[..., -4:] == 0).all()
+
+
+@pytest.mark.parametrize(
+    "batch, channels_last, threads, groups",
+    [
+        (1, False, 4, 4),
+        (1, True, 4, 4),
+        (1, False, 3, 2),
+        (2, False, 4, 2),
+        (2, True, 4, 1),
+        (2, False, 2, 1),
+    ],
+)
+def test_warp_in_channel_groups_is_bit_identical(monkeypatch, batch, channels_last, threads, groups):
+    """On the CPU, sample_at_pixels warps the channels in groups (one batch element each, so that
+    grid_sample's batch-parallel kernel uses the threads); the output and the source gradient are those of
+    one plain grid_sample call, bit for bit, for the standard and the channels-last layout. The group
+    count is the largest divisor of C up to ceil(threads / B), 1 where the groups would not be a view."""
+    g = torch.Generator().manual_seed(0)
+    C, Hs, Ws, D, H, W = 8, 11, 13, 3, 9, 10
+    src = torch.randn(batch, C, Hs, Ws, generator=g)
+    if channels_last:
+        src = src.contiguous(memory_format=torch.channels_last)
+    uv = torch.rand(batch, D, H, W, 2, generator=g) * torch.tensor([Ws + 3.0, Hs + 3.0]) - 1.5
+    grad_out = torch.randn(batch, C, D, H, W, generator=g)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: threads)
+    assert cpu_channel_groups(src, uv) == groups
+
+    def run(warp):
+        s = src.clone().requires_grad_(True)
+        out = warp(s)
+        out.backward(grad_out)
+        return out, s.grad
+
+    norm = torch.tensor([(Ws - 1) / 2, (Hs - 1) / 2])
+    grid = (uv / norm - 1).reshape(batch, D * H, W, 2)
+    plain = run(lambda s: F.grid_sample(s, grid, align_corners=True).view(batch, C, D, H, W))
+    ours = run(lambda s: sample_at_pixels(s, uv))
+    assert torch.equal(ours[0], plain[0]) and torch.equal(ours[1], plain[1])
+
+
+def test_no_channel_groups_when_the_grid_needs_a_gradient():
+    """A grid that needs a gradient is sampled in one call (its gradient would be summed over groups)."""
+    src, uv = torch.rand(1, 8, 5, 6), torch.rand(1, 2, 5, 6, 2)
+    assert cpu_channel_groups(src, uv, threads=4) == 4
+    assert cpu_channel_groups(src, uv.requires_grad_(True), threads=4) == 1
