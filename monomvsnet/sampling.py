@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from .utils.ops import argmin_dim1
+
 
 def inverse_hypotheses(inv_far: torch.Tensor, inv_near: torch.Tensor, num: int) -> torch.Tensor:
     """``num`` values uniform in inverse depth from ``inv_far`` to ``inv_near``.
@@ -40,7 +42,7 @@ def replace_nearest(inv_hyp: torch.Tensor, inv_mono: torch.Tensor, valid: torch.
     Returns:
         ``[B, D, H, W]`` new inverse hypotheses.
     """
-    nearest = (inv_hyp - inv_mono.unsqueeze(1)).abs().argmin(dim=1, keepdim=True)  # B,1,H,W
+    nearest = argmin_dim1((inv_hyp - inv_mono.unsqueeze(1)).abs(), keepdim=True)  # B,1,H,W
     index = torch.arange(inv_hyp.shape[1], device=inv_hyp.device).view(1, -1, 1, 1)
     hit = (index == nearest) & valid.unsqueeze(1)
     return torch.where(hit, inv_mono.unsqueeze(1).to(inv_hyp.dtype), inv_hyp)

@@ -19,6 +19,7 @@ from monomvsnet.models.kernels import batch_norm, conv3d
 from monomvsnet.models.regularizer import CostRegularizer
 from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training.run import main as train_main
+from monomvsnet.utils.ops import argmin_dim1
 
 LAYERS = {
     "flat conv": nn.Conv3d(8, 16, (1, 3, 3), padding=(0, 1, 1), bias=False),
@@ -254,3 +255,23 @@ def test_export_flag_is_false_on_a_torch_without_it(monkeypatch):
     fpn = FPN4().eval()
     with torch.no_grad():  # the FPN's export checks (row bands, in-place sums) run on such a torch
         fpn.decode(fpn.encode(torch.rand(1, 3, 64, 64)), chunk=1)
+
+
+@pytest.mark.parametrize("keepdim", [False, True])
+def test_argmin_dim1_equals_argmin_with_ties_and_nan(keepdim):
+    """utils.ops.argmin_dim1 gives x.argmin(dim=1) exactly: random volumes of 4 and 8 hypotheses, exact ties
+    (the first minimum wins), +-inf, and NaN (the first NaN wins over any number, also after a smaller
+    value)."""
+    g = torch.Generator().manual_seed(0)
+    for D in (2, 4, 8):
+        x = torch.randn(2, D, 5, 7, generator=g)
+        x[0, 1:, 0, 0] = x[0, 0, 0, 0]  # tie across all: index 0
+        x[0, 2 % D, 0, 1] = x[0, 1, 0, 1] = -5.0  # tie between 1 and 2 % D
+        x[1, :, 1, 1] = float("inf")
+        x[1, -1, 1, 2] = float("-inf")
+        x[1, D - 1, 2, 2] = float("nan")  # a NaN after the minimum still wins
+        x[1, 0, 3, 3] = -9.0
+        x[1, 1, 3, 3] = float("nan")
+        x[1, D - 1, 3, 3] = float("nan")  # the first NaN
+        x[0, :, 4, 4] = float("nan")
+        assert torch.equal(argmin_dim1(x, keepdim=keepdim), x.argmin(dim=1, keepdim=keepdim)), D

@@ -189,6 +189,24 @@ def test_lr_schedule_warmup_and_milestones(tmp_path):
     assert [r["lr"] for r in history] == pytest.approx([0.3 * g(i) for i in range(4)])
 
 
+def test_adam_is_multi_tensor_with_the_per_parameter_steps(tmp_path):
+    """The trainer's Adam is PyTorch's multi-tensor (foreach) form, also on the CPU where it is not
+    PyTorch's default, and takes the steps of the per-parameter form bit for bit (weight decay on)."""
+    runs = []
+    for foreach in (True, False):
+        cfg = toy_cfg(
+            tmp_path / str(foreach), "train.batch_size=2", "train.epochs=3", "train.weight_decay=0.01"
+        )
+        torch.manual_seed(0)
+        trainer = Trainer(cfg, Toy(), toy_loss, TOY_DATA, model_inputs=("x",))
+        assert all(g["foreach"] for g in trainer.optimizer.param_groups)
+        for group in trainer.optimizer.param_groups:
+            group["foreach"] = foreach
+        runs.append((trainer.fit(), [p.detach().clone() for p in trainer.model.parameters()]))
+    assert len(runs[0][0]) == 12 and runs[0][0] == runs[1][0]
+    assert all(torch.equal(a, b) for a, b in zip(runs[0][1], runs[1][1]))
+
+
 # ---------------------------------------------------------------------------- MonoMVSNet on the scene
 def test_optimizer_holds_exactly_the_trainable_parameters(scene, tmp_path):
     """With the released configuration the optimiser holds the 2,833,944 trainable parameters and no
@@ -253,6 +271,7 @@ def test_resume_is_exact(full_run, tmp_path):
     resumed = train_main(["--resume", str(run_dir), "train.max_steps=6"])
     assert [r["step"] for r in resumed.history] == [4, 5, 6]
     assert resumed.history == full_history[3:]
+    assert all(g["foreach"] for g in resumed.optimizer.param_groups)  # not the checkpoint's setting
     assert first.history == full_history[:3]
     ours = load_torch_file(list_checkpoints(run_dir)[-1])
     full = load_torch_file(list_checkpoints(full_dir)[-1])

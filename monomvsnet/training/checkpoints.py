@@ -109,6 +109,8 @@ class CheckpointMixin:
         """Continue from :meth:`state_dict` (RNG states last, so nothing after this draws before training)."""
         check_and_load_state_dict(self.model, state["model"], source)
         self.optimizer.load_state_dict(state["optimizer"])
+        for group in self.optimizer.param_groups:  # a checkpoint's group settings replace ours; keep this one
+            group["foreach"] = True
         self.scheduler.load_state_dict(state["scheduler"])
         if state["scaler"]:
             self.scaler.load_state_dict(state["scaler"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from ..config.model import LossConfig
+from ..utils.ops import argmin_dim1
 
 _CE_EPS = 1e-6  # inside the log and in the per-image pixel count, as in the reference
 
@@ -21,7 +22,7 @@ def nearest_hypothesis_index(
         diff = (1.0 / hypotheses - 1.0 / gt.clamp_min(1e-12)).abs()
     else:
         diff = (hypotheses - gt).abs()
-    return diff.argmin(dim=1)
+    return argmin_dim1(diff)
 
 
 def cross_entropy_loss(

@@ -1,0 +1,31 @@
+"""Small tensor operations with a faster CPU form than the stock one, same results."""
+
+from __future__ import annotations
+
+import torch
+
+from .tracing import is_exporting
+
+
+def argmin_dim1(x: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
+    """``x.argmin(dim=1, keepdim=keepdim)``, the same indices, including ties and NaN.
+
+    PyTorch's CPU argmin over dim 1 of a ``[B, D, H, W]`` volume (D = 4 or 8 hypotheses, a strided
+    reduction) took 1.2-2.4 ms at 256x192 on 2 cores, 2 threads, and was slower on 2 threads than on 1.
+    This form runs D - 1 elementwise passes over ``[B, H, W]`` maps instead. As ``argmin``: the first
+    minimum wins a tie, and the first NaN wins over any number. While exporting (and off the CPU) it is
+    ``argmin`` itself.
+    """
+    if x.device.type != "cpu" or is_exporting() or x.dim() < 2 or x.shape[1] < 2:
+        return x.argmin(dim=1, keepdim=keepdim)
+    best = x[:, 0]
+    index = torch.zeros(best.shape, dtype=torch.long)
+    best_nan = torch.isnan(best)
+    for d in range(1, x.shape[1]):
+        cand = x[:, d]
+        cand_nan = torch.isnan(cand)
+        take = ((cand < best) | cand_nan) & ~best_nan
+        best = torch.where(take, cand, best)
+        index.masked_fill_(take, d)
+        best_nan = best_nan | cand_nan
+    return index.unsqueeze(1) if keepdim else index
