@@ -146,9 +146,9 @@ def score_cloud(name: str, ply: Path | None, gt_dir: Path, seed: int) -> dict:
 
 
 # What the stages after training cost, in training steps of this scene (inference of all views, fusion,
-# scoring): measured on a 2-core CPU machine (inference with 11 views about 16 steps, fusion and scoring
+# scoring): measured on a 2-core CPU machine (inference with 11 views 16-19 steps, fusion and scoring
 # under 1).
-AFTER_TRAINING_IN_STEPS = {"inference": 16.0, "fusion": 0.2, "evaluation": 0.65}
+AFTER_TRAINING_IN_STEPS = {"inference": 18.0, "fusion": 0.3, "evaluation": 0.9}
 
 
 def _clock(seconds: float) -> str:
@@ -174,7 +174,7 @@ class _Progress:
         return text
 
 
-def run_demo(out: Path, seed: int = 0, steps: int = 360) -> dict:
+def run_demo(out: Path, seed: int = 0, steps: int = 400) -> dict:
     """Run the five steps of the module docstring into ``out``; return the metrics (also ``metrics.json``).
 
     It leaves glibc's malloc policy to the caller; :func:`main` fixes the mmap threshold once for the
@@ -317,7 +317,7 @@ def _main(argv: list[str]) -> None:
         "--steps",
         type=int,
         default=defaults["steps"].default,
-        help="training steps (about 0.7 s each on 2 cores)",
+        help="training steps (about 0.65 s each on 2 cores)",
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
