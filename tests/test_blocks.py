@@ -3,6 +3,7 @@
 import torch
 import torch.nn.functional as F
 
+import monomvsnet.models.fpn as fpn_module
 from monomvsnet.models.fpn import FPN4
 from monomvsnet.models.regularizer import CostRegularizer
 
@@ -111,3 +112,36 @@ def test_exported_fpn_decoder_equals_eager_decoder(monkeypatch):
         exported = fpn.decode([e.contiguous() for e in enc], chunk=1)
     for a, b in zip(eager, exported):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
+
+
+def test_training_fpn_recomputes_its_finest_levels_with_the_same_gradients(monkeypatch):
+    """With autograd and from RECOMPUTE_MIN_PIXELS pixels per call, the FPN decoder's two finest levels are
+    recomputed in the backward (torch.utils.checkpoint): its forward stores under a third of the bytes of
+    the stored computation (below the threshold: the stored computation), and the features, the gradients
+    of the encoder maps and of every parameter are the same bit for bit."""
+    torch.manual_seed(0)
+    fpn = FPN4().train()
+    enc = [e.detach().requires_grad_(True) for e in fpn.encode(torch.rand(2, 3, 64, 96))]
+
+    def run():
+        saved = []
+
+        def pack(t):
+            saved.append(t.numel() * t.element_size())
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            feats = fpn.decode(enc)
+        loss = sum((f * f).sum() for f in feats)
+        grads = torch.autograd.grad(loss, [*enc, *fpn.parameters()], allow_unused=True)
+        return sum(saved), feats, grads
+
+    assert 2 * 64 * 96 < fpn_module.RECOMPUTE_MIN_PIXELS
+    small = run()  # below the threshold: stored
+    monkeypatch.setattr(fpn_module, "RECOMPUTE_MIN_PIXELS", 2 * 64 * 96)
+    recomputed = run()
+    monkeypatch.setattr(FPN4, "_decode_fine", FPN4._decode_fine_levels)
+    stored = run()
+    assert recomputed[0] < stored[0] / 3 and small[0] == stored[0]
+    assert all(torch.equal(a, b) for a, b in zip(recomputed[1], stored[1]))
+    assert all((a is None and b is None) or torch.equal(a, b) for a, b in zip(recomputed[2], stored[2]))

@@ -268,7 +268,8 @@ def test_every_caller_builds_the_network_with_the_one_builder():
     assert not hasattr(MonoMVSNet, "from_checkpoint")
     for path in (PACKAGE / "models").glob("*.py"):
         if path.name != "checkpoint.py":  # the builder itself, on top of the network
-            assert ".checkpoint" not in path.read_text() and "from monomvsnet" not in path.read_text(), path
+            text = path.read_text().replace("torch.utils.checkpoint", "")  # activation recomputation
+            assert ".checkpoint" not in text and "from monomvsnet" not in text, path
     benchmark = (REPO / "scripts" / "benchmark.py").read_text()
     assert "from monomvsnet.models.checkpoint import build_model" in benchmark
     sources = [p for p in PACKAGE.rglob("*.py") if "pre-fix CVPE camera matrix" in p.read_text()]

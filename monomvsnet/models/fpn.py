@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from ..utils.tracing import is_exporting
 from .kernels import batch_norm, use_onednn
@@ -92,6 +93,19 @@ class FPN4(nn.Module):
         return coarse + [f.contiguous() for f in self._decode_fine(c0, c1, t2)]
 
     def _decode_fine(self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor) -> list[torch.Tensor]:
+        """The two finest levels; with autograd and large maps, recomputed in the backward, not stored.
+
+        Their 64-channel maps at 1/2 and full resolution are the largest activations of a training step.
+        This part has no BatchNorm and no randomness, so the recomputation gives the same maps and the
+        same gradients, bit for bit; only the inputs are kept. From RECOMPUTE_MIN_PIXELS full-resolution
+        pixels per call (images x height x width; training calls the FPN once per view).
+        """
+        n, _, h, w = c0.shape
+        if torch.is_grad_enabled() and not is_exporting() and n * h * w >= RECOMPUTE_MIN_PIXELS:
+            return checkpoint(self._decode_fine_levels, c0, c1, t2, use_reentrant=False)
+        return self._decode_fine_levels(c0, c1, t2)
+
+    def _decode_fine_levels(self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor) -> list[torch.Tensor]:
         t1 = _lateral_add(self.inner2, c1, t2)
         out3 = _conv3x3_rows(self.out3, t1)
         if is_exporting():
@@ -100,6 +114,11 @@ class FPN4(nn.Module):
         del t1
         return [out3, _conv3x3_rows(self.out4, t0)]
 
+
+# Training steps measured with the recomputation on and off, alternating in one process (2 cores, 2 threads,
+# 2026-12-15): 640x512, 5 views, batch 1 0.84x the time (peak RSS 4.91 -> 4.40 GB); 320x256, 3 views,
+# batch 2 0.98x; 256x192, 3 views, batch 1 (the demo, 49k pixels per call) 1.07x, hence the threshold.
+RECOMPUTE_MIN_PIXELS = 1 << 17
 
 # Size of a band without autograd: above glibc's largest automatic mmap threshold (32 MiB), so that the
 # band temporaries are mapped and unmapped rather than fragmenting the heap (RSS, not only live memory).
