@@ -163,7 +163,7 @@ def cpu_channel_groups(src: torch.Tensor, grid: torch.Tensor, threads: int | Non
     ``C`` into ``G`` groups of ``C / G`` gives the same output and the same input gradient, bit for bit
     (each gradient element gets its contributions in the same order), and lets ``G`` threads work. Measured
     on 2 cores, 2 threads, forward + backward of a channels-last map: the 8-channel stage-4 warp of a
-    256x192 training step 2.2x faster, the 16- to 64-channel ones 1.8x.
+    256x192 training step 1.8x faster (17.6 -> 9.8 ms), the 16- to 64-channel ones 1.5-1.7x.
 
     ``G`` is the largest divisor of ``C`` up to ``ceil(threads / B)`` (1 where the batch already fills the
     threads). Always 1 off the CPU, where the grid needs a gradient (its gradient would be summed over

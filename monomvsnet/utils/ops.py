@@ -11,8 +11,8 @@ def argmin_dim1(x: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
     """``x.argmin(dim=1, keepdim=keepdim)``, the same indices, including ties and NaN.
 
     PyTorch's CPU argmin over dim 1 of a ``[B, D, H, W]`` volume (D = 4 or 8 hypotheses, a strided
-    reduction) took 1.2-2.4 ms at 256x192 on 2 cores, 2 threads, and was slower on 2 threads than on 1.
-    This form runs D - 1 elementwise passes over ``[B, H, W]`` maps instead. As ``argmin``: the first
+    reduction) took 9.3 ms for ``[1, 4, 192, 256]`` on 2 cores, 2 threads (slower than on 1 thread); this
+    form, D - 1 elementwise passes over ``[B, H, W]`` maps, 1.0 ms. As ``argmin``: the first
     minimum wins a tie, and the first NaN wins over any number. While exporting (and off the CPU) it is
     ``argmin`` itself.
     """
