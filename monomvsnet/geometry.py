@@ -129,12 +129,9 @@ def sample_at_pixels(src: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     # align_corners=True puts pixel centres at the integer coordinates (module docstring).
     norm = uv.new_tensor([(Ws - 1) / 2, (Hs - 1) / 2])
     grid = (uv / norm - 1).reshape(B, D * H, W, 2)
-    if is_exporting():
-        if C >= GATHER_MIN_CHANNELS:
-            return gather_bilinear(src, grid).view(B, C, D, H, W)
-        groups = 1
-    else:
-        groups = cpu_channel_groups(src, grid)
+    if is_exporting() and C >= GATHER_MIN_CHANNELS:
+        return gather_bilinear(src, grid).view(B, C, D, H, W)
+    groups = cpu_channel_groups(src, grid)
     if groups > 1:  # channel groups as batch elements: the same numbers, one thread per group
         src, grid = _channel_groups_as_batch(src, groups), _repeat_per_group(grid, groups)
     out = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
@@ -166,13 +163,13 @@ def cpu_channel_groups(src: torch.Tensor, grid: torch.Tensor, threads: int | Non
     256x192 training step 1.8x faster (17.6 -> 9.8 ms), the 16- to 64-channel ones 1.5-1.7x.
 
     ``G`` is the largest divisor of ``C`` up to ``ceil(threads / B)`` (1 where the batch already fills the
-    threads). Always 1 off the CPU, where the grid needs a gradient (its gradient would be summed over
-    the groups in another order), and where the groups are not a view of ``src``: a layout other than the
-    standard one or channels-last at batch 1.
+    threads). Always 1 while exporting (one GridSample node), off the CPU, where the grid needs a gradient
+    (its gradient would be summed over the groups in another order), and where the groups are not a view
+    of ``src``: a layout other than the standard one or channels-last at batch 1.
     """
     B, C = src.shape[:2]
     viewable = src.is_contiguous() or (B == 1 and src.is_contiguous(memory_format=torch.channels_last))
-    if src.device.type != "cpu" or grid.requires_grad or not viewable:
+    if src.device.type != "cpu" or grid.requires_grad or not viewable or is_exporting():
         return 1
     want = -(-(torch.get_num_threads() if threads is None else threads) // B)
     return max(g for g in range(1, min(C, want) + 1) if C % g == 0)

@@ -205,6 +205,13 @@ def test_adam_is_multi_tensor_with_the_per_parameter_steps(tmp_path):
         runs.append((trainer.fit(), [p.detach().clone() for p in trainer.model.parameters()]))
     assert len(runs[0][0]) == 12 and runs[0][0] == runs[1][0]
     assert all(torch.equal(a, b) for a, b in zip(runs[0][1], runs[1][1]))
+    # A checkpoint whose optimiser groups say otherwise (older ones say None) does not turn it off.
+    state = trainer.state_dict()
+    for group in state["optimizer"]["param_groups"]:
+        group["foreach"] = None
+    resumed = Trainer(toy_cfg(tmp_path / "resumed"), Toy(), toy_loss, TOY_DATA, model_inputs=("x",))
+    resumed.load_state_dict(state)
+    assert all(g["foreach"] is True for g in resumed.optimizer.param_groups)
 
 
 # ---------------------------------------------------------------------------- MonoMVSNet on the scene
@@ -271,7 +278,7 @@ def test_resume_is_exact(full_run, tmp_path):
     resumed = train_main(["--resume", str(run_dir), "train.max_steps=6"])
     assert [r["step"] for r in resumed.history] == [4, 5, 6]
     assert resumed.history == full_history[3:]
-    assert all(g["foreach"] for g in resumed.optimizer.param_groups)  # not the checkpoint's setting
+    assert all(g["foreach"] for g in resumed.optimizer.param_groups)
     assert first.history == full_history[:3]
     ours = load_torch_file(list_checkpoints(run_dir)[-1])
     full = load_torch_file(list_checkpoints(full_dir)[-1])

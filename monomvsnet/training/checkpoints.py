@@ -110,7 +110,7 @@ class CheckpointMixin:
         check_and_load_state_dict(self.model, state["model"], source)
         self.optimizer.load_state_dict(state["optimizer"])
         for group in self.optimizer.param_groups:  # a checkpoint's group settings replace ours; keep this one
-            group["foreach"] = True
+            group["foreach"] = self.optimizer.defaults["foreach"]
         self.scheduler.load_state_dict(state["scheduler"])
         if state["scaler"]:
             self.scaler.load_state_dict(state["scaler"])

@@ -19,13 +19,10 @@ def argmin_dim1(x: torch.Tensor, keepdim: bool = False) -> torch.Tensor:
     if x.device.type != "cpu" or is_exporting() or x.dim() < 2 or x.shape[1] < 2:
         return x.argmin(dim=1, keepdim=keepdim)
     best = x[:, 0]
-    index = torch.zeros(best.shape, dtype=torch.long)
-    best_nan = torch.isnan(best)
+    index = torch.zeros_like(best, dtype=torch.long)
     for d in range(1, x.shape[1]):
         cand = x[:, d]
-        cand_nan = torch.isnan(cand)
-        take = ((cand < best) | cand_nan) & ~best_nan
+        take = ((cand < best) | torch.isnan(cand)) & ~torch.isnan(best)  # a NaN best is never replaced
         best = torch.where(take, cand, best)
         index.masked_fill_(take, d)
-        best_nan = best_nan | cand_nan
     return index.unsqueeze(1) if keepdim else index
