@@ -10,8 +10,10 @@ Random weights (the cost is independent of the weights). Inputs: by default a vi
 built-in synthetic scene rendered at the requested size (``--scene synthetic``, a few seconds);
 ``--scene random`` uses random images with DTU-like cameras instead. Peak memory is the CUDA
 allocator peak on GPU and the process's peak RSS on CPU (which includes the model itself, as a
-user's process would). Like test.py, the script fixes glibc's mmap threshold (monomvsnet.utils.malloc);
-``--fusion`` then switches to fusion.py's policy (keep freed memory) for the fusion measurement.
+user's process would). Like test.py, the script fixes glibc's mmap threshold and puts PyTorch's large
+tensors on transparent huge pages (monomvsnet.utils.malloc; ``--no-huge-pages`` leaves them on 4 KiB
+pages, the JSON's ``huge_pages`` says which); ``--fusion`` then switches to fusion.py's policy (keep
+freed memory) for the fusion measurement.
 With ``--dtype bf16|fp16`` a float32 run on the same inputs follows the timed ones and the JSON
 reports the largest probability difference per stage and the final depth difference. With random
 weights the probabilities are near uniform, so the WTA depth flips on tiny differences and only the
@@ -51,7 +53,12 @@ sys.path.insert(0, str(REPO))
 from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
 from monomvsnet.config.sections import WeightsSection  # noqa: E402
 from monomvsnet.models.checkpoint import build_model  # noqa: E402
-from monomvsnet.utils.malloc import fixed_mmap_threshold, keep_freed_memory, peak_memory_gb  # noqa: E402
+from monomvsnet.utils.malloc import (  # noqa: E402
+    fixed_mmap_threshold,
+    huge_pages,
+    keep_freed_memory,
+    peak_memory_gb,
+)
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -182,6 +189,7 @@ def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namesp
     if args.device != "cpu" or args.dtype != "fp32" or args.breakdown or args.train_step or args.fusion:
         parser.error("--runtime onnxruntime: CPU float32 forward only (no --breakdown/--train-step/--fusion)")
     fixed_mmap_threshold()  # as for the PyTorch runs
+    on_huge_pages = not args.no_huge_pages and huge_pages()
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device("cpu")
@@ -211,6 +219,7 @@ def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namesp
         "views": args.views,
         "scene": args.scene,
         "session_load_seconds": session_seconds,
+        "huge_pages": on_huge_pages,  # PyTorch's input tensors only: ONNX Runtime has its own allocator
         "session_memory": {
             "enable_mem_pattern": options.enable_mem_pattern,
             "enable_cpu_mem_arena": options.enable_cpu_mem_arena,
@@ -247,6 +256,11 @@ def main(argv=None) -> dict:
     p.add_argument(
         "--plain-kernels", action="store_true", help="ModelConfig.fast_kernels=false (PyTorch's own dispatch)"
     )
+    p.add_argument(
+        "--no-huge-pages",
+        action="store_true",
+        help="leave PyTorch's tensors on 4 KiB pages (test.py puts them on transparent huge pages)",
+    )
     p.add_argument("--checkpoint", help="trained weights (ours or the authors'); default: random weights")
     p.add_argument("--scene", choices=("synthetic", "random"), default="synthetic", help="input images")
     p.add_argument("--fusion", action="store_true", help="also time dynamic fusion per reference view")
@@ -261,6 +275,7 @@ def main(argv=None) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     fixed_mmap_threshold()  # as test.py does
+    on_huge_pages = not args.no_huge_pages and huge_pages()  # as test.py does, before the model is built
     device = torch.device(args.device)
     cfg = ModelConfig(
         ndepths=tuple(int(d) for d in args.ndepths.split(",")),
@@ -333,6 +348,7 @@ def main(argv=None) -> dict:
         # CPU time of all the process's threads: on a shared machine less disturbed than the wall time
         "cpu_seconds_per_view_median": statistics.median(cpu_times),
         "fast_kernels": not args.plain_kernels,
+        "huge_pages": on_huge_pages,
         "runs": len(times),
         "peak_memory_gb": round(peak, 3),
         "peak_memory_kind": peak_kind,

@@ -14,6 +14,8 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture()
 def bench_script(monkeypatch):
     monkeypatch.syspath_prepend(str(REPO / "scripts"))
+    # benchmark.main asks for huge pages through the environment: keep that out of later tests' processes
+    monkeypatch.delenv("THP_MEM_ALLOC_ENABLE", raising=False)
     import benchmark
 
     return benchmark
@@ -41,6 +43,7 @@ def test_benchmark_reports_time_memory_breakdown_and_fusion(bench_script, tmp_pa
         result["breakdown_seconds_last_run"]
     )
     assert result["fusion_seconds_per_view"] > 0
+    assert isinstance(result["huge_pages"], bool)  # whether PyTorch's tensors were on huge pages
     # Machine-independent ratios: against the Depth Anything V2 forward of the same run, and memory
     # against the network's parameter bytes plus the input bytes.
     mono = result["depth_anything_seconds_median"]

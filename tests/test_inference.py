@@ -23,6 +23,7 @@ from monomvsnet.config.io import ConfigError, load_config
 from monomvsnet.data.cams import read_cam_file
 from monomvsnet.data.io import read_image, read_pfm
 from monomvsnet.data.pairs import read_pair_file
+from monomvsnet.inference import cli as inference_cli
 from monomvsnet.inference.cli import cli_main
 from monomvsnet.inference.config import (
     InferenceConfig,
@@ -367,7 +368,10 @@ def test_cli_reports_a_mismatching_checkpoint_with_the_config_hint(scene, tmp_pa
 
 def test_malloc_policy_is_the_entry_points(base_run, tmp_path, monkeypatch):
     """run_inference leaves glibc's malloc settings alone (base_run checks it on a whole run); the CLI
-    entry (test.py, monomvsnet-test) fixes the mmap threshold, even before it reads its arguments."""
+    entry (test.py, monomvsnet-test) fixes the mmap threshold and asks for huge pages, even before it
+    reads its arguments (so before any model is built)."""
     calls = record_mallopt(monkeypatch)
+    monkeypatch.setattr(inference_cli, "huge_pages", lambda: calls.append("huge_pages") or True)
     assert cli_main(["--config", str(tmp_path / "missing.yaml")]) == 2
-    assert calls == [(-3, 16 << 20)]  # M_MMAP_THRESHOLD, monomvsnet.utils.malloc.fixed_mmap_threshold()
+    # M_MMAP_THRESHOLD (monomvsnet.utils.malloc.fixed_mmap_threshold), then monomvsnet.utils.malloc.huge_pages
+    assert calls == [(-3, 16 << 20), "huge_pages"]

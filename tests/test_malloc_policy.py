@@ -1,12 +1,22 @@
 """The entry points that run inference and fusion in one process (the demo, monomvsnet-reconstruct) set
 one malloc policy for it, inference's fixed mmap threshold, before reading their arguments; the library
-functions they call leave it alone (tests/test_inference.py, tests/test_fusion.py)."""
+functions they call leave it alone (tests/test_inference.py, tests/test_fusion.py). Inference's entry
+points also put PyTorch's large tensors on transparent huge pages (huge_pages, tested here in fresh
+processes: PyTorch reads its switch once)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from conftest import record_mallopt
 
 from monomvsnet import demo
 from monomvsnet.sfm import reconstruct
+from monomvsnet.utils import malloc
+
+REPO = Path(__file__).resolve().parents[1]
 
 FIXED_MMAP_THRESHOLD = [(-3, 16 << 20)]  # M_MMAP_THRESHOLD, monomvsnet.utils.malloc.fixed_mmap_threshold()
 
@@ -22,3 +32,67 @@ def test_reconstruct_main_fixes_the_mmap_threshold(monkeypatch, tmp_path):
     calls = record_mallopt(monkeypatch)
     assert reconstruct.main([str(tmp_path / "no_photos"), str(tmp_path / "out")]) == 2
     assert calls == FIXED_MMAP_THRESHOLD
+
+
+# --- transparent huge pages (monomvsnet.utils.malloc.huge_pages) ---------------------------------------
+
+PROBE = r"""
+import sys
+import torch
+if sys.argv[1] == "late":
+    torch.empty(1 << 21)  # 8 MiB: PyTorch reads THP_MEM_ALLOC_ENABLE at its first allocation of 2 MiB+
+from monomvsnet.utils.malloc import _huge_page_eligible, huge_pages
+said = huge_pages()
+big = torch.empty(16 << 20)  # 64 MiB, allocated after the call
+small = torch.empty(16)  # in malloc's heap: never asked for huge pages
+print(said, _huge_page_eligible(big.data_ptr()), _huge_page_eligible(small.data_ptr()))
+"""
+
+
+def _thp_mode() -> str:
+    try:
+        text = malloc.THP_MODE_FILE.read_text()
+    except OSError:
+        return "none"
+    return text.split("[", 1)[1].split("]", 1)[0] if "[" in text else "none"
+
+
+def _probe(when: str, **env: str) -> tuple[bool, bool, bool]:
+    environ = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"} | env
+    proc = subprocess.run(
+        [sys.executable, "-c", PROBE, when],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=environ,
+        cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return tuple(word == "True" for word in proc.stdout.split())
+
+
+needs_madvise = pytest.mark.skipif(
+    _thp_mode() != "madvise", reason="the kernel's transparent huge pages are not in madvise mode"
+)
+
+
+@needs_madvise
+def test_huge_pages_puts_later_large_tensors_on_huge_pages():
+    """Called before PyTorch's first large allocation (where test.py and benchmark.py call it), it makes
+    the kernel mark later large tensors' mappings eligible for huge pages (and not the heap of small
+    ones), and says so."""
+    assert _probe("early") == (True, True, False)
+
+
+@needs_madvise
+def test_huge_pages_says_when_it_comes_too_late_or_is_turned_off():
+    """After a large allocation PyTorch has read its switch, so nothing changes, and huge_pages says so
+    rather than claiming success; a user's THP_MEM_ALLOC_ENABLE=0 wins over it."""
+    assert _probe("late") == (False, False, False)
+    assert _probe("early", THP_MEM_ALLOC_ENABLE="0") == (False, False, False)
+
+
+def test_huge_page_eligibility_of_an_unmapped_address_is_false():
+    """An address in no mapping of the process (page 0) is not eligible: the reader does not carry an
+    answer over from another mapping."""
+    assert malloc._huge_page_eligible(0) is False

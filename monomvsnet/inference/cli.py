@@ -7,7 +7,7 @@ import logging
 import os
 
 from ..utils.errors import run_cli
-from ..utils.malloc import fixed_mmap_threshold
+from ..utils.malloc import fixed_mmap_threshold, huge_pages
 from .config import load_inference_config
 from .runner import run_inference
 
@@ -35,7 +35,9 @@ def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-test") -> in
     """:func:`main` under the CLI error contract (:func:`monomvsnet.utils.errors.run_cli`): the exit status.
 
     Fixes glibc's mmap threshold for the whole process first
-    (:func:`monomvsnet.utils.malloc.fixed_mmap_threshold`).
+    (:func:`monomvsnet.utils.malloc.fixed_mmap_threshold`) and, before the model is built, puts PyTorch's
+    large tensors on transparent huge pages (:func:`monomvsnet.utils.malloc.huge_pages`).
     """
     fixed_mmap_threshold()
+    huge_pages()
     return run_cli(main, argv, prog=prog)

@@ -145,7 +145,8 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
 
     It leaves glibc's malloc policy to the caller: a process that infers many views may want to call
     :func:`monomvsnet.utils.malloc.fixed_mmap_threshold` once at start-up (``test.py`` does), for a peak
-    memory that does not creep from view to view.
+    memory that does not creep from view to view, and :func:`monomvsnet.utils.malloc.huge_pages` before
+    the model is built, for fewer page faults.
 
     Returns:
         the timing summary that is also written to ``timing.json``.

@@ -45,7 +45,9 @@ class MonoMVSNet(nn.Module):
     policy, which is process-wide: under glibc's default (a moving mmap threshold) the heap fragments
     and the peak RSS of repeated 1152x832 forwards creeps (1.72 to 1.98 GB over four views). A process
     that runs many forwards should call ``monomvsnet.utils.malloc.fixed_mmap_threshold()`` once at start-up,
-    as ``test.py`` and ``scripts/benchmark.py`` do.
+    as ``test.py`` and ``scripts/benchmark.py`` do, and on CPU ``monomvsnet.utils.malloc.huge_pages()``
+    before the model is built (large tensors on transparent huge pages: fewer page faults, a faster
+    forward with the same outputs).
 
     Training: in train mode the FPN runs once per view and the CVPE camera encoder once per source
     view and direction, so that BatchNorm sees the authors' per-view batches

@@ -8,7 +8,8 @@ of inference creeps up from view to view (figures in the README, "Speed and memo
 
 The settings hold for the whole process, so the library never calls these functions itself: the entry
 points do (test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks), one policy per
-process. Both functions are no-ops without glibc (other platforms, musl).
+process. The two malloc policies are no-ops without glibc (other platforms, musl). :func:`huge_pages`
+puts inference's large tensors on transparent huge pages (PyTorch's own switch, Linux only).
 
 :func:`peak_memory_gb` is the one peak-memory measure that inference's timing.json and the benchmarks
 report.
@@ -17,7 +18,9 @@ report.
 from __future__ import annotations
 
 import ctypes
+import os
 import resource
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -51,6 +54,58 @@ def keep_freed_memory() -> bool:
     (for the rest of the process) keeps them. Returns whether glibc accepted it.
     """
     return _mallopt(_M_MMAP_THRESHOLD, 1 << 30) and _mallopt(_M_TRIM_THRESHOLD, 1 << 30)
+
+
+# The kernel's transparent-huge-page mode: "[always]", "[madvise]" or "[never]" marked among the three.
+THP_MODE_FILE = Path("/sys/kernel/mm/transparent_hugepage/enabled")
+HUGE_PAGE_BYTES = 2 << 20
+
+
+def huge_pages() -> bool:
+    """Inference: PyTorch's CPU tensors of 2 MiB and more on transparent huge pages; returns whether they are.
+
+    Above the mmap threshold every large temporary of a forward is fresh memory, and the kernel faults
+    it in one 4 KiB page at a time: at 1152x832 that was a large share of the forward outside Depth
+    Anything (figures in the README, "Speed and memory"). Where the kernel gives huge pages only on
+    request (mode ``madvise``, the Debian and Ubuntu default), PyTorch asks for them
+    (``madvise(MADV_HUGEPAGE)`` on each allocation of 2 MiB and more) when the environment variable
+    ``THP_MEM_ALLOC_ENABLE`` is 1. PyTorch reads the variable once, at its first such allocation, so
+    this must run before the model is built; it sets the variable unless the user has
+    (``THP_MEM_ALLOC_ENABLE=0`` keeps 4 KiB pages) and asks the kernel whether a probe tensor's mapping
+    is eligible. Training steps measured slower with it (small tensors rounded up to 2 MiB), so only
+    inference's entry points call it. In mode ``always`` large blocks are eligible without it; in
+    ``never``, or without the file (not Linux), there are none.
+    """
+    try:
+        mode = THP_MODE_FILE.read_text()
+    except OSError:
+        return False
+    if "[madvise]" in mode:
+        os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
+    elif "[always]" not in mode:
+        return False
+    # Imported here: this module is imported before torch by the entry points that configure it.
+    import torch
+
+    probe = torch.empty(HUGE_PAGE_BYTES // 2, dtype=torch.float32)  # 4 MiB, not written: no page is touched
+    return _huge_page_eligible(probe.data_ptr())
+
+
+def _huge_page_eligible(address: int) -> bool:
+    """Whether the kernel may back the mapping of ``address`` with huge pages (``THPeligible`` in smaps)."""
+    try:
+        lines = Path("/proc/self/smaps").read_text().splitlines()
+    except OSError:
+        return False
+    inside = False
+    for line in lines:
+        field = line.split(maxsplit=1)[0]
+        if "-" in field and not field.endswith(":"):  # a mapping's header: "start-end perms ..."
+            start, end = (int(x, 16) for x in field.split("-"))
+            inside = start <= address < end
+        elif inside and field == "THPeligible:":
+            return line.split()[1] == "1"
+    return False
 
 
 def peak_memory_gb(device: torch.device) -> tuple[float, str]:
