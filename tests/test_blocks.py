@@ -3,7 +3,10 @@
 import torch
 import torch.nn.functional as F
 
+import monomvsnet.models.cvpe as cvpe_module
 import monomvsnet.models.fpn as fpn_module
+import monomvsnet.models.stage as stage_module
+from monomvsnet.models.cvpe import CVPETransformer
 from monomvsnet.models.fpn import FPN4
 from monomvsnet.models.regularizer import CostRegularizer
 
@@ -145,3 +148,78 @@ def test_training_fpn_recomputes_its_finest_levels_with_the_same_gradients(monke
     assert recomputed[0] < stored[0] / 3 and small[0] == stored[0]
     assert all(torch.equal(a, b) for a, b in zip(recomputed[1], stored[1]))
     assert all((a is None and b is None) or torch.equal(a, b) for a, b in zip(recomputed[2], stored[2]))
+
+
+def _saved_bytes_output_and_grads(forward, inputs, params=(), alive=()):
+    """Bytes the forward keeps for the backward, its outputs, and the gradients of a loss touching every
+    output with respect to ``inputs`` and ``params``. Kept bytes: the storages of the saved tensors
+    (outside recomputed regions), each once, other than those of the tensors that exist anyway (the
+    inputs, the parameters, ``alive``)."""
+    known = {t.untyped_storage().data_ptr() for t in (*inputs, *params, *alive)}
+    saved = []
+
+    def pack(t):
+        key = t.untyped_storage().data_ptr()
+        if key not in known:
+            known.add(key)
+            saved.append(t.untyped_storage().nbytes())
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        out = forward(*inputs)
+    outs = out if isinstance(out, (tuple, list)) else [out]
+    loss = sum((o * o.detach().sin()).sum() for o in outs)
+    grads = torch.autograd.grad(loss, [*inputs, *params], allow_unused=True)
+    return sum(saved), outs, grads
+
+
+def _same(a, b):
+    return all((x is None and y is None) or torch.equal(x, y) for x, y in zip(a, b))
+
+
+def test_training_cost_volume_recomputes_each_source_with_the_same_gradients(monkeypatch):
+    """With autograd and from RECOMPUTE_MIN_ELEMENTS elements per warped volume, each source's warp,
+    correlation and visibility weight are recomputed in the backward: the fused volume keeps under an
+    eighth of the bytes of the stored computation, and the volume and the gradients of the reference
+    and source features are the same bit for bit. Below the threshold: the stored computation."""
+    g = torch.Generator().manual_seed(0)
+    B, S, C, D, H, W = 2, 3, 8, 4, 24, 32
+    ref = torch.randn(B, C, H, W, generator=g, requires_grad=True)
+    src = torch.randn(B, S, C, H, W, generator=g, requires_grad=True)
+    P = torch.eye(4).repeat(B, S, 1, 1)
+    P[..., 0, 3] = torch.tensor([-3.0, 2.0, 5.0])  # pixels of shift per unit inverse depth
+    P[..., :3, :3] += 0.01 * torch.randn(B, S, 3, 3, generator=g)
+    hypotheses = torch.linspace(1.0, 4.0, D).view(1, D, 1, 1).expand(B, D, H, W).contiguous()
+
+    def forward(r, s):
+        return stage_module.fused_cost_volume(r, s, P, hypotheses, groups=4, temperature=2.0)
+
+    assert B * C * D * H * W < stage_module.RECOMPUTE_MIN_ELEMENTS
+    small = _saved_bytes_output_and_grads(forward, (ref, src), alive=(P, hypotheses))
+    monkeypatch.setattr(stage_module, "RECOMPUTE_MIN_ELEMENTS", B * C * D * H * W)
+    recomputed = _saved_bytes_output_and_grads(forward, (ref, src), alive=(P, hypotheses))
+    monkeypatch.setattr(stage_module, "checkpoint", lambda f, *args, use_reentrant: f(*args))
+    stored = _saved_bytes_output_and_grads(forward, (ref, src), alive=(P, hypotheses))
+    assert recomputed[0] < stored[0] / 8 and small[0] == stored[0]
+    assert _same(recomputed[1], stored[1]) and _same(recomputed[2], stored[2])
+    assert float(recomputed[2][1].abs().sum()) > 0  # the sources do get a gradient through the warp
+
+
+def test_training_cvpe_attention_recomputes_its_layers_with_the_same_gradients(monkeypatch):
+    """With autograd and from RECOMPUTE_MIN_TOKEN_ELEMENTS source-token elements, each self/cross
+    attention layer is recomputed in the backward: the transformer keeps under a tenth of the bytes of
+    the stored computation, and the tokens and the gradients of both token sets and of every parameter
+    are the same bit for bit. Below the threshold: the stored computation."""
+    torch.manual_seed(0)
+    transformer = CVPETransformer(64, 8, cvpe=False).train()
+    src = torch.randn(3, 50, 64, requires_grad=True)
+    ref = torch.randn(3, 50, 64, requires_grad=True)
+    params = list(transformer.parameters())
+    assert src.numel() < cvpe_module.RECOMPUTE_MIN_TOKEN_ELEMENTS
+    small = _saved_bytes_output_and_grads(transformer, (src, ref), params)
+    monkeypatch.setattr(cvpe_module, "RECOMPUTE_MIN_TOKEN_ELEMENTS", src.numel())
+    recomputed = _saved_bytes_output_and_grads(transformer, (src, ref), params)
+    monkeypatch.setattr(cvpe_module, "checkpoint", lambda f, *args, use_reentrant: f(*args))
+    stored = _saved_bytes_output_and_grads(transformer, (src, ref), params)
+    assert recomputed[0] < stored[0] / 10 and small[0] == stored[0]
+    assert _same(recomputed[1], stored[1]) and _same(recomputed[2], stored[2])

@@ -284,3 +284,34 @@ def test_lean_inference_path_equals_autograd_path(model):
         assert torch.equal(lean[key], plain[key]), key
     for s, (a, b) in enumerate(zip(lean["stages"], plain["stages"])):
         assert torch.equal(a["prob_volume"], b["prob_volume"]), s
+
+
+def test_training_recomputation_changes_no_number(monkeypatch):
+    """A train-mode step with every recomputed region forced on (the FPN's finest levels, each source's
+    cost, the CVPE attention layers) and with all of them off: the same loss, the same gradient of every
+    parameter and the same BatchNorm running statistics, bit for bit (no BatchNorm is inside a
+    recomputed region, so none is updated twice)."""
+    import monomvsnet.models.cvpe as cvpe_module
+    import monomvsnet.models.fpn as fpn_module
+    import monomvsnet.models.stage as stage_module
+
+    inputs = make_inputs(B=2, V=3, H=64, W=128)
+
+    def step(threshold):
+        monkeypatch.setattr(fpn_module, "RECOMPUTE_MIN_PIXELS", threshold)
+        monkeypatch.setattr(stage_module, "RECOMPUTE_MIN_ELEMENTS", threshold)
+        monkeypatch.setattr(cvpe_module, "RECOMPUTE_MIN_TOKEN_ELEMENTS", threshold)
+        torch.manual_seed(0)
+        net = MonoMVSNet().train()
+        loss = _stage_loss(net(*inputs))
+        loss.backward()
+        grads = [p.grad for p in net.parameters() if p.requires_grad]
+        stats = [b for name, b in net.named_buffers() if "running" in name]
+        return loss.detach(), grads, stats
+
+    recomputed, stored = step(0), step(1 << 62)
+    assert torch.equal(recomputed[0], stored[0])
+    assert len(recomputed[1]) > 100 and all(
+        (a is None and b is None) or torch.equal(a, b) for a, b in zip(recomputed[1], stored[1])
+    )
+    assert all(torch.equal(a, b) for a, b in zip(recomputed[2], stored[2]))

@@ -25,6 +25,7 @@ import math
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from ..geometry import plane_sweep_warp, projection_matrix, relative_projection
 from ..sampling import inverse_hypotheses
@@ -163,10 +164,24 @@ class CVPETransformer(nn.Module):
                 nn.init.xavier_uniform_(p)
 
     def forward(self, src: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
-        """Args: src, ref ``[N, L, C]`` tokens (encodings already added). Returns new src tokens."""
+        """Args: src, ref ``[N, L, C]`` tokens (encodings already added). Returns new src tokens.
+
+        With autograd and from ``RECOMPUTE_MIN_TOKEN_ELEMENTS`` elements of ``src``, each layer is recomputed
+        in the backward instead of storing its dozen token-sized intermediates: the layers have LayerNorm
+        only (no BatchNorm) and no randomness, so the outputs and gradients are the same bit for bit.
+        """
+        recompute = (
+            torch.is_grad_enabled() and not is_exporting() and src.numel() >= RECOMPUTE_MIN_TOKEN_ELEMENTS
+        )
         for name, layer in zip(self.layer_names, self.layers):
-            src = layer(src, src if name == "self" else ref)
+            source = src if name == "self" else ref
+            src = checkpoint(layer, src, source, use_reentrant=False) if recompute else layer(src, source)
         return src
+
+
+# Elements of the source tokens (N x L x C) from which a training step recomputes the attention layers in the
+# backward. Measured with it on and off, alternating in one process: see the README, "Training memory".
+RECOMPUTE_MIN_TOKEN_ELEMENTS = 1 << 18
 
 
 def image_to_world(K: torch.Tensor, E: torch.Tensor, size: tuple[int, int], mode: str) -> torch.Tensor:

@@ -51,7 +51,9 @@ class MonoMVSNet(nn.Module):
 
     Training: in train mode the FPN runs once per view and the CVPE camera encoder once per source
     view and direction, so that BatchNorm sees the authors' per-view batches
-    (``ModelConfig.train_bn_per_view``).
+    (``ModelConfig.train_bn_per_view``). With autograd, the largest activations (the FPN
+    decoder's finest levels, each source's cost volume, the CVPE attention layers) are recomputed in the
+    backward instead of stored, above sizes set in their modules: the same numbers, less memory.
     """
 
     def __init__(self, config: ModelConfig | None = None) -> None:

@@ -5,8 +5,10 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from ..geometry import plane_sweep_warp
+from ..utils.tracing import is_exporting
 
 
 def group_correlation(
@@ -55,22 +57,66 @@ def fused_cost_volume(
     Returns:
         ``[B, G, D, H, W]`` fused correlation volume.
     """
-    C = ref.shape[1]
     weight_sum: torch.Tensor | float = 1e-8
     fused: torch.Tensor | float = 0.0
     lean = not torch.is_grad_enabled()  # then accumulate in place (same values, fewer full-size maps)
+    B, C, H, W = ref.shape
+    # With autograd, each source's warp, correlation and weight are recomputed in the backward instead of
+    # stored: the warped volume and its products are the largest activations of a stage (see
+    # RECOMPUTE_MIN_ELEMENTS). No BatchNorm, no randomness, a grid without gradient: the same values
+    # and gradients, bit for bit.
+    recompute = (
+        torch.is_grad_enabled()
+        and not is_exporting()
+        and B * C * hypotheses.shape[1] * H * W >= RECOMPUTE_MIN_ELEMENTS
+    )
     for n in range(src.shape[1]):
-        warped = plane_sweep_warp(src[:, n], src_P_ref[:, n], hypotheses)
-        corr = group_correlation(ref, warped, groups, in_place=lean)
-        del warped
-        weight = torch.softmax(corr.sum(dim=1) / temperature, dim=1) / C**0.5  # B,D,H,W
-        weight_sum = weight_sum + weight
-        if lean and n > 0:
-            fused.add_(corr.mul_(weight.unsqueeze(1)))
+        if lean:
+            warped = plane_sweep_warp(src[:, n], src_P_ref[:, n], hypotheses)
+            corr = group_correlation(ref, warped, groups, in_place=True)
+            del warped
+            weight = _visibility_weight(corr, temperature, C)
+            weight_sum = weight_sum + weight
+            if n > 0:
+                fused.add_(corr.mul_(weight.unsqueeze(1)))
+            else:
+                fused = fused + weight.unsqueeze(1) * corr
+            del corr, weight
+            continue
+        args = (ref, src[:, n], src_P_ref[:, n], hypotheses, groups, temperature)
+        if recompute:
+            weighted, weight = checkpoint(_weighted_source_cost, *args, use_reentrant=False)
         else:
-            fused = fused + weight.unsqueeze(1) * corr
-        del corr, weight
+            weighted, weight = _weighted_source_cost(*args)
+        weight_sum = weight_sum + weight
+        fused = fused + weighted
+        del weighted, weight
     return fused.div_(weight_sum.unsqueeze(1)) if lean else fused / weight_sum.unsqueeze(1)
+
+
+# Elements of one source's warped volume (B x C x D x H x W) from which a training step recomputes it in
+# the backward (fused_cost_volume). Measured with it on and off, alternating in one process: see the
+# README, "Training memory".
+RECOMPUTE_MIN_ELEMENTS = 1 << 21
+
+
+def _visibility_weight(corr: torch.Tensor, temperature: float, channels: int) -> torch.Tensor:
+    """``softmax_D(sum_g corr_g / T) / sqrt(C)``: ``[B, D, H, W]`` of a ``[B, G, D, H, W]`` correlation."""
+    return torch.softmax(corr.sum(dim=1) / temperature, dim=1) / channels**0.5
+
+
+def _weighted_source_cost(
+    ref: torch.Tensor,
+    src: torch.Tensor,
+    src_P_ref: torch.Tensor,
+    hypotheses: torch.Tensor,
+    groups: int,
+    temperature: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One source's ``(w * corr, w)`` of :func:`fused_cost_volume` (with autograd)."""
+    corr = group_correlation(ref, plane_sweep_warp(src, src_P_ref, hypotheses), groups)
+    weight = _visibility_weight(corr, temperature, ref.shape[1])
+    return weight.unsqueeze(1) * corr, weight
 
 
 def depth_readout(prob: torch.Tensor, hypotheses: torch.Tensor) -> dict[str, torch.Tensor]:
