@@ -5,6 +5,7 @@ per-module split.
     python scripts/benchmark.py --device cuda --dtype bf16 ...
     python scripts/benchmark.py ... --fusion        # also time dynamic fusion per reference view
     python scripts/benchmark.py --runtime onnxruntime --onnx-model model.onnx ...  # an export (ORT, CPU)
+    python scripts/benchmark.py ... --train-step --ab recompute   # a switch on and off, alternating
 
 Random weights (the cost is independent of the weights). Inputs: by default a view set of the
 built-in synthetic scene rendered at the requested size (``--scene synthetic``, a few seconds);
@@ -24,6 +25,10 @@ its own surface with ``--fusion-sources`` sources), in the same process and prin
 Runtime's CPU provider instead, in a process that builds no PyTorch network, so that its peak RSS is the
 session's (plus the torch import, as in the PyTorch runs); the Depth Anything yardstick, ``--breakdown``,
 ``--train-step`` and ``--dtype`` are PyTorch-only. Compare the runtimes by alternating runs of both.
+
+``--ab fast-kernels|recompute`` then times forwards (and, with ``--train-step``, training steps) with
+that switch on and off, alternating in the same process, so that the machine's drift (up to 1.25x within
+an hour here) falls on both sides alike; separate processes give each side's peak memory.
 
 Ratios that survive a change of machine: the frozen Depth Anything V2 forward is the same computation in
 every implementation of the method, so it is timed in every run and each figure is also reported as a
@@ -52,6 +57,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
 from monomvsnet.config.sections import WeightsSection  # noqa: E402
+from monomvsnet.models import cvpe as cvpe_module  # noqa: E402
+from monomvsnet.models import fpn as fpn_module  # noqa: E402
+from monomvsnet.models import stage as stage_module  # noqa: E402
 from monomvsnet.models.checkpoint import build_model  # noqa: E402
 from monomvsnet.utils.malloc import (  # noqa: E402
     fixed_mmap_threshold,
@@ -186,8 +194,17 @@ def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namesp
 
     if args.onnx_model is None:
         parser.error("--runtime onnxruntime needs --onnx-model (export one with monomvsnet-export)")
-    if args.device != "cpu" or args.dtype != "fp32" or args.breakdown or args.train_step or args.fusion:
-        parser.error("--runtime onnxruntime: CPU float32 forward only (no --breakdown/--train-step/--fusion)")
+    if (
+        args.device != "cpu"
+        or args.dtype != "fp32"
+        or args.breakdown
+        or args.train_step
+        or args.fusion
+        or args.ab
+    ):
+        parser.error(
+            "--runtime onnxruntime: CPU float32 forward only (no --breakdown/--train-step/--fusion/--ab)"
+        )
     fixed_mmap_threshold()  # as for the PyTorch runs
     on_huge_pages = not args.no_huge_pages and huge_pages()
     if args.threads:
@@ -239,6 +256,77 @@ def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namesp
     return report(result, args.json)
 
 
+# --ab: switches that can be flipped inside one process, so that both sides share the machine's drift.
+# "recompute" flips the training step's recomputation of its largest activations (the FPN's finest
+# levels, each source's cost volume, the CVPE attention layers: their modules' size thresholds).
+AB_TOGGLES = ("fast-kernels", "recompute")
+_RECOMPUTE_THRESHOLDS = (
+    (fpn_module, "RECOMPUTE_MIN_PIXELS"),
+    (stage_module, "RECOMPUTE_MIN_ELEMENTS"),
+    (cvpe_module, "RECOMPUTE_MIN_TOKEN_ELEMENTS"),
+)
+_RECOMPUTE_DEFAULTS = {name: getattr(module, name) for module, name in _RECOMPUTE_THRESHOLDS}
+
+
+def set_toggle(model: MonoMVSNet, toggle: str, on: bool) -> None:
+    """Turn an ``--ab`` switch on (the default setting) or off."""
+    if toggle == "fast-kernels":
+        for module in model.modules():
+            if hasattr(module, "fast"):
+                module.fast = on
+    elif toggle == "recompute":
+        for module, name in _RECOMPUTE_THRESHOLDS:
+            setattr(module, name, _RECOMPUTE_DEFAULTS[name] if on else 1 << 62)
+    else:
+        raise ValueError(f"--ab: unknown switch {toggle!r} (one of {', '.join(AB_TOGGLES)})")
+
+
+def ab_compare(model, inputs, toggle: str, pairs: int, train_batch=None, autocast=None) -> dict:
+    """Forwards (and training steps: forward, loss, backward) with ``toggle`` on and off, alternating in
+    this process: after one warm-up of each side, ``pairs`` pairs, the order swapped from pair to pair.
+    Peak memory is the process's and cannot be split this way: compare it in separate processes."""
+    autocast = autocast or nullcontext()
+    device = inputs[0].device
+
+    def forward():
+        with torch.inference_mode(), autocast:
+            model(*inputs)
+
+    def train_step():
+        with autocast:
+            out = model(*train_batch)
+            loss = sum(s["prob_volume"].clamp_min(1e-6).log().mean() for s in out["stages"])
+        loss.backward()
+        model.zero_grad(set_to_none=True)
+
+    was_training = model.training
+    result = {"toggle": toggle, "pairs": pairs}
+    runs = [("forward", forward, False)] + (
+        [("train_step", train_step, True)] if train_batch is not None else []
+    )
+    try:
+        for name, run, training in runs:
+            model.train(training)
+            times = {True: [], False: []}
+            for i in range(pairs + 1):
+                for on in (True, False) if i % 2 == 0 else (False, True):
+                    set_toggle(model, toggle, on)
+                    sync(device)
+                    t = time.perf_counter()
+                    run()
+                    sync(device)
+                    if i > 0:  # pair 0 is the warm-up of both sides
+                        times[on].append(time.perf_counter() - t)
+            on_s, off_s = statistics.median(times[True]), statistics.median(times[False])
+            result[f"{name}_on_seconds"] = times[True]
+            result[f"{name}_off_seconds"] = times[False]
+            result[f"{name}_ratio_on_to_off"] = on_s / off_s
+    finally:
+        set_toggle(model, toggle, True)
+        model.train(was_training)
+    return result
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--height", type=int, default=832)
@@ -261,6 +349,13 @@ def main(argv=None) -> dict:
         action="store_true",
         help="leave PyTorch's tensors on 4 KiB pages (test.py puts them on transparent huge pages)",
     )
+    p.add_argument(
+        "--ab",
+        choices=AB_TOGGLES,
+        help="also time forwards (and with --train-step training steps) with this switch on and off, "
+        "alternating in this process",
+    )
+    p.add_argument("--ab-pairs", type=int, default=0, help="--ab: on/off pairs per measurement (0: --runs)")
     p.add_argument("--checkpoint", help="trained weights (ours or the authors'); default: random weights")
     p.add_argument("--scene", choices=("synthetic", "random"), default="synthetic", help="input images")
     p.add_argument("--fusion", action="store_true", help="also time dynamic fusion per reference view")
@@ -386,6 +481,11 @@ def main(argv=None) -> dict:
         result["train_iterations_per_second_batch2"] = 1.0 / min(step_times)
         if mono_s:
             result["train_step_batch2_per_depth_anything"] = min(step_times) / mono_s
+    if args.ab:
+        train_batch = (
+            dtu_like_inputs(2, args.views, args.height, args.width, device) if args.train_step else None
+        )
+        result["ab"] = ab_compare(model, inputs, args.ab, args.ab_pairs or args.runs, train_batch, autocast)
     if args.fusion:
         from benchmark_fusion import benchmark_fusion  # this folder
 

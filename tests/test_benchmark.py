@@ -58,3 +58,42 @@ def test_benchmark_reports_time_memory_breakdown_and_fusion(bench_script, tmp_pa
     assert result["params_plus_inputs_gb"] > 0.1  # 27.7 M float32 parameters alone are 0.103 GB
     assert result["peak_memory_per_params_plus_inputs"] > 1
     assert result["machine"]["cpu_cores"] >= 1 and len(result["load_average_after"]) == 3
+
+
+def test_ab_alternates_a_switch_in_one_process_and_restores_it(bench_script):
+    """--ab recompute --train-step: forwards and training steps timed with the switch on and off, the
+    given number of pairs a side after a warm-up pair, the ratio of the medians; afterwards the switch is
+    back at its default. Off means the recomputation thresholds are out of reach; on, the modules' own."""
+    import statistics
+
+    from monomvsnet.models import stage
+
+    default = stage.RECOMPUTE_MIN_ELEMENTS
+    argv = "--height 64 --width 64 --views 3 --runs 1 --warmup 0 --scene random --train-step".split()
+    result = bench_script.main([*argv, "--ab", "recompute", "--ab-pairs", "2"])
+    ab = result["ab"]
+    assert ab["toggle"] == "recompute" and ab["pairs"] == 2
+    for name in ("forward", "train_step"):
+        on, off = ab[f"{name}_on_seconds"], ab[f"{name}_off_seconds"]
+        assert len(on) == len(off) == 2 and min(on + off) > 0
+        assert ab[f"{name}_ratio_on_to_off"] == pytest.approx(statistics.median(on) / statistics.median(off))
+    assert stage.RECOMPUTE_MIN_ELEMENTS == default
+    bench_script.set_toggle(None, "recompute", False)
+    assert stage.RECOMPUTE_MIN_ELEMENTS > 1 << 60
+    bench_script.set_toggle(None, "recompute", True)
+    assert stage.RECOMPUTE_MIN_ELEMENTS == default
+
+
+def test_ab_fast_kernels_flips_every_module_and_restores_them(bench_script):
+    """The fast-kernels switch turns the ``fast`` flag of every module that has one off and on again."""
+    from monomvsnet import MonoMVSNet
+
+    model = MonoMVSNet()
+    flagged = [m for m in model.modules() if hasattr(m, "fast")]
+    assert len(flagged) > 3 and all(m.fast for m in flagged)
+    bench_script.set_toggle(model, "fast-kernels", False)
+    assert not any(m.fast for m in flagged)
+    bench_script.set_toggle(model, "fast-kernels", True)
+    assert all(m.fast for m in flagged)
+    with pytest.raises(ValueError, match="unknown switch 'warp'"):
+        bench_script.set_toggle(model, "warp", True)
