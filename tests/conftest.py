@@ -47,6 +47,14 @@ def _torch_seed():
     torch.manual_seed(0)
 
 
+@pytest.fixture(autouse=True)
+def _no_huge_page_switch_leaks(monkeypatch):
+    """Entry points called in-process (test.py's, monomvsnet-reconstruct's, benchmark.py's main) set
+    PyTorch's huge-page switch in the environment (monomvsnet.utils.malloc.huge_pages); it is undone after
+    each test, so that the processes later tests start (training ones included) do not inherit it."""
+    monkeypatch.delenv("THP_MEM_ALLOC_ENABLE", raising=False)
+
+
 def random_views(num_sources: int = 6, width: int = 48, height: int = 40, seed: int = 0):
     """Float64 views of a slanted plane with 0.5 mm noise, cameras on an arc 600 mm away."""
     g = torch.Generator().manual_seed(seed)

@@ -14,8 +14,6 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture()
 def bench_script(monkeypatch):
     monkeypatch.syspath_prepend(str(REPO / "scripts"))
-    # benchmark.main asks for huge pages through the environment: keep that out of later tests' processes
-    monkeypatch.delenv("THP_MEM_ALLOC_ENABLE", raising=False)
     import benchmark
 
     return benchmark

@@ -22,16 +22,22 @@ FIXED_MMAP_THRESHOLD = [(-3, 16 << 20)]  # M_MMAP_THRESHOLD, monomvsnet.utils.ma
 
 
 def test_demo_main_fixes_the_mmap_threshold(monkeypatch):
+    """The demo trains, which measured slower on huge pages: it fixes the mmap threshold only (where the
+    kernel's mode is madvise, huge_pages would have set PyTorch's switch in the environment)."""
+    monkeypatch.delenv("THP_MEM_ALLOC_ENABLE", raising=False)
     calls = record_mallopt(monkeypatch)
     with pytest.raises(SystemExit):  # argparse: --steps needs a number
         demo.main(["--steps", "many"])
     assert calls == FIXED_MMAP_THRESHOLD
+    assert "THP_MEM_ALLOC_ENABLE" not in os.environ
 
 
-def test_reconstruct_main_fixes_the_mmap_threshold(monkeypatch, tmp_path):
+def test_reconstruct_main_fixes_the_mmap_threshold_and_asks_for_huge_pages(monkeypatch, tmp_path):
+    """monomvsnet-reconstruct infers and fuses under inference's policy, on huge pages (no training)."""
     calls = record_mallopt(monkeypatch)
+    monkeypatch.setattr(reconstruct, "huge_pages", lambda: calls.append("huge_pages") or True)
     assert reconstruct.main([str(tmp_path / "no_photos"), str(tmp_path / "out")]) == 2
-    assert calls == FIXED_MMAP_THRESHOLD
+    assert calls == [*FIXED_MMAP_THRESHOLD, "huge_pages"]
 
 
 # --- transparent huge pages (monomvsnet.utils.malloc.huge_pages) ---------------------------------------

@@ -50,7 +50,7 @@ from ..config.resources import preset_path, shipped_preset
 from ..config.sections import WeightsSection
 from ..utils.atomic import atomic_write_json, remove_dir
 from ..utils.errors import run_cli
-from ..utils.malloc import fixed_mmap_threshold
+from ..utils.malloc import fixed_mmap_threshold, huge_pages
 from .colmap import convert_model
 from .colmap_model import import_pycolmap, undistort_model
 from .previous_run import prepare_out_dir, restore_previous
@@ -216,9 +216,13 @@ def main(argv: list[str] | None = None) -> int:
 
     One malloc policy for the whole process, inference's
     (:func:`monomvsnet.utils.malloc.fixed_mmap_threshold`): it keeps the peak memory lower than fusion's
-    ``keep_freed_memory``.
+    ``keep_freed_memory``. With it, PyTorch's large tensors go on transparent huge pages
+    (:func:`monomvsnet.utils.malloc.huge_pages`, before any model is built): under the fixed threshold
+    the fusion's per-view temporaries are fresh memory, and on huge pages the dynamic fusion of a
+    1152x832 view with 10 sources took 0.15-0.17 s instead of 0.36-0.39 s (inference: as test.py).
     """
     fixed_mmap_threshold()
+    huge_pages()
     return run_cli(_main, argv, prog="monomvsnet-reconstruct")
 
 

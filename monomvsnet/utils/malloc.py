@@ -72,9 +72,10 @@ def huge_pages() -> bool:
     ``THP_MEM_ALLOC_ENABLE`` is 1. PyTorch reads the variable once, at its first such allocation, so
     this must run before the model is built; it sets the variable unless the user has
     (``THP_MEM_ALLOC_ENABLE=0`` keeps 4 KiB pages) and asks the kernel whether a probe tensor's mapping
-    is eligible. Training steps measured slower with it (README, "Speed and memory"), so only
-    inference's entry points call it. In mode ``always`` large blocks are eligible without it; in
-    ``never``, or without the file (not Linux), there are none.
+    is eligible. Training steps measured slower with it (README, "Speed and memory"), so only the entry
+    points that infer without training call it (test.py, monomvsnet-reconstruct, the benchmark). In mode
+    ``always`` large blocks are eligible without it; in ``never``, or without the file (not Linux), there
+    are none.
     """
     try:
         mode = THP_MODE_FILE.read_text()
