@@ -258,6 +258,14 @@ def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namesp
     return report(result, args.json)
 
 
+def train_step(model: MonoMVSNet, batch, autocast) -> None:
+    """``--train-step``'s measured step: the forward, a loss over all stages' probabilities, the backward."""
+    with autocast:
+        out = model(*batch)
+        loss = sum(s["prob_volume"].clamp_min(1e-6).log().mean() for s in out["stages"])
+    loss.backward()
+
+
 # --ab: switches that can be flipped inside one process, so that both sides share the machine's drift.
 # "recompute" flips the training step's recomputation of its largest activations (the FPN's finest
 # levels, each source's cost volume, the CVPE attention layers: their modules' size thresholds).
@@ -294,17 +302,14 @@ def ab_compare(model, inputs, toggle: str, pairs: int, train_batch=None, autocas
         with torch.inference_mode(), autocast:
             model(*inputs)
 
-    def train_step():
-        with autocast:
-            out = model(*train_batch)
-            loss = sum(s["prob_volume"].clamp_min(1e-6).log().mean() for s in out["stages"])
-        loss.backward()
+    def one_train_step():
+        train_step(model, train_batch, autocast)
         model.zero_grad(set_to_none=True)
 
     was_training = model.training
     result = {"toggle": toggle, "pairs": pairs}
     runs = [("forward", forward, False)] + (
-        [("train_step", train_step, True)] if train_batch is not None else []
+        [("train_step", one_train_step, True)] if train_batch is not None else []
     )
     try:
         for name, run, training in runs:
@@ -467,26 +472,20 @@ def main(argv=None) -> dict:
             result["breakdown_per_depth_anything_last_run"] = {
                 k: round(v / mono_last, 3) for k, v in timer.times.items()
             }
+    train_batch = dtu_like_inputs(2, args.views, args.height, args.width, device) if args.train_step else None
     if args.train_step:
         model.train()
-        batch = dtu_like_inputs(2, args.views, args.height, args.width, device)
         step_times = []
         for _ in range(2):
             sync(device)
             t = time.perf_counter()
-            with autocast:
-                out = model(*batch)
-                loss = sum(s["prob_volume"].clamp_min(1e-6).log().mean() for s in out["stages"])
-            loss.backward()
+            train_step(model, train_batch, autocast)
             sync(device)
             step_times.append(time.perf_counter() - t)
         result["train_iterations_per_second_batch2"] = 1.0 / min(step_times)
         if mono_s:
             result["train_step_batch2_per_depth_anything"] = min(step_times) / mono_s
     if args.ab:
-        train_batch = (
-            dtu_like_inputs(2, args.views, args.height, args.width, device) if args.train_step else None
-        )
         result["ab"] = ab_compare(model, inputs, args.ab, args.ab_pairs or args.runs, train_batch, autocast)
     if args.fusion:
         from benchmark_fusion import benchmark_fusion  # this folder

@@ -23,8 +23,8 @@ FIXED_MMAP_THRESHOLD = [(-3, 16 << 20)]  # M_MMAP_THRESHOLD, monomvsnet.utils.ma
 
 def test_demo_main_fixes_the_mmap_threshold(monkeypatch):
     """The demo trains, which measured slower on huge pages: it fixes the mmap threshold only (where the
-    kernel's mode is madvise, huge_pages would have set PyTorch's switch in the environment)."""
-    monkeypatch.delenv("THP_MEM_ALLOC_ENABLE", raising=False)
+    kernel's mode is madvise, huge_pages would have set PyTorch's switch in the environment, which
+    conftest clears before each test)."""
     calls = record_mallopt(monkeypatch)
     with pytest.raises(SystemExit):  # argparse: --steps needs a number
         demo.main(["--steps", "many"])
@@ -55,16 +55,8 @@ print(said, _huge_page_eligible(big.data_ptr()), _huge_page_eligible(small.data_
 """
 
 
-def _thp_mode() -> str:
-    try:
-        text = malloc.THP_MODE_FILE.read_text()
-    except OSError:
-        return "none"
-    return text.split("[", 1)[1].split("]", 1)[0] if "[" in text else "none"
-
-
 def _probe(when: str, **env: str) -> tuple[bool, bool, bool]:
-    environ = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"} | env
+    environ = os.environ | env  # without THP_MEM_ALLOC_ENABLE unless given (conftest removes it)
     proc = subprocess.run(
         [sys.executable, "-c", PROBE, when],
         capture_output=True,
@@ -78,7 +70,7 @@ def _probe(when: str, **env: str) -> tuple[bool, bool, bool]:
 
 
 needs_madvise = pytest.mark.skipif(
-    _thp_mode() != "madvise", reason="the kernel's transparent huge pages are not in madvise mode"
+    malloc.thp_mode() != "madvise", reason="the kernel's transparent huge pages are not in madvise mode"
 )
 
 

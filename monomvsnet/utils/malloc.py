@@ -56,9 +56,18 @@ def keep_freed_memory() -> bool:
     return _mallopt(_M_MMAP_THRESHOLD, 1 << 30) and _mallopt(_M_TRIM_THRESHOLD, 1 << 30)
 
 
-# The kernel's transparent-huge-page mode: "[always]", "[madvise]" or "[never]" marked among the three.
+# The kernel's transparent-huge-page mode: "always", "madvise" or "never", the one in use in brackets.
 THP_MODE_FILE = Path("/sys/kernel/mm/transparent_hugepage/enabled")
 HUGE_PAGE_BYTES = 2 << 20
+
+
+def thp_mode() -> str:
+    """The kernel's transparent-huge-page mode: "always", "madvise" or "never"; "" where it has none."""
+    try:
+        text = THP_MODE_FILE.read_text()
+    except OSError:
+        return ""
+    return text.split("[", 1)[1].split("]", 1)[0] if "[" in text else ""
 
 
 def huge_pages() -> bool:
@@ -77,13 +86,10 @@ def huge_pages() -> bool:
     ``always`` large blocks are eligible without it; in ``never``, or without the file (not Linux), there
     are none.
     """
-    try:
-        mode = THP_MODE_FILE.read_text()
-    except OSError:
-        return False
-    if "[madvise]" in mode:
+    mode = thp_mode()
+    if mode == "madvise":
         os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
-    elif "[always]" not in mode:
+    elif mode != "always":
         return False
     # Imported here: this module is imported before torch by the entry points that configure it.
     import torch
