@@ -1,6 +1,7 @@
 """The entry points that run inference and fusion in one process (the demo, monomvsnet-reconstruct) set
-one malloc policy for it, inference's fixed mmap threshold, before reading their arguments; the library
-functions they call leave it alone (tests/test_inference.py, tests/test_fusion.py). Inference's entry
+one malloc policy for it, inference's fixed mmap threshold, before reading their arguments; train.py
+keeps freed memory; the library functions they call leave it alone (tests/test_inference.py,
+tests/test_fusion.py). Inference's entry
 points also put PyTorch's large tensors on transparent huge pages (huge_pages, tested here in fresh
 processes: PyTorch reads its switch once)."""
 
@@ -14,11 +15,13 @@ from conftest import record_mallopt
 
 from monomvsnet import demo
 from monomvsnet.sfm import reconstruct
+from monomvsnet.training import run as training_run
 from monomvsnet.utils import malloc
 
 REPO = Path(__file__).resolve().parents[1]
 
 FIXED_MMAP_THRESHOLD = [(-3, 16 << 20)]  # M_MMAP_THRESHOLD, monomvsnet.utils.malloc.fixed_mmap_threshold()
+KEEP_FREED_MEMORY = [(-3, 1 << 30), (-1, 1 << 30)]  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD: keep_freed_memory()
 
 
 def test_demo_main_fixes_the_mmap_threshold(monkeypatch):
@@ -29,6 +32,15 @@ def test_demo_main_fixes_the_mmap_threshold(monkeypatch):
     with pytest.raises(SystemExit):  # argparse: --steps needs a number
         demo.main(["--steps", "many"])
     assert calls == FIXED_MMAP_THRESHOLD
+    assert "THP_MEM_ALLOC_ENABLE" not in os.environ
+
+
+def test_train_cli_keeps_freed_memory(monkeypatch, tmp_path):
+    """train.py (and each torchrun worker) keeps freed memory for the next step's activations, before it
+    reads its arguments, and asks for no huge pages (training measured slower on them)."""
+    calls = record_mallopt(monkeypatch)
+    assert training_run.cli_main(["--config", str(tmp_path / "missing.yaml")]) == 2
+    assert calls == KEEP_FREED_MEMORY
     assert "THP_MEM_ALLOC_ENABLE" not in os.environ
 
 

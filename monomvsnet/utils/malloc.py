@@ -7,7 +7,7 @@ a few forward passes every temporary below 32 MiB lives in a growing, fragmented
 of inference creeps up from view to view (figures in the README, "Speed and memory").
 
 The settings hold for the whole process, so the library never calls these functions itself: the entry
-points do (test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks), one policy per
+points do (train.py, test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks), one policy per
 process. The two malloc policies are no-ops without glibc (other platforms, musl). :func:`huge_pages`
 puts inference's large tensors on transparent huge pages (PyTorch's own switch, Linux only).
 
@@ -47,11 +47,12 @@ def fixed_mmap_threshold(nbytes: int = 16 << 20) -> bool:
 
 
 def keep_freed_memory() -> bool:
-    """Fusion: keep freed large blocks in the heap for reuse instead of unmapping them.
+    """Fusion and training: keep freed large blocks in the heap for reuse instead of unmapping them.
 
-    Every per-view temporary of the fusion is large; unmapped, it is page-faulted and zeroed again for
-    the next view, which makes fusion on CPU much slower. Raising the mmap and trim thresholds to 1 GiB
-    (for the rest of the process) keeps them. Returns whether glibc accepted it.
+    Every per-view temporary of the fusion is large, as are a training step's activations; unmapped,
+    they are page-faulted and zeroed again for the next view or step, which makes fusion on CPU much
+    slower and a training step slower. Raising the mmap and trim thresholds to 1 GiB (for the rest of
+    the process) keeps them. Returns whether glibc accepted it.
     """
     return _mallopt(_M_MMAP_THRESHOLD, 1 << 30) and _mallopt(_M_TRIM_THRESHOLD, 1 << 30)
 
