@@ -116,6 +116,93 @@ def test_whole_network_five_view_export_agrees(tmp_path, one_torch_thread):
     result = run_export(model, tmp_path / "model.onnx", inputs)
     assert_agrees(result)
     assert result["mono_depth_max_abs_diff"] < 1e-4
+    import onnx
+
+    ops = [n.op_type for n in onnx.load(tmp_path / "model.onnx", load_external_data=False).graph.node]
+    assert ops.count("MultiHeadAttention") == 12  # one per ViT-S block
+    assert "Einsum" not in ops  # the CVPE linear attention as matrix products
+
+
+def _export_proto(module: torch.nn.Module, inputs: tuple, standard_ops: bool):
+    """``module`` exported as export_onnx exports the network (its translation table, opset, no_grad)."""
+    from monomvsnet.export.exporter import OPSET, translation_table
+
+    with torch.no_grad():
+        program = torch.onnx.export(
+            module.eval(),
+            inputs,
+            dynamo=True,
+            opset_version=OPSET,
+            custom_translation_table=translation_table(standard_ops),
+            verbose=False,
+        )
+    return program.model_proto
+
+
+@needs_onnx
+@pytest.mark.parametrize("standard_ops", [False, True])
+def test_vit_attention_exports_as_multi_head_attention_unless_standard_ops(standard_ops):
+    """Depth Anything V2's attention block goes into the graph as ONNX Runtime's contrib
+    com.microsoft.MultiHeadAttention (no score matrix), or with standard_ops as ONNX's own MatMul and
+    Softmax; both give PyTorch's output in ONNX Runtime (6 heads of 64, 101 tokens)."""
+    import onnxruntime as ort
+
+    from monomvsnet.models.dinov2 import Attention
+
+    block = Attention(384, 6)
+    x = torch.randn(1, 101, 384)
+    proto = _export_proto(block, (x,), standard_ops)
+    ops = [(n.domain, n.op_type) for n in proto.graph.node]
+    fused = ("com.microsoft", "MultiHeadAttention")
+    assert (fused not in ops) is standard_ops
+    assert any(op == "Softmax" for _, op in ops) is standard_ops
+    session = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
+    (got,) = session.run(None, {session.get_inputs()[0].name: x.numpy()})
+    with torch.no_grad():
+        want = block(x).numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_sidecar_names_the_contrib_operator_unless_standard_ops():
+    """A tool reading model.json learns whether the graph needs ONNX Runtime's contrib operator."""
+    from monomvsnet.export.exporter import sidecar
+
+    fused = sidecar(ModelConfig(), 5, 256, 320, ["depth"])["exporter"]["operators"]
+    plain = sidecar(ModelConfig(), 5, 256, 320, ["depth"], standard_ops=True)["exporter"]["operators"]
+    assert "com.microsoft.MultiHeadAttention" in fused
+    assert "com.microsoft" not in plain and plain.startswith("ONNX opset")
+
+
+@needs_onnx
+@pytest.mark.parametrize("flag, standard", [([], False), (["--standard-ops"], True)])
+def test_export_cli_passes_standard_ops(flag, standard, monkeypatch, tmp_path):
+    """monomvsnet-export --standard-ops reaches export_onnx (the export itself is stubbed here)."""
+    from monomvsnet.export import cli
+
+    seen = {}
+
+    def fake_export(model, path, views, height, width, standard_ops=False):
+        seen["standard_ops"] = standard_ops
+        return {"size_rule": "fixed"}
+
+    monkeypatch.setattr(cli, "export_onnx", fake_export)
+    args = ["--views", "2", "--height", "64", "--width", "64", "--out", str(tmp_path / "m.onnx"), *flag]
+    assert export_cli(args) == 0
+    assert seen == {"standard_ops": standard}
+
+
+def test_linear_attention_export_form_is_the_same_maths(monkeypatch):
+    """The CVPE linear attention's exported form (batched matrix products instead of ONNX Runtime's slow
+    Einsum) gives the einsum form's output to float rounding."""
+    from monomvsnet.models import cvpe
+
+    attention = cvpe.LinearAttention(64, 8)
+    x, source = torch.randn(2, 300, 64), torch.randn(2, 200, 64)
+    with torch.no_grad():
+        want = attention(x, source)
+        monkeypatch.setattr(cvpe, "is_exporting", lambda: True)
+        got = attention(x, source)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
 
 
 def _error_line(capsys) -> str:

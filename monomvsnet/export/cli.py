@@ -50,6 +50,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--width", type=int, default=640, help="W, a multiple of 64 (fixed per export)")
     parser.add_argument("--seed", type=int, default=0, help="seed of random weights")
     parser.add_argument("--out", default="model.onnx", help="the .onnx file; the sidecar goes beside it")
+    parser.add_argument(
+        "--standard-ops",
+        action="store_true",
+        help="ONNX's own operators only (default: Depth Anything V2's attention as ONNX Runtime's "
+        "com.microsoft.MultiHeadAttention, faster and without the score matrix in memory)",
+    )
     parser.add_argument("overrides", nargs="*", help="model.KEY=VALUE, e.g. model.cvpe_camera=legacy")
     args = parser.parse_args(argv)
     # Our progress lines; the exporter's own INFO lines (one per pass and initializer) would drown them.
@@ -65,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
             f'exporting needs the onnx extra ({exc.name} missing): pip install "monomvsnet[onnx]"'
         ) from None
     model = _build_model(args, args.overrides)
-    meta = export_onnx(model, args.out, args.views, args.height, args.width)
+    meta = export_onnx(model, args.out, args.views, args.height, args.width, args.standard_ops)
     logger.info("wrote %s and %s (%s)", args.out, Path(args.out).with_suffix(".json"), meta["size_rule"])
 
 

@@ -72,7 +72,9 @@ def example_inputs(views: int, height: int, width: int) -> tuple[torch.Tensor, .
     return images, K.expand(1, views, 3, 3).clone(), E, torch.tensor([[425.0, 933.8]])
 
 
-def export_onnx(model: MonoMVSNet, path: str | Path, views: int, height: int, width: int) -> dict:
+def export_onnx(
+    model: MonoMVSNet, path: str | Path, views: int, height: int, width: int, standard_ops: bool = False
+) -> dict:
     """Export ``model`` (eval mode) for ``views`` images of ``height`` x ``width``; write the sidecar.
 
     Uses ``torch.onnx.export(dynamo=True)`` (``torch.export`` + onnxscript), opset :data:`OPSET`.
@@ -80,24 +82,24 @@ def export_onnx(model: MonoMVSNet, path: str | Path, views: int, height: int, wi
     ``test.py`` runs (one FPN image at a time above 256x256 pixels), but with whole-map convolutions
     instead of row bands and a stacked CVPE input (``utils.tracing.is_exporting()``; the same values):
     partial writes would be scatters over the whole tensor in ONNX.
-    ``torch.inverse`` is translated by :mod:`.onnx_ops`; every other operator exports as
-    it is. The size is fixed: the Depth Anything branch derives Python integers from it (the
-    14-pixel patch grid, the bicubic resize of its position table), and the top-k of the monocular
-    alignment keeps ``floor(0.8 h w)`` pixels.
+    ``torch.inverse`` is translated by :mod:`.onnx_ops`, and Depth Anything V2's attention into ONNX
+    Runtime's contrib ``com.microsoft.MultiHeadAttention`` (``standard_ops=True``: ONNX's own
+    operators only, for other runtimes; slower in ONNX Runtime, with the whole score matrix in memory);
+    every other operator exports as it is. The size is fixed: the Depth Anything branch derives Python
+    integers from it (the 14-pixel patch grid, the bicubic resize of its position table), and the
+    top-k of the monocular alignment keeps ``floor(0.8 h w)`` pixels.
 
     Returns:
         the sidecar (also written next to ``path`` as ``.json``).
     """
     import onnx
 
-    from .onnx_ops import TRANSLATIONS
-
     check_export_shape(views, height, width)
     check_exporter_torch()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = ExportedNetwork(model.eval()).eval()
-    table = {getattr(torch.ops.aten, name.split("::")[1]).default: fn for name, fn in TRANSLATIONS.items()}
+    table = translation_table(standard_ops)
     with torch.no_grad():
         program = torch.onnx.export(
             wrapper,
@@ -112,9 +114,18 @@ def export_onnx(model: MonoMVSNet, path: str | Path, views: int, height: int, wi
     proto = program.model_proto
     onnx.checker.check_model(proto)
     atomic_write_bytes(path, proto.SerializeToString())  # no truncated model after a crash
-    meta = sidecar(model.config, views, height, width, wrapper.output_names())
+    meta = sidecar(model.config, views, height, width, wrapper.output_names(), standard_ops)
     atomic_write_json(path.with_suffix(".json"), meta)
     return meta
+
+
+def translation_table(standard_ops: bool = False) -> dict:
+    """``torch.onnx.export(custom_translation_table=...)``: the ATen operators :mod:`.onnx_ops`
+    translates (``standard_ops``: into ONNX's own operators only)."""
+    from .onnx_ops import STANDARD_TRANSLATIONS, TRANSLATIONS
+
+    translations = STANDARD_TRANSLATIONS if standard_ops else TRANSLATIONS
+    return {getattr(torch.ops.aten, name.split("::")[1]).default: fn for name, fn in translations.items()}
 
 
 def _version(package: str) -> str | None:
@@ -124,7 +135,9 @@ def _version(package: str) -> str | None:
         return None
 
 
-def sidecar(config: ModelConfig, views: int, height: int, width: int, outputs: list[str]) -> dict:
+def sidecar(
+    config: ModelConfig, views: int, height: int, width: int, outputs: list[str], standard_ops: bool = False
+) -> dict:
     """What a user of ``model.onnx`` needs besides the graph (read back by :mod:`.runtime`)."""
     norm = "imagenet mean/std, applied inside the graph" if config.input_norm == "imagenet" else "none"
     return {
@@ -149,6 +162,8 @@ def sidecar(config: ModelConfig, views: int, height: int, width: int, outputs: l
         "exporter": {
             "name": "torch.onnx.export(dynamo=True)",
             "opset": OPSET,
+            "operators": f"ONNX opset {OPSET}"
+            + ("" if standard_ops else " and ONNX Runtime's contrib com.microsoft.MultiHeadAttention"),
             "torch": torch.__version__,
             "onnxscript": _version("onnxscript"),
             "onnx": _version("onnx"),

@@ -129,6 +129,14 @@ class LinearAttention(nn.Module):
         q = F.elu(self.query_projection(x).view(N, L, h, C // h)) + 1
         k = F.elu(self.key_projection(source).view(N, -1, h, C // h)) + 1
         v = self.value_projection(source).view(N, -1, h, C // h)
+        if is_exporting():
+            # ONNX Runtime's Einsum is a generic kernel (0.6 s of a 1152x832 forward at 2 threads, the 24
+            # einsums of the 8 layers): the same products as batched matrix products, per head.
+            qh = q.transpose(1, 2)  # N, h, L, d
+            kv = torch.matmul(k.permute(0, 2, 3, 1), v.transpose(1, 2))  # N, h, d, m
+            z = 1.0 / (torch.matmul(qh, k.sum(dim=1).unsqueeze(-1)) + 1e-6)  # N, h, L, 1
+            out = (torch.matmul(qh, kv) * z).transpose(1, 2)  # N, L, h, m
+            return self.out_projection(out.reshape(N, L, C))
         kv = torch.einsum("nshd,nshm->nhmd", k, v)
         z = 1.0 / (torch.einsum("nlhd,nhd->nlh", q, k.sum(dim=1)) + 1e-6)
         out = torch.einsum("nlhd,nhmd,nlh->nlhm", q, kv, z)
