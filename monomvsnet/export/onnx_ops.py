@@ -115,5 +115,5 @@ TRANSLATIONS = {
     "aten::inverse": inverse,
     "aten::scaled_dot_product_attention": attention,
 }
-# The translations of ``attention="standard"``: none outside ONNX's own operators.
+# The translations of ``standard_ops=True``: into ONNX's own operators only.
 STANDARD_TRANSLATIONS = {"aten::inverse": inverse}
