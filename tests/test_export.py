@@ -191,6 +191,21 @@ def test_export_cli_passes_standard_ops(flag, standard, monkeypatch, tmp_path):
     assert seen == {"standard_ops": standard}
 
 
+def test_finest_fpn_level_export_form_is_the_same_maths():
+    """The exported finest FPN level (inner folded into out4, out4 of the upsampled map tap by tap, no
+    64-channel full-resolution map) equals out4(inner3(c0) + up2(t1)) to float rounding, borders included
+    (a non-square map, a non-zero lateral bias)."""
+    from monomvsnet.models.fpn import FPN4, _lateral_conv3x3, _up2
+
+    fpn = FPN4()
+    torch.nn.init.normal_(fpn.inner3.bias)
+    c0, t1 = torch.randn(1, 8, 40, 56), torch.randn(1, 64, 20, 28)
+    with torch.no_grad():
+        want = fpn.out4(fpn.inner3(c0) + _up2(t1))
+        got = _lateral_conv3x3(fpn.inner3, fpn.out4, c0, t1)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
 def test_linear_attention_export_form_is_the_same_maths(monkeypatch):
     """The CVPE linear attention's exported form (batched matrix products instead of ONNX Runtime's slow
     Einsum) gives the einsum form's output to float rounding."""
