@@ -26,7 +26,7 @@ Runtime's CPU provider instead, in a process that builds no PyTorch network, so 
 session's (plus the torch import, as in the PyTorch runs); the Depth Anything yardstick, ``--breakdown``,
 ``--train-step`` and ``--dtype`` are PyTorch-only. Compare the runtimes by alternating runs of both.
 
-``--train-step`` runs under those inference settings too (train.py keeps glibc's default policy and 4 KiB
+``--train-step`` runs under those inference settings too (train.py keeps freed memory for reuse and 4 KiB
 pages, which measured faster for training), so its step times are for comparisons within a run.
 ``--ab fast-kernels|recompute`` then times forwards (and, with ``--train-step``, training steps) with
 that switch on and off, alternating in the same process, so that the machine's drift (up to 1.25x within

@@ -20,7 +20,7 @@ from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.data.io import read_pfm
 from monomvsnet.export.check import agreement, scene_inputs, sharpen_untrained, torch_outputs
 from monomvsnet.export.cli import cli_main as export_cli
-from monomvsnet.export.exporter import export_onnx
+from monomvsnet.export.exporter import export_onnx, onnx_proto
 from monomvsnet.export.runtime import OnnxNetwork
 from monomvsnet.inference.config import load_inference_config
 from monomvsnet.inference.runner import run_inference
@@ -123,22 +123,6 @@ def test_whole_network_five_view_export_agrees(tmp_path, one_torch_thread):
     assert "Einsum" not in ops  # the CVPE linear attention as matrix products
 
 
-def _export_proto(module: torch.nn.Module, inputs: tuple, standard_ops: bool):
-    """``module`` exported as export_onnx exports the network (its translation table, opset, no_grad)."""
-    from monomvsnet.export.exporter import OPSET, translation_table
-
-    with torch.no_grad():
-        program = torch.onnx.export(
-            module.eval(),
-            inputs,
-            dynamo=True,
-            opset_version=OPSET,
-            custom_translation_table=translation_table(standard_ops),
-            verbose=False,
-        )
-    return program.model_proto
-
-
 @needs_onnx
 @pytest.mark.parametrize("standard_ops", [False, True])
 def test_vit_attention_exports_as_multi_head_attention_unless_standard_ops(standard_ops):
@@ -151,7 +135,7 @@ def test_vit_attention_exports_as_multi_head_attention_unless_standard_ops(stand
 
     block = Attention(384, 6)
     x = torch.randn(1, 101, 384)
-    proto = _export_proto(block, (x,), standard_ops)
+    proto = onnx_proto(block, (x,), standard_ops)
     ops = [(n.domain, n.op_type) for n in proto.graph.node]
     fused = ("com.microsoft", "MultiHeadAttention")
     assert (fused not in ops) is standard_ops

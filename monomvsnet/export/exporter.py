@@ -99,24 +99,38 @@ def export_onnx(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = ExportedNetwork(model.eval()).eval()
-    table = translation_table(standard_ops)
-    with torch.no_grad():
-        program = torch.onnx.export(
-            wrapper,
-            example_inputs(views, height, width),
-            dynamo=True,
-            opset_version=OPSET,
-            input_names=list(INPUT_NAMES),
-            output_names=wrapper.output_names(),
-            custom_translation_table=table,
-            verbose=False,
-        )
-    proto = program.model_proto
+    proto = onnx_proto(
+        wrapper, example_inputs(views, height, width), standard_ops, list(INPUT_NAMES), wrapper.output_names()
+    )
     onnx.checker.check_model(proto)
     atomic_write_bytes(path, proto.SerializeToString())  # no truncated model after a crash
     meta = sidecar(model.config, views, height, width, wrapper.output_names(), standard_ops)
     atomic_write_json(path.with_suffix(".json"), meta)
     return meta
+
+
+def onnx_proto(
+    module: nn.Module,
+    inputs: tuple[torch.Tensor, ...],
+    standard_ops: bool = False,
+    input_names: list[str] | None = None,
+    output_names: list[str] | None = None,
+):
+    """The ``onnx.ModelProto`` of ``module`` (eval mode) traced on ``inputs`` under ``no_grad``, as
+    :func:`export_onnx` exports the network: the dynamo exporter, opset :data:`OPSET`, the operator
+    translations of :func:`translation_table`."""
+    with torch.no_grad():
+        program = torch.onnx.export(
+            module.eval(),
+            inputs,
+            dynamo=True,
+            opset_version=OPSET,
+            input_names=input_names,
+            output_names=output_names,
+            custom_translation_table=translation_table(standard_ops),
+            verbose=False,
+        )
+    return program.model_proto
 
 
 def translation_table(standard_ops: bool = False) -> dict:
