@@ -27,7 +27,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-from .utils.tracing import is_exporting
+from .utils.tracing import is_exporting, running_sum
 
 # Projected depths exactly equal to zero are replaced by this before the perspective division.
 _Z_EPS = 1e-9
@@ -214,12 +214,13 @@ def gather_bilinear(src: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     out = []
     for b in range(B):
         i, m = i00[b], rows[b]
-        s = m.index_select(0, i) * (gx[b] * gy[b]) + m.index_select(0, i + 1) * (fx[b] * gy[b])
-        s = (
-            s
-            + m.index_select(0, i + Wp) * (gx[b] * fy[b])
-            + m.index_select(0, i + (Wp + 1)) * (fx[b] * fy[b])
+        corners = (
+            (i, gx[b] * gy[b]),
+            (i + 1, fx[b] * gy[b]),
+            (i + Wp, gx[b] * fy[b]),
+            (i + (Wp + 1), fx[b] * fy[b]),
         )
+        s = running_sum(m.index_select(0, j) * weight for j, weight in corners)  # one corner at a time
         out.append(s.transpose(0, 1))  # C,HW
     return torch.stack(out).view(B, C, H, W)
 

@@ -109,3 +109,34 @@ def test_position_encoding_hand_values():
     expected = [math.sin(x), math.cos(x), math.sin(y), math.cos(y)]
     expected += [math.sin(w1 * x), math.cos(w1 * x), math.sin(w1 * y), math.cos(w1 * y)]
     torch.testing.assert_close(pe[:, 1, 2], torch.tensor(expected, dtype=torch.float32))
+
+
+def test_exported_form_one_encoder_call_per_volume_is_the_same_maths(monkeypatch):
+    """While exported, the eval-mode CVPE calls the camera encoder once per warped volume (one volume
+    alive at a time in ONNX Runtime) instead of once over all of them: the same enhanced source
+    features to float rounding, pairs in the same order (batch 2, 3 sources, BatchNorm statistics set)."""
+    from monomvsnet.models import cvpe
+
+    torch.manual_seed(0)
+    B, V, C, h, w = 2, 4, 16, 4, 6
+    enhancer = SourceEnhancer(d_model=C, heads=2, pairs=1, planes=2).eval()
+    for module in enhancer.modules():
+        if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+            module.running_mean.normal_()
+            module.running_var.uniform_(0.5, 2.0)
+    K1 = K.float().expand(B, V, 3, 3).clone()
+    K1[:, :, 0, 2] += torch.arange(B * V, dtype=torch.float32).view(B, V)  # a different camera per view
+    Es = E.float().expand(B, V, 4, 4).clone()
+    Es[:, :, 0, 3] += torch.linspace(0.0, 0.3, B * V).view(B, V)
+    inputs = (
+        torch.randn(B, C, h, w),
+        [torch.randn(B, V - 1, C, h, w)],
+        K1,
+        Es,
+        torch.tensor([[1.0, 10.0]] * B),
+    )
+    with torch.no_grad():
+        (want,) = enhancer(*inputs)
+        monkeypatch.setattr(cvpe, "is_exporting", lambda: True)
+        (got,) = enhancer(*inputs)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)

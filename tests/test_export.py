@@ -7,6 +7,7 @@ the other the whole network with 5 views. Agreement thresholds are the ones the 
 """
 
 import importlib.util
+import json
 import os
 import subprocess
 import sys
@@ -190,6 +191,52 @@ def test_finest_fpn_level_export_form_is_the_same_maths():
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
+class _FourTerms(torch.nn.Module):
+    """x * w0 + x * w1 + x * w2 + x * w3, summed by running_sum or by Python's left-to-right sum."""
+
+    def __init__(self, running: bool) -> None:
+        super().__init__()
+        self.weights = torch.nn.Parameter(torch.randn(4, 1, 8, 1, 1))
+        self.running = running
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        from monomvsnet.utils.tracing import running_sum
+
+        terms = (x * w for w in self.weights)
+        return running_sum(terms) if self.running else sum(terms)
+
+
+@needs_onnx
+@pytest.mark.parametrize("running, most_alive", [(True, 2), (False, 4)])
+def test_running_sum_makes_onnx_runtime_add_term_by_term(running, most_alive, tmp_path):
+    """ONNX Runtime runs a plainly traced sum of 4 products with all 4 alive before the first addition,
+    and running_sum's graph with at most 2 (the order of the runner's session, read from its profile);
+    both give the left-to-right sum."""
+    import onnxruntime as ort
+
+    from monomvsnet.export.runtime import session_options
+
+    module = _FourTerms(running)
+    x = torch.randn(1, 8, 16, 16)
+    options = session_options(ort, threads=1)
+    options.enable_profiling = True
+    options.profile_file_prefix = str(tmp_path / "profile")
+    session = ort.InferenceSession(onnx_proto(module, (x,)).SerializeToString(), options)
+    (got,) = session.run(None, {session.get_inputs()[0].name: x.numpy()})
+    events = json.loads(Path(session.end_profiling()).read_text())
+    ops = [
+        e["args"]["op_name"] for e in events if e.get("cat") == "Node" and e["name"].endswith("_kernel_time")
+    ]
+    assert sorted(ops) == ["Add"] * 3 + ["Mul"] * 4
+    alive = [ops[: i + 1].count("Mul") - ops[: i + 1].count("Add") for i in range(len(ops))]
+    assert max(alive) == most_alive, ops
+    with torch.no_grad():
+        want = ((x * module.weights[0] + x * module.weights[1]) + x * module.weights[2]) + x * module.weights[
+            3
+        ]
+    assert torch.equal(torch.from_numpy(got), want)
+
+
 def test_linear_attention_export_form_is_the_same_maths(monkeypatch):
     """The CVPE linear attention's exported form (batched matrix products instead of ONNX Runtime's slow
     Einsum) gives the einsum form's output to float rounding."""
@@ -211,10 +258,11 @@ def _error_line(capsys) -> str:
 
 
 @needs_onnx
-def test_runner_session_memory_settings(tmp_path):
-    """The runner's session holds no memory pattern and shrinks its arena after every run (the peak RSS
-    of repeated runs, README "Speed and memory"); graph optimisations and threads as ONNX Runtime's
-    defaults otherwise. A one-node graph with a sidecar stands in for an export."""
+def test_runner_session_memory_settings(tmp_path, monkeypatch):
+    """The runner's session holds no memory pattern, shrinks its arena after every run (the peak RSS
+    of repeated runs), stops the graph optimisations before the NCHWc layout (the 8-channel maps padded
+    to 16) and trims the heap after the load, README "Export"; threads as asked. A one-node graph with a
+    sidecar stands in for an export."""
     import onnx
     import onnxruntime as ort
     from onnx import TensorProto, helper
@@ -228,11 +276,16 @@ def test_runner_session_memory_settings(tmp_path):
     path = tmp_path / "m.onnx"
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), path)
     atomic_write_json(path.with_suffix(".json"), sidecar(ModelConfig(), 2, 64, 64, ["depth"]))
+    from monomvsnet.export import runtime
+
+    released = []
+    monkeypatch.setattr(runtime, "release_free_memory", lambda: released.append(True))
     network = OnnxNetwork(path, threads=1)
+    assert released == [True]  # the heap trimmed once, after the load
     options = network.session.get_session_options()
     assert not options.enable_mem_pattern
     assert options.enable_cpu_mem_arena
-    assert options.graph_optimization_level == ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    assert options.graph_optimization_level == ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
     assert (options.intra_op_num_threads, options.inter_op_num_threads) == (1, 1)
     assert network.run_options.get_run_config_entry("memory.enable_memory_arena_shrinkage") == "cpu:0"
 

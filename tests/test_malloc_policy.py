@@ -106,3 +106,40 @@ def test_huge_page_eligibility_of_an_unmapped_address_is_false():
     """An address in no mapping of the process (page 0) is not eligible: the reader does not carry an
     answer over from another mapping."""
     assert malloc._huge_page_eligible(0) is False
+
+
+RELEASE_PROBE = """
+import ctypes
+from monomvsnet.utils.malloc import keep_freed_memory, release_free_memory
+
+def rss_mib():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096 / 2**20
+
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype = ctypes.c_void_p
+keep_freed_memory()  # 256 MiB below both thresholds: freed, it stays in the heap
+blocks = [libc.malloc(1 << 20) for _ in range(256)]
+for b in blocks:
+    ctypes.memset(b, 1, 1 << 20)  # touched, so resident
+guard = libc.malloc(64)  # above the blocks: the heap's top cannot shrink past it
+before = rss_mib()
+for b in blocks:
+    libc.free(ctypes.c_void_p(b))
+freed = rss_mib()
+print(before - freed, release_free_memory(), freed - rss_mib())
+"""
+
+
+def test_release_free_memory_returns_freed_heap_pages():
+    """Freed heap blocks below the trim threshold stay resident until release_free_memory() (what
+    OnnxNetwork calls after loading a session), which hands them back: 256 MiB of freed blocks under a
+    live guard block."""
+    proc = subprocess.run(
+        [sys.executable, "-c", RELEASE_PROBE], capture_output=True, text=True, timeout=120, cwd=REPO
+    )
+    assert proc.returncode == 0, proc.stderr
+    kept, released, returned = proc.stdout.split()
+    assert float(kept) < 16  # free() alone gave (almost) nothing back
+    assert released == "True"
+    assert float(returned) > 200

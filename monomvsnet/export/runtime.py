@@ -18,6 +18,7 @@ import torch
 from ..config.model import ModelConfig
 from ..models.monomvsnet import check_depth_range
 from ..utils.errors import UserError
+from ..utils.malloc import release_free_memory
 from .exporter import INPUT_NAMES, SIDECAR_FORMAT
 
 
@@ -58,12 +59,20 @@ def read_sidecar(model_path: str | Path) -> dict:
 # points set (monomvsnet.utils.malloc) the heap fragments to a higher peak (3.1 GiB), 12 % slower.
 MEMORY_PATTERN = False
 RUN_CONFIG = {"memory.enable_memory_arena_shrinkage": "cpu:0"}
+# Graph optimisations up to "extended" (all but the layout ones). The "all" level adds the CPU provider's
+# NCHWc transformer: convolutions in a channel-blocked layout, with reorder copies at every boundary and the
+# channels padded to the block (16 floats with AVX-512), so the 8-channel full-resolution maps of the finest
+# stage, the largest tensors of the run, took twice their size. At 1152x832 with 5 views, 2 threads, each
+# session in its own process (README, "Export"): peak RSS 2.42-2.44 -> 1.92-1.94 GB together with the heap
+# trim after the load (about 0.07 GB of it), 0.98-1.03x the time, other output bits (the same agreement).
+GRAPH_OPTIMIZATION = "ORT_ENABLE_EXTENDED"
 
 
 def session_options(ort, threads: int = 0):
     """The ``SessionOptions`` of :class:`OnnxNetwork`: ``threads`` intra-op threads (0 = ONNX Runtime's
-    default), sequential execution, all graph optimisations, the memory settings above."""
+    default), sequential execution, the graph optimisations and memory settings above."""
     options = ort.SessionOptions()
+    options.graph_optimization_level = getattr(ort.GraphOptimizationLevel, GRAPH_OPTIMIZATION)
     if threads:
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
@@ -96,6 +105,7 @@ class OnnxNetwork:
         self.session = ort.InferenceSession(
             os.fspath(path), session_options(ort, threads), providers=providers or ["CPUExecutionProvider"]
         )
+        release_free_memory()  # the model file and its parse, freed by the load (utils.malloc)
         self.run_options = run_options(ort)
         self.output_names = [o.name for o in self.session.get_outputs()]
 

@@ -332,7 +332,10 @@ class SourceEnhancer(nn.Module):
                 yield plane_sweep_warp(ref, relative_projection(P[:, 0], P_src), planes), i2w[:, n + 1]
                 yield plane_sweep_warp(src[:, n], relative_projection(P_src, P[:, 0]), planes), i2w[:, 0]
 
-        if encoder.training:
+        if encoder.training or is_exporting():
+            # Exported: one call per warp too, so that ONNX Runtime holds one warped volume at a time
+            # instead of all 2 S of them and their concatenation (the buffer writes below would be
+            # scatters in the graph); the same values to float rounding.
             out = [encoder(volume, camera) for volume, camera in calls()]
             # Back to the b * S + n order of the pairs.
             return torch.stack(out[0::2], dim=1).flatten(0, 1), torch.stack(out[1::2], dim=1).flatten(0, 1)
@@ -340,19 +343,12 @@ class SourceEnhancer(nn.Module):
         # is the same maths; it stays one call because small matrix products (the camera MLP, the 1x1
         # convs at low resolution) round differently for other batch sizes. The warps go straight into
         # that call's input, one source at a time (no concatenated copy of all of them).
-        if is_exporting():
-            # In an exported graph the writes below would be scatters over the whole buffer: the same
-            # values, stacked (direction, batch element, source).
-            warps = [volume for volume, _ in calls()]
-            volumes = torch.stack([torch.stack(warps[0::2], 1), torch.stack(warps[1::2], 1)])
-            del warps
-        else:
-            volumes = None
-            for k, (volume, _) in enumerate(calls()):
-                if volumes is None:
-                    volumes = volume.new_empty((2, B, S, *volume.shape[1:]))
-                volumes[k % 2, :, k // 2] = volume  # direction, batch element, source
-                del volume
+        volumes = None
+        for k, (volume, _) in enumerate(calls()):
+            if volumes is None:
+                volumes = volume.new_empty((2, B, S, *volume.shape[1:]))
+            volumes[k % 2, :, k // 2] = volume  # direction, batch element, source
+            del volume
         cameras = torch.cat(
             [i2w[:, 1:].reshape(B * S, 4, 4), i2w[:, :1].expand(B, S, 4, 4).reshape(B * S, 4, 4)]
         )

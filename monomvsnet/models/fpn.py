@@ -7,7 +7,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
-from ..utils.tracing import is_exporting
+from ..utils.tracing import is_exporting, running_sum
 from .kernels import batch_norm, use_onednn
 
 
@@ -156,27 +156,32 @@ def _lateral_conv3x3(
     """``out(inner(fine) + up2(coarse))`` for a 1x1 ``inner`` and a bias-free 3x3 ``out``, as exported.
 
     An exported graph has no in-place bands, and ONNX Runtime held the lateral map, the upsampled map
-    and their sum at full resolution. Here ``inner`` is folded into ``out`` (one 3x3 convolution of the
-    narrow ``fine`` map, plus the response of ``inner``'s bias under ``out``'s zero padding), and
-    ``out(up2(coarse))`` is taken tap by tap: upsampling acts on each channel alone, so it commutes with
-    ``out``'s channel mix, and ``out(up2(c)) = sum over its 9 taps of shift(up2(W_tap c))``, with the
-    zero-filled shift as ``out``'s padding. So no 64-channel full-resolution map exists (ONNX Runtime
-    held it and its blocked copy, 234 MiB each at 1152x832), only 8-channel ones: the same values to
-    float rounding (convolutions are linear).
+    and their sum at full resolution. Here ``inner``'s weight is folded into ``out`` (one 3x3 convolution
+    of the narrow ``fine`` map) and ``out(up2(coarse + b))``, with ``inner``'s bias ``b``, is taken tap by
+    tap: upsampling acts on each channel alone and keeps constants (its weights sum to 1), so it commutes
+    with ``out``'s channel mix and the bias can ride on the coarse side, and ``out(up2(c)) = sum over its
+    9 taps of shift(up2(W_tap c))``, with the zero-filled shift as ``out``'s padding. So no 64-channel
+    full-resolution map exists (ONNX Runtime held it and its blocked copy, 234 MiB each at 1152x832), only
+    8-channel ones: the same values to float rounding (convolutions are linear).
+
+    The terms are summed by :func:`running_sum`, so ONNX Runtime adds them one by one instead of holding
+    all nine shifted maps (9 x 29 MiB at 1152x832).
     """
     weight = out.weight  # O,M,3,3
     folded = torch.einsum("omyx,mc->ocyx", weight, inner.weight[:, :, 0, 0])  # O,C,3,3
-    bias = torch.einsum("omyx,m->oyx", weight, inner.bias).unsqueeze(1)  # O,1,3,3: bias through the padding
-    ones = fine.new_ones(1, 1, *fine.shape[-2:])
-    acc = F.conv2d(fine, folded, padding=1) + F.conv2d(ones, bias, padding=1)
     O = weight.shape[0]
     H, W = fine.shape[-2:]
-    taps = F.conv2d(coarse, weight.permute(2, 3, 0, 1).reshape(9 * O, -1, 1, 1))  # channel (3 dy + dx) O + o
-    for k in range(9):
-        dy, dx = divmod(k, 3)
-        up = F.pad(_up2(taps[:, k * O : (k + 1) * O]), (1, 1, 1, 1))
-        acc = acc + up[:, :, dy : dy + H, dx : dx + W]
-    return acc
+    tap_weight = weight.permute(2, 3, 0, 1).reshape(9 * O, -1)  # row (3 dy + dx) O + o
+    taps = F.conv2d(coarse, tap_weight[:, :, None, None], tap_weight @ inner.bias)
+
+    def terms():
+        yield F.conv2d(fine, folded, padding=1)
+        for k in range(9):
+            dy, dx = divmod(k, 3)
+            up = F.pad(_up2(taps[:, k * O : (k + 1) * O]), (1, 1, 1, 1))
+            yield up[:, :, dy : dy + H, dx : dx + W]
+
+    return running_sum(terms())
 
 
 def _conv3x3_rows(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:

@@ -8,7 +8,9 @@ of inference creeps up from view to view (figures in the README, "Speed and memo
 
 The settings hold for the whole process, so the library never calls these functions itself: the entry
 points do (train.py, test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks), one policy per
-process. The two malloc policies are no-ops without glibc (other platforms, musl). :func:`huge_pages`
+process. :func:`release_free_memory` sets nothing: it hands the heap's free pages back once, so the library
+may call it after a load that frees much (an ONNX Runtime session). All three are no-ops without glibc
+(other platforms, musl). :func:`huge_pages`
 puts inference's large tensors on transparent huge pages (PyTorch's own switch, Linux only).
 
 :func:`peak_memory_gb` is the one peak-memory measure that inference's timing.json and the benchmarks
@@ -55,6 +57,19 @@ def keep_freed_memory() -> bool:
     the process) keeps them. Returns whether glibc accepted it.
     """
     return _mallopt(_M_MMAP_THRESHOLD, 1 << 30) and _mallopt(_M_TRIM_THRESHOLD, 1 << 30)
+
+
+def release_free_memory() -> bool:
+    """Hand the free pages of glibc's heaps back to the system now (``malloc_trim(0)``), changing no setting.
+
+    Loading an ONNX Runtime session reads the model file, parses it and copies its weights: the first two
+    are freed again but, under a fixed mmap threshold, stay in the heap as free memory (0.25 GB of RSS at
+    the export of 1152x832). Returns whether glibc released anything.
+    """
+    try:
+        return bool(ctypes.CDLL("libc.so.6").malloc_trim(0))
+    except (OSError, AttributeError):
+        return False
 
 
 # The kernel's transparent-huge-page mode: "always", "madvise" or "never", the one in use in brackets.
