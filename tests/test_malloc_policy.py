@@ -131,6 +131,7 @@ print(before - freed, release_free_memory(), freed - rss_mib())
 """
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim and /proc")
 def test_release_free_memory_returns_freed_heap_pages():
     """Freed heap blocks below the trim threshold stay resident until release_free_memory() (what
     OnnxNetwork calls after loading a session), which hands them back: 256 MiB of freed blocks under a
