@@ -27,6 +27,7 @@ from monomvsnet.inference.config import load_inference_config
 from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.checkpoint import save_model_checkpoint
 from monomvsnet.synthetic import render_scene
+from monomvsnet.utils.tracing import running_sum
 
 REPO = Path(__file__).resolve().parents[1]
 HAVE_ONNX = all(importlib.util.find_spec(name) for name in ("onnx", "onnxscript", "onnxruntime"))
@@ -200,8 +201,6 @@ class _FourTerms(torch.nn.Module):
         self.running = running
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        from monomvsnet.utils.tracing import running_sum
-
         terms = (x * w for w in self.weights)
         return running_sum(terms) if self.running else sum(terms)
 
@@ -231,9 +230,9 @@ def test_running_sum_makes_onnx_runtime_add_term_by_term(running, most_alive, tm
     alive = [ops[: i + 1].count("Mul") - ops[: i + 1].count("Add") for i in range(len(ops))]
     assert max(alive) == most_alive, ops
     with torch.no_grad():
-        want = ((x * module.weights[0] + x * module.weights[1]) + x * module.weights[2]) + x * module.weights[
-            3
-        ]
+        want = x * module.weights[0]
+        for w in module.weights[1:]:
+            want = want + x * w  # left to right
     assert torch.equal(torch.from_numpy(got), want)
 
 

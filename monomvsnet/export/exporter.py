@@ -80,8 +80,9 @@ def export_onnx(
     Uses ``torch.onnx.export(dynamo=True)`` (``torch.export`` + onnxscript), opset :data:`OPSET`.
     The graph is traced under ``torch.no_grad()``, so it is the lean inference path that
     ``test.py`` runs (one FPN image at a time above 256x256 pixels), but with whole-map convolutions
-    instead of row bands and a stacked CVPE input (``utils.tracing.is_exporting()``; the same values):
-    partial writes would be scatters over the whole tensor in ONNX.
+    instead of row bands and one CVPE camera-encoder call per warped volume instead of a buffer
+    (``utils.tracing.is_exporting()``; the same values to float rounding): partial writes would be
+    scatters over the whole tensor in ONNX.
     ``torch.inverse`` is translated by :mod:`.onnx_ops`, and Depth Anything V2's attention into ONNX
     Runtime's contrib ``com.microsoft.MultiHeadAttention`` (``standard_ops=True``: ONNX's own
     operators only, for other runtimes; slower in ONNX Runtime, with the whole score matrix in memory);
