@@ -214,6 +214,61 @@ def test_adam_is_multi_tensor_with_the_per_parameter_steps(tmp_path):
     assert all(g["foreach"] is True for g in resumed.optimizer.param_groups)
 
 
+class Deep(torch.nn.Module):
+    """Toy's task through a few layers (several gradients to pack)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.layers = torch.nn.Sequential(
+            torch.nn.Linear(2, 8),
+            torch.nn.Tanh(),
+            torch.nn.Linear(8, 8),
+            torch.nn.Tanh(),
+            torch.nn.Linear(8, 1),
+        )
+
+    def forward(self, x):
+        return {"y": self.layers(x)}
+
+
+def test_gradients_are_packed_into_one_block_with_the_same_steps(tmp_path, monkeypatch):
+    """After the first step every gradient is a view of one flat buffer (zeroed in place from then on), and
+    the run takes the steps of the unpacked one (fresh gradients every step) bit for bit."""
+    import monomvsnet.training.trainer as trainer_module
+
+    def run(folder):
+        cfg = toy_cfg(tmp_path / folder, "train.batch_size=2", "train.epochs=3", "train.weight_decay=0.01")
+        torch.manual_seed(0)
+        trainer = Trainer(cfg, Deep(), toy_loss, TOY_DATA, model_inputs=("x",))
+        return trainer, trainer.fit()
+
+    packed, history = run("packed")
+    storages = {p.grad.untyped_storage().data_ptr() for p in packed.params}
+    assert len(packed.params) == 6 and len(storages) == 1 and packed._grads_packed
+    monkeypatch.setattr(trainer_module, "pack_gradients", lambda params: False)
+    plain, plain_history = run("plain")
+    assert len({p.grad.untyped_storage().data_ptr() for p in plain.params}) == 6  # really unpacked
+    assert len(history) == 12 and history == plain_history
+    assert all(torch.equal(a, b) for a, b in zip(packed.params, plain.params))
+
+
+def test_pack_gradients_keeps_values_and_skips_what_it_cannot_view():
+    """pack_gradients moves each contiguous gradient into one buffer with its values; a parameter without
+    a gradient, or with a gradient in another layout, keeps what it has; nothing to move returns False."""
+    from monomvsnet.training.trainer import pack_gradients
+
+    a, b, c, none = (torch.nn.Parameter(torch.zeros(s)) for s in ((2, 3), (4,), (3, 2), (5,)))
+    assert not pack_gradients([a, b, c, none])
+    a.grad, b.grad = torch.randn(2, 3), torch.randn(4)
+    c.grad = torch.randn(2, 3).t()  # not contiguous
+    want = [a.grad.clone(), b.grad.clone(), c.grad.clone()]
+    c_storage = c.grad.untyped_storage().data_ptr()
+    assert pack_gradients([a, b, c, none])
+    assert a.grad.untyped_storage().data_ptr() == b.grad.untyped_storage().data_ptr() != c_storage
+    assert c.grad.untyped_storage().data_ptr() == c_storage and none.grad is None
+    assert all(torch.equal(g, w) for g, w in zip((a.grad, b.grad, c.grad), want))
+
+
 # ---------------------------------------------------------------------------- MonoMVSNet on the scene
 def test_optimizer_holds_exactly_the_trainable_parameters(scene, tmp_path):
     """With the released configuration the optimiser holds the 2,833,944 trainable parameters and no

@@ -81,6 +81,34 @@ logger = logging.getLogger(__name__)
 MODEL_INPUTS = ("images", "intrinsics", "extrinsics", "depth_range", "edge_images")
 
 
+def pack_gradients(params: Sequence[torch.Tensor]) -> bool:
+    """Move the parameters' gradients into one flat buffer per device and dtype, values kept.
+
+    Autograd allocates each gradient in the backward, among that step's activations. The few hundred
+    small gradients then live on through the next step and split the freed heap into pieces that its
+    large activations do not fit, so the heap grows past what one step needs. In one block, and zeroed in
+    place from then on (``zero_grad(set_to_none=False)``), they leave the heap whole. The steps stay the
+    same bit for bit: the backward adds each gradient to a zeroed one (``0 + g == g``). A gradient of a
+    layout other than the parameter's contiguous one stays where it is.
+
+    Returns:
+        Whether any gradient was moved (False before the first backward).
+    """
+    groups: dict[tuple, list[torch.Tensor]] = {}
+    for p in params:
+        if p.grad is not None and p.grad.is_contiguous() and p.is_contiguous() and not p.grad.is_sparse:
+            groups.setdefault((p.grad.device, p.grad.dtype), []).append(p)
+    for (device, dtype), members in groups.items():
+        flat = torch.empty(sum(p.numel() for p in members), device=device, dtype=dtype)
+        offset = 0
+        for p in members:
+            view = flat[offset : offset + p.numel()].view_as(p)
+            view.copy_(p.grad)
+            p.grad = view
+            offset += p.numel()
+    return bool(groups)
+
+
 def warmup_multistep(
     steps_per_epoch: int, milestones: Sequence[int], gamma: float, warmup_iters: int, warmup_factor: float
 ) -> Callable[[int], float]:
@@ -184,6 +212,7 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
         self.best: float | None = None
         self.history: list[dict[str, float]] = []  # one record per step of this process
         self._grads_checked = False
+        self._grads_packed = False  # pack_gradients() after the first step of this process
         self._tic, self._tic_step = time.perf_counter(), 0
         self.run_dir = Path(cfg.log.run_dir)
         # The run folder is written from fit() on (after a resume's checkpoint has loaded), not here.
@@ -292,7 +321,8 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
         with self._autocast():
             pred = self._forward(self.net, batch)
             losses = self.loss_fn(pred, batch)
-        self.optimizer.zero_grad(set_to_none=True)
+        # In place once the gradients are packed (after this process's first step); until then there are none.
+        self.optimizer.zero_grad(set_to_none=not self._grads_packed)
         self.scaler.scale(losses["total"]).backward()
         if not self._grads_checked:
             self._check_every_parameter_has_grad()
@@ -311,6 +341,8 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
             warnings.filterwarnings("ignore", "Detected call of `lr_scheduler.step")
             self.scheduler.step()
         self.step, self.step_in_epoch = self.step + 1, self.step_in_epoch + 1
+        if not self._grads_packed:
+            self._grads_packed = pack_gradients(self.params)
 
         values = scalars(losses)
         record = dict(zip(values, torch.stack(list(values.values())).tolist()))
