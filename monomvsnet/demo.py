@@ -39,9 +39,16 @@ from .inference.config import load_inference_config
 from .inference.layout import ScanOutputs, copy_cams_and_images, write_maps
 from .inference.runner import run_inference
 from .synthetic.layouts import render_scene
-from .utils.atomic import atomic_write_json
-from .utils.errors import run_cli
+from .utils.atomic import (
+    atomic_write_json,
+    recover_interrupted_swap,
+    remove_dir,
+    replace_dir,
+    staging_dir_for,
+)
+from .utils.errors import UserError, run_cli
 from .utils.malloc import fixed_mmap_threshold
+from .utils.run_dir import check_output_folder, mark_folder
 
 logger = logging.getLogger("monomvsnet.demo")
 
@@ -177,11 +184,32 @@ class _Progress:
 def run_demo(out: Path, seed: int = 0, steps: int = 400) -> dict:
     """Run the five steps of the module docstring into ``out``; return the metrics (also ``metrics.json``).
 
+    The run is built in the sibling folder ``.{out name}.incomplete`` and replaces ``out`` when it has
+    succeeded. ``out`` must be new, empty, or the folder of an earlier demo holding no file of the
+    user's (:func:`monomvsnet.utils.run_dir.check_output_folder`); anything else is refused untouched.
+
     It leaves glibc's malloc policy to the caller; :func:`main` fixes the mmap threshold once for the
     whole run (:func:`monomvsnet.utils.malloc.fixed_mmap_threshold`).
     """
+    final = out
+    recover_interrupted_swap(final)
+    check_output_folder(final, "demo", replace=True, option="--out", hint="", error=UserError)
+    out = staging_dir_for(final)
+    remove_dir(out)  # the unfinished folder of a killed demo
+    out.mkdir(parents=True)
+    try:
+        metrics = _run_demo(out, final, seed, steps)
+        mark_folder(out, "demo")
+        replace_dir(out, final)
+    except BaseException:
+        remove_dir(out)
+        raise
+    return metrics
+
+
+def _run_demo(out: Path, final: Path, seed: int, steps: int) -> dict:
+    """run_demo's work, into the staging folder ``out``; the paths it reports are those under ``final``."""
     start = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
     timings = {}
     progress = _Progress()
 
@@ -254,9 +282,9 @@ def run_demo(out: Path, seed: int = 0, steps: int = 400) -> dict:
         "seconds": {k: round(v, 1) for k, v in timings.items()}
         | {"total": round(time.perf_counter() - start, 1)},
         "outputs": {
-            "ply": str(fused.ply),
-            "depth": str(out / "depth" / scene.name),
-            "train": str(out / "train"),
+            "ply": str(final / fused.ply.relative_to(out)) if fused.ply is not None else None,
+            "depth": str(final / "depth" / scene.name),
+            "train": str(final / "train"),
         },
     }
     atomic_write_json(out / "metrics.json", metrics)

@@ -800,3 +800,73 @@ def test_one_line_error_through_a_subprocess(generic):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     lines = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert proc.returncode == 2 and len(lines) == 1 and str(path) in lines[0], proc.stderr
+
+
+# ------------------------------------------------------------------------------------------- ONNX models
+
+
+def _images_graph(path: Path, views: int, size: int) -> None:
+    """A one-node ONNX graph whose input ``images`` has the export's shape [1, views, 3, size, size]."""
+    pytest.importorskip("onnx", reason='needs the onnx extra: pip install -e ".[onnx]"')
+    from onnx import TensorProto, helper
+
+    images = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, views, 3, size, size])
+    out = helper.make_tensor_value_info("out", TensorProto.FLOAT, [1, views, 3, size, size])
+    graph = helper.make_graph([helper.make_node("Identity", ["images"], ["out"])], "g", [images], [out])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 10
+    path.write_bytes(model.SerializeToString())
+
+
+@pytest.mark.parametrize(
+    "case, fragment",
+    [
+        ("truncated", "not a readable ONNX model"),
+        ("not onnx", "not a readable ONNX model"),
+        ("sidecar of another export", "come from different exports"),
+        ("sidecar without model_config", "lacks model_config"),
+        ("sidecar with views=0", "views=0"),
+        ("sidecar of another format", "not a monomvsnet"),
+    ],
+)
+def test_onnx_model_that_does_not_fit_its_sidecar(scene, tmp_path, case, fragment):
+    """test.py runtime=onnxruntime with an ONNX file that is truncated, not ONNX, or disagrees with its
+    sidecar (views, a missing field, a value out of range, another format): exit 2 with one line naming the
+    file, before any output is written."""
+    pytest.importorskip("onnxruntime", reason='needs the onnx extra: pip install -e ".[onnx]"')
+    from monomvsnet.config.model import ModelConfig
+    from monomvsnet.export.exporter import SIDECAR_FORMAT
+
+    model = tmp_path / "model.onnx"
+    _images_graph(model, views=3, size=64)
+    meta = {"format": SIDECAR_FORMAT, "views": 3, "height": 64, "width": 64}
+    meta["model_config"] = ModelConfig().to_dict()
+    if case == "truncated":
+        truncate(model)
+    elif case == "not onnx":
+        model.write_text("this is a text file named model.onnx\n")
+    elif case == "sidecar of another export":
+        meta["views"] = 5
+    elif case == "sidecar without model_config":
+        del meta["model_config"]
+    elif case == "sidecar with views=0":
+        meta["views"] = 0
+    else:
+        meta["format"] = "something else"
+    model.with_suffix(".json").write_text(json.dumps(meta))
+    out = tmp_path / "out"
+    cmd = [
+        sys.executable,
+        "test.py",
+        "--config",
+        "configs/generic_test.yaml",
+        f"dataset.root={scene / 'generic'}",
+    ]
+    cmd += [f"output_dir={out}", "runtime=onnxruntime", f"onnx_model={model}", "dataset.num_views=3"]
+    proc = subprocess.run(
+        cmd, cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=300
+    )
+    errors = [line for line in proc.stderr.splitlines() if "error: " in line]
+    assert proc.returncode == 2 and len(errors) == 1 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    assert fragment in errors[0] and "model." in errors[0], errors[0]
+    assert not out.exists()

@@ -341,10 +341,12 @@ def test_ply_format_colours_and_masks(noise_results):
 
 
 def test_zero_points_warns_and_writes_no_ply(scene, tmp_path, caplog):
-    """No surviving point: a warning naming the scan, and no PLY (a stale one is removed)."""
+    """No surviving point: a warning naming the scan, and no PLY (the stale one of an earlier fusion of the
+    scan is removed)."""
     write_inputs(scene, tmp_path, scan="scan7", views=range(V))
     stale = tmp_path / "mvsnet007_l3.ply"
-    stale.write_text("old")
+    (earlier,) = run_fusion(load_fusion_config(None, [], str(tmp_path)))
+    assert earlier.ply == stale and stale.is_file()
     with caplog.at_level(logging.WARNING, logger="monomvsnet.fusion"):
         (result,) = run_fusion(load_fusion_config(None, ["dynamic.conf=1.0"], str(tmp_path)))
     assert result.num_points == 0 and result.ply is None and not stale.exists()

@@ -30,6 +30,7 @@ from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.weights import load_torch_file
 from monomvsnet.sfm.colmap import ConvertConfig, convert_model
 from monomvsnet.sfm.colmap_model import ColmapError
+from monomvsnet.sfm.previous_run import OUTPUT_PARTS
 from monomvsnet.sfm.reconstruct import reconstruct
 from monomvsnet.sfm.steps import ReconstructConfig, ReconstructError
 from monomvsnet.synthetic.layouts import render_scene
@@ -38,6 +39,7 @@ from monomvsnet.training.run import main as train_main
 from monomvsnet.training.run import prepare
 from monomvsnet.utils.atomic import is_temporary, json_text, remove_stale_temporaries, staging_dir_for
 from monomvsnet.utils.errors import CheckpointError
+from monomvsnet.utils.run_dir import MARKER, mark_folder, record_files
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
@@ -330,7 +332,7 @@ def run_test_py(scene: Path, out: Path, *extra: str, wait: bool = True):
 
 def view_files(out: Path) -> dict[str, bytes]:
     """The per-view outputs (config.yaml and timing.json name the run and its times)."""
-    return {k: v for k, v in snapshot(out).items() if k not in ("config.yaml", "timing.json")}
+    return {k: v for k, v in snapshot(out).items() if k not in ("config.yaml", "timing.json", MARKER)}
 
 
 @pytest.fixture(scope="module")
@@ -343,9 +345,11 @@ def infer_reference(infer_scene, tmp_path_factory):
 
 
 def earlier_output(reference: Path, out: Path) -> dict[str, bytes]:
-    """A copy of the reference run plus a stale view that the new run does not write."""
+    """A copy of the reference run plus a stale view that the new run does not write (an earlier run of
+    more views made it: its marker lists it)."""
     shutil.copytree(reference, out)
     (out / "generic" / "depth_est" / "00000042.pfm").write_bytes(b"stale view of an earlier run")
+    record_files(out, "inference", {"generic/depth_est/00000042.pfm": "inference"})
     return snapshot(out)
 
 
@@ -498,8 +502,9 @@ def test_colmap2mvs_refuses_a_non_empty_folder_and_a_failed_overwrite_keeps_it(t
     out = tmp_path / "scene"
     (out / "cams").mkdir(parents=True)
     (out / "cams" / "00000000_cam.txt").write_text("an earlier scene")
+    mark_folder(out, "colmap2mvs")  # an earlier conversion made it
     before = snapshot(out)
-    with pytest.raises(ColmapError, match=r"not empty.*--overwrite"):
+    with pytest.raises(ColmapError, match=r"already holds an earlier run: pass --overwrite"):
         convert_model(tmp_path / "no_model", out)
     with pytest.raises(ColmapError):
         convert_model(tmp_path / "no_model", out, cfg=ConvertConfig(overwrite=True))
@@ -519,6 +524,7 @@ def test_reconstruct_overwrite_that_fails_keeps_the_earlier_result(tmp_path, mon
     for name, text in (("scene/pair.txt", "old pairs"), ("points.ply", "old cloud"), ("summary.json", "{}")):
         (out / name).parent.mkdir(parents=True, exist_ok=True)
         (out / name).write_text(text)
+    mark_folder(out, "reconstruct", OUTPUT_PARTS)  # an earlier run of reconstruct made them
     (out / "notes.txt").write_text("the user's own file")
     before = snapshot(out)
 
@@ -541,3 +547,245 @@ def test_reconstruct_overwrite_that_fails_keeps_the_earlier_result(tmp_path, mon
     with pytest.raises(ReconstructError, match="--overwrite"):
         reconstruct(images, out, ReconstructConfig(until="sfm"))
     assert snapshot(out) == before
+
+
+# ------------------------------------------------------------------------------------------ data safety
+# Each example of the data-safety review, through the real command lines: a one-line error naming the path
+# or view (exit 2), and every file of the user's byte-identical afterwards.
+
+
+def run_cli(*cmd: str, cwd: Path = REPO, env: dict | None = None, fsize: int | None = None):
+    """Run a command line of the repository (``python test.py ...``); ``fsize``: RLIMIT_FSIZE in bytes."""
+
+    def limit():
+        import resource
+
+        resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, resource.RLIM_INFINITY))
+
+    return subprocess.run(
+        [sys.executable, *cmd],
+        cwd=cwd,
+        env=env or ENV,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        preexec_fn=limit if fsize is not None else None,
+    )
+
+
+def one_line_error(proc, *names: str) -> str:
+    """The run failed with exit 2 and one ``error:`` line that names each of ``names``; that line."""
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-3000:])
+    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    errors = [line for line in proc.stderr.splitlines() if "error: " in line]
+    assert len(errors) == 1, proc.stderr[-3000:]
+    for name in names:
+        assert name in errors[0], (name, errors[0])
+    return errors[0]
+
+
+def user_folder(path: Path) -> Path:
+    """A folder of the user's: notes, photos, a sub-folder."""
+    (path / "sub").mkdir(parents=True, exist_ok=True)
+    (path / "notes.txt").write_text("the user's notes")
+    (path / "sub" / "photo.jpg").write_bytes(b"\xff\xd8 not really a photo")
+    return path
+
+
+@pytest.mark.parametrize("where", ["the scene", "above the scene", "a user folder", "a run with a user file"])
+def test_test_py_overwrite_never_replaces_what_it_did_not_make(infer_scene, infer_reference, tmp_path, where):
+    """test.py ... overwrite=true into the scene itself, into a folder that holds the scene, into a non-empty
+    folder that test.py did not make, or into an earlier run to which the user added a file: exit 2 with
+    one line naming output_dir (and the file), and every file under the folder byte-identical."""
+    scene = tmp_path / "scene"
+    shutil.copytree(infer_scene, scene)
+    out = {
+        "the scene": scene,
+        "above the scene": user_folder(tmp_path),
+        "a user folder": user_folder(tmp_path / "mine"),
+        "a run with a user file": tmp_path / "run",
+    }[where]
+    if where == "a run with a user file":
+        shutil.copytree(infer_reference, out)
+        (out / "generic" / "my_edit.txt").write_text("the user's file inside an earlier run")
+    before = snapshot(out)
+    proc = run_test_py(scene, out, "overwrite=true")
+    line = one_line_error(proc, f"output_dir={out}")
+    if where == "a run with a user file":
+        assert "generic/my_edit.txt" in line
+    assert snapshot(out) == before
+    assert not staging_dir_for(out).exists()
+
+
+@pytest.mark.parametrize("place", ["cwd", "home"])
+def test_test_py_refuses_the_current_and_the_home_directory(infer_scene, tmp_path, place):
+    """output_dir=. (the current directory) or output_dir=$HOME: refused before anything is written, even
+    when empty of results: the folder is replaced as a whole."""
+    here = user_folder(tmp_path / "here")
+    env = {**ENV, "HOME": str(here)} if place == "home" else ENV
+    out = "." if place == "cwd" else str(here)
+    before = snapshot(here)
+    proc = run_cli(
+        str(REPO / "test.py"),
+        "--config",
+        str(REPO / "configs" / "generic_test.yaml"),
+        *infer_overrides(infer_scene, Path(out), "overwrite=true"),
+        cwd=here if place == "cwd" else tmp_path,
+        env=env,
+    )
+    one_line_error(proc, f"output_dir={out}", "current directory" if place == "cwd" else "home directory")
+    assert snapshot(here) == before
+
+
+def test_colmap2mvs_into_its_own_model_is_refused(tmp_path):
+    """monomvsnet-colmap2mvs MODEL MODEL --overwrite: exit 2 naming OUT and MODEL; the model is untouched
+    (before, the model it was asked to read was deleted)."""
+    model = tmp_path / "sparse"
+    model.mkdir()
+    for name in ("cameras.txt", "images.txt", "points3D.txt"):
+        (model / name).write_text(f"# a COLMAP {name}\n")
+    before = snapshot(model)
+    proc = run_cli("-m", "monomvsnet.sfm.colmap", str(model), str(model), "--overwrite")
+    one_line_error(proc, f"OUT={model}", "MODEL")
+    assert snapshot(model) == before
+
+
+def test_demo_keeps_the_files_of_the_user_in_its_out_folder(tmp_path):
+    """python -m monomvsnet.demo --out DIR, DIR holding the user's files: exit 2 naming --out, before the
+    demo starts; DIR is byte-identical (before, its files were deleted)."""
+    out = user_folder(tmp_path / "mine")
+    before = snapshot(out)
+    proc = run_cli("-m", "monomvsnet.demo", "--out", str(out))
+    one_line_error(proc, f"--out={out}")
+    assert snapshot(out) == before and not staging_dir_for(out).exists()
+
+
+@pytest.fixture
+def two_scans(fusion_inputs, tmp_path):
+    """make_scans(a, b): an input folder with the 6-view scan copied under the names ``a`` and ``b``."""
+
+    def make(*names: str) -> Path:
+        root = tmp_path / "results"
+        for name in names:
+            shutil.copytree(fusion_inputs / "scan1", root / name)
+        return root
+
+    return make
+
+
+@pytest.mark.parametrize(
+    "scans, options, named",
+    [
+        (("room1_day", "room1_night"), [], ["room1_day", "room1_night", "mvsnet001_l3.ply"]),
+        (("scan1", "scan01"), [], ["scan01", "scan1", "mvsnet001_l3.ply"]),
+        (("scanA", "SCANa"), ["ply_name='{scan}.ply'"], ["SCANa", "scanA"]),
+        (("scan1", "scan2"), ["ply_name=points.ply"], ["scan1", "scan2", "points.ply"]),
+        (("scan1",), ["ply_name=../../x_{scan}.ply"], ["ply_name", "../../x_{scan}.ply"]),
+    ],
+)
+def test_fusion_output_names_are_one_per_scan_and_inside_the_output(two_scans, scans, options, named):
+    """fusion.py over scans whose PLY names collide (also case-insensitively), a fixed ply_name for two
+    scans, or a ply_name that leaves the output folder: exit 2 naming the scans / the template, before any
+    PLY is written; the input folder (and the folders above it) byte-identical."""
+    root = two_scans(*scans)
+    before = snapshot(root.parent)
+    proc = run_cli("fusion.py", "--input", str(root), *options)
+    one_line_error(proc, *named)
+    assert snapshot(root.parent) == before
+
+
+def test_fusion_cleanup_deletes_only_its_own_scans_ply(two_scans):
+    """A scan that fuses to no point deletes the PLY that an earlier fusion of that scan made, never a PLY
+    of the same name that the user put there: that one is refused by name, and nothing is touched."""
+    root = two_scans("scan1", "scan2")
+    proc = run_cli("fusion.py", "--input", str(root), "scans=[scan1]")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (root / "mvsnet001_l3.ply").is_file()
+    # The user's own cloud under the name that scan2 would get; a no-point fusion must not delete it.
+    (root / "mvsnet002_l3.ply").write_bytes(b"ply\nthe user's own cloud\n")
+    before = snapshot(root)
+    proc = run_cli("fusion.py", "--input", str(root), "dynamic.conf=1.0")
+    one_line_error(proc, "mvsnet002_l3.ply", "scan2")
+    assert snapshot(root) == before
+    # scan1's PLY of the earlier fusion is deleted when no point survives (the stale-output cleanup).
+    proc = run_cli("fusion.py", "--input", str(root), "dynamic.conf=1.0", "scans=[scan1]")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert not (root / "mvsnet001_l3.ply").exists() and (root / "mvsnet002_l3.ply").is_file()
+
+
+@pytest.mark.parametrize(
+    "line, named",
+    [("0 1 0 1.0", "lists itself"), ("0 2 1 1.0 1 0.5", "more than once"), ("0 1 9 1.0", "9")],
+)
+def test_pair_lists_without_a_multi_view_check_are_refused(fusion_inputs, infer_scene, tmp_path, line, named):
+    """A pair list where view 0's only source is itself, with a duplicate source, or with a source that is
+    not a view of the scene: fusion.py and test.py exit 2 naming pair.txt, its line and the view; nothing
+    is written (before, fusion made 'consistent' points that had no multi-view check)."""
+    results = tmp_path / "results"
+    shutil.copytree(fusion_inputs, results)
+    pair = results / "scan1" / "pair.txt"
+    lines = pair.read_text().splitlines()
+    lines[1:3] = line.split(" ", 1)
+    pair.write_text("\n".join(lines) + "\n")
+    before = snapshot(results)
+    one_line_error(run_cli("fusion.py", "--input", str(results)), str(pair), named)
+    assert snapshot(results) == before
+
+    scene = tmp_path / "scene"
+    shutil.copytree(infer_scene, scene)
+    pair = scene / "pair.txt"
+    lines = pair.read_text().splitlines()
+    lines[1:3] = line.split(" ", 1)
+    pair.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "out"
+    one_line_error(run_test_py(scene, out), str(pair), named)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("writer", ["test.py", "fusion.py", "monomvsnet-export", "train.py"])
+def test_a_full_disk_during_each_writer_is_one_line_and_leaves_no_partial_file(
+    writer, infer_scene, fusion_inputs, train_scene, tmp_path
+):
+    """A file-size limit (RLIMIT_FSIZE, what a full disk does to a write) below the size of the writer's
+    main output: exit 2 with one line naming the file and the cause, no traceback, and no partial file
+    (no temporary, no truncated output; test.py's output folder not created)."""
+    if writer == "test.py":
+        out = tmp_path / "out"
+        cmd = ["test.py", "--config", "configs/generic_test.yaml", *infer_overrides(infer_scene, out)]
+        fsize, named = 12_000, "00000000.pfm"  # a 64x64 depth map is 16 kB
+    elif writer == "fusion.py":
+        out = tmp_path / "results"
+        shutil.copytree(fusion_inputs, out)
+        cmd, fsize, named = ["fusion.py", "--input", str(out)], 20_000, "mvsnet001_l3.ply"
+    elif writer == "monomvsnet-export":
+        out = tmp_path / "export"
+        out.mkdir()
+        onnx = out / "m.onnx"
+        cmd = [
+            "-m",
+            "monomvsnet.export",
+            "--views",
+            "2",
+            "--height",
+            "64",
+            "--width",
+            "64",
+            "--out",
+            str(onnx),
+        ]
+        fsize, named = 200_000, str(onnx)
+    else:
+        out = tmp_path / "run"
+        cmd, fsize, named = ["train.py", *train_argv(train_scene, out)], 1_000_000, ".pt"
+    before = snapshot(out) if out.exists() else {}
+    line = one_line_error(run_cli(*cmd, fsize=fsize), named)
+    assert "file too large" in line
+    assert not temporaries(tmp_path)
+    if writer == "test.py":
+        assert not out.exists() and not staging_dir_for(out).exists()
+    elif writer == "fusion.py":
+        assert {k: v for k, v in snapshot(out).items() if k != MARKER} == before
+    elif writer == "monomvsnet-export":
+        assert not onnx.exists() and not onnx.with_suffix(".json").exists()
+    else:
+        assert not list((out / "checkpoints").glob("*.pt"))

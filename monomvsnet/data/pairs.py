@@ -36,7 +36,8 @@ def read_pair_file(path: PathLike, num_views: int | None = None) -> list[tuple[i
         [(ref_id, [src_id, ...]), ...] in file order, sources in file order (best first by convention).
 
     Raises:
-        MVSFormatError: naming the file, the line and what is wrong.
+        MVSFormatError: naming the file, the line and what is wrong (also: a view among its own sources,
+            a source listed twice, a source id that is not a view of the scene).
     """
     if num_views is not None and num_views < 0:
         raise ValueError(f"num_views must be non-negative, got {num_views}")
@@ -82,6 +83,17 @@ def read_pair_file(path: PathLike, num_views: int | None = None) -> list[tuple[i
                 lineno,
             )
         srcs = [lines.integer(lineno, tok, "source view id") for tok in tokens[1::2]]
+        if ref in srcs:
+            raise MVSFormatError(
+                path,
+                f"reference view {ref} lists itself as a source view: a view cannot check its own depth",
+                lineno,
+            )
+        repeated = sorted({s for s in srcs if srcs.count(s) > 1})
+        if repeated:
+            raise MVSFormatError(
+                path, f"reference view {ref} lists source view {repeated[0]} more than once", lineno
+            )
         lines.numbers(lineno, tokens[2::2], None, "source view score")
         pairs.append((ref, srcs))
         src_lines.append(lineno)

@@ -8,10 +8,21 @@ from pathlib import Path
 
 from ..config.model import ModelConfig
 from ..models.monomvsnet import MonoMVSNet
+from ..utils.atomic import ensure_writable_dir
 from ..utils.errors import UserError, run_cli
 from .exporter import check_export_shape, check_exporter_torch, export_onnx
 
 logger = logging.getLogger("monomvsnet.export")  # also under python -m
+
+
+def check_output_file(out: Path) -> None:
+    """Before the export: ``out`` is a file name (not a folder) in a folder where a file can be written."""
+    if out.is_dir():
+        raise UserError(f"--out {out}: is a folder; give the .onnx file's name")
+    try:
+        ensure_writable_dir(out.parent)
+    except OSError as exc:
+        raise UserError(f"--out {out}: cannot write in {out.parent} ({exc.strerror or exc})") from None
 
 
 def _build_model(args: argparse.Namespace, overrides: list[str]) -> MonoMVSNet:
@@ -70,6 +81,7 @@ def main(argv: list[str] | None = None) -> None:
         raise UserError(
             f'exporting needs the onnx extra ({exc.name} missing): pip install "monomvsnet[onnx]"'
         ) from None
+    check_output_file(Path(args.out))
     model = _build_model(args, args.overrides)
     meta = export_onnx(model, args.out, args.views, args.height, args.width, args.standard_ops)
     logger.info("wrote %s and %s (%s)", args.out, Path(args.out).with_suffix(".json"), meta["size_rule"])

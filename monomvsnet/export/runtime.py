@@ -17,9 +17,12 @@ import torch
 
 from ..config.model import ModelConfig
 from ..models.monomvsnet import check_depth_range
-from ..utils.errors import UserError
+from ..utils.errors import UserError, is_storage_error, one_line
 from ..utils.malloc import release_free_memory
 from .exporter import INPUT_NAMES, SIDECAR_FORMAT
+
+# What the runtime reads from the sidecar (monomvsnet.export.exporter.sidecar writes them all).
+SIDECAR_KEYS = ("views", "height", "width", "model_config")
 
 
 def import_onnxruntime():
@@ -44,7 +47,31 @@ def read_sidecar(model_path: str | Path) -> dict:
         raise UserError(f"{path}: cannot read the sidecar written by monomvsnet-export ({exc})") from None
     if not isinstance(meta, dict) or meta.get("format") != SIDECAR_FORMAT:
         raise UserError(f"{path}: not a {SIDECAR_FORMAT} sidecar")
+    missing = [key for key in SIDECAR_KEYS if key not in meta]
+    if missing:
+        raise UserError(f"{path}: the sidecar lacks {', '.join(missing)} (export the model again)")
+    for key in ("views", "height", "width"):
+        value = meta[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise UserError(f"{path}: {key}={value!r} in the sidecar is not a positive whole number")
+    if not isinstance(meta["model_config"], dict):
+        raise UserError(f"{path}: model_config in the sidecar is not a mapping")
     return meta
+
+
+def check_graph_inputs(model_path: str | Path, meta: dict, inputs: list) -> None:
+    """The graph's ``images`` input must have the sidecar's shape [1, views, 3, height, width]: a sidecar
+    of another export beside the model is refused (UserError naming both files)."""
+    shapes = {i.name: list(i.shape) for i in inputs}
+    expected = [1, meta["views"], 3, meta["height"], meta["width"]]
+    if "images" not in shapes:
+        raise UserError(f"onnx_model={model_path}: the graph has no 'images' input (not a monomvsnet export)")
+    if shapes["images"] != expected:
+        raise UserError(
+            f"onnx_model={model_path}: its images input is {shapes['images']}, but the sidecar "
+            f"{Path(model_path).with_suffix('.json')} says {expected}: the two files come from different "
+            "exports (export the model again)"
+        )
 
 
 # How the session holds its memory. Measured on the CPU provider, one thread, at 1152x832 with 5 views
@@ -100,11 +127,26 @@ class OnnxNetwork:
     def __init__(self, path: str | Path, threads: int = 0, providers: list[str] | None = None) -> None:
         ort = import_onnxruntime()
         self.meta = read_sidecar(path)
-        self.config = ModelConfig.from_dict(self.meta["model_config"])
+        try:
+            self.config = ModelConfig.from_dict(self.meta["model_config"])
+        except (TypeError, ValueError) as exc:
+            sidecar = Path(path).with_suffix(".json")
+            raise UserError(f"{sidecar}: model_config does not describe a model ({one_line(exc)})") from None
         self.views, self.height, self.width = self.meta["views"], self.meta["height"], self.meta["width"]
-        self.session = ort.InferenceSession(
-            os.fspath(path), session_options(ort, threads), providers=providers or ["CPUExecutionProvider"]
-        )
+        try:
+            self.session = ort.InferenceSession(
+                os.fspath(path),
+                session_options(ort, threads),
+                providers=providers or ["CPUExecutionProvider"],
+            )
+        except Exception as exc:  # onnxruntime's own classes (InvalidProtobuf, Fail, ...)
+            if isinstance(exc, OSError) and is_storage_error(exc):
+                raise
+            raise UserError(
+                f"onnx_model={path}: not a readable ONNX model, truncated or of another format "
+                f"({type(exc).__name__}: {one_line(exc)[:200]})"
+            ) from None
+        check_graph_inputs(path, self.meta, self.session.get_inputs())
         release_free_memory()  # the model file and its parse, freed by the load (utils.malloc)
         self.run_options = run_options(ort)
         self.output_names = [o.name for o in self.session.get_outputs()]

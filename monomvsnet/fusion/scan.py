@@ -5,10 +5,11 @@
 from __future__ import annotations
 
 import logging
+import os
 import re
 import time
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 import torch
@@ -27,11 +28,14 @@ from ..inference.layout import (
     read_depth,
     read_view_image,
 )
-from ..utils.atomic import ensure_writable_dir, remove_stale_temporaries
+from ..utils.atomic import ensure_writable_dir, is_temporary, remove_stale_temporaries
+from ..utils.run_dir import check_owned_file, owner_of, record_files
 from .config import FusionConfig, FusionError, rule_for_scan
 from .kernel import fuse_view
 
 logger = logging.getLogger(__name__)
+
+MASKS = ("photo", "geo", "final")  # the per-view masks of save_masks=true, under {scan}/mask/
 
 
 @dataclass
@@ -73,14 +77,57 @@ def check_writable(folder: Path) -> None:
 
 
 def ply_name_for(template: str, scan: str) -> str:
+    """The PLY file of ``scan`` under the output folder: ``template`` filled, as a relative POSIX path.
+
+    Raises:
+        FusionError: a template that cannot be filled, that does not end in ``.ply``, or whose result
+            leaves the output folder (an absolute path, ``..``).
+    """
     digits = re.findall(r"\d+", scan)
     try:
-        return template.format(scan=scan, scan_number=int("".join(digits)) if digits else None)
-    except (TypeError, ValueError, KeyError) as exc:
+        name = template.format(scan=scan, scan_number=int("".join(digits)) if digits else None)
+    except (TypeError, ValueError, KeyError, IndexError, AttributeError) as exc:
         raise FusionError(
             f"scan {scan}: ply_name {template!r} cannot be filled (scan_number needs digits in the scan "
             f"name; use e.g. ply_name='{{scan}}.ply'): {exc}"
         ) from exc
+    rel = PurePosixPath(os.path.normpath(name.replace("\\", "/")))
+    if rel.is_absolute() or not rel.parts or rel.parts[0] == ".." or rel.suffix.lower() != ".ply":
+        raise FusionError(
+            f"scan {scan}: ply_name {template!r} gives {name!r}: it must be a .ply file inside the output "
+            "folder (no absolute path, no '..')"
+        )
+    return rel.as_posix()
+
+
+def plan_outputs(cfg: FusionConfig, scans: list[str]) -> dict[str, str]:
+    """The PLY of each scan (relative to the output folder), checked before anything is written: one PLY
+    per scan (names compared case-insensitively, for file systems that fold case), and an existing PLY
+    is replaced only if an earlier fusion of the same scan made it (:mod:`monomvsnet.utils.run_dir`).
+
+    Raises:
+        FusionError: two scans that map to one PLY, or a PLY in the way that this fusion did not make.
+    """
+    out_dir = Path(cfg.output or cfg.input)
+    plys: dict[str, str] = {}
+    taken: dict[str, str] = {}
+    for scan in scans:
+        rel = ply_name_for(cfg.ply_name, scan)
+        other = taken.setdefault(rel.casefold(), scan)
+        if other != scan:
+            raise FusionError(
+                f"scans {other} and {scan} would both be fused into {out_dir / rel} "
+                f"(ply_name={cfg.ply_name!r}): choose a ply_name that tells them apart, e.g. "
+                "ply_name='{scan}.ply'"
+            )
+        check_owned_file(out_dir, rel, f"fusion:{scan}", f"scan {scan}", FusionError)
+        masks = out_dir / scan / "mask"
+        if cfg.save_masks and masks.is_dir():
+            for path in sorted(p for p in masks.iterdir() if not is_temporary(p.name)):
+                rel_mask = path.relative_to(out_dir).as_posix()
+                check_owned_file(out_dir, rel_mask, f"fusion:{scan}", f"scan {scan}", FusionError)
+        plys[scan] = rel
+    return plys
 
 
 def _check_inputs(scan: str, pair_path: Path, pairs: list, scan_dir: ScanOutputs) -> None:
@@ -119,16 +166,24 @@ def fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) 
     per-view temporaries for reuse, and to start with ``OMP_WAIT_POLICY=PASSIVE`` (see
     :mod:`monomvsnet.fusion.cli`).
     """
-    result = _fuse_scan(cfg, scan, device)
-    remove_stale_plys([result])
+    if not (Path(cfg.input) / scan).is_dir():
+        raise FusionError(f"scan folder not found: {Path(cfg.input) / scan}")
+    result = _fuse_scan(cfg, scan, plan_outputs(cfg, [scan])[scan], device)
+    remove_stale_plys(cfg, [result])
     return result
 
 
-def remove_stale_plys(results: list[ScanResult]) -> None:
-    """Delete the earlier runs' PLYs of the scans where this run found no point (warning per file)."""
+def remove_stale_plys(cfg: FusionConfig, results: list[ScanResult]) -> None:
+    """Delete the earlier runs' PLYs of the scans where this run found no point (warning per file); each
+    was checked to be an earlier fusion's PLY of the same scan (:func:`plan_outputs`)."""
+    out_dir = Path(cfg.output or cfg.input)
     for r in results:
         if r.stale_ply is not None and r.stale_ply.is_file():
+            rel = r.stale_ply.relative_to(out_dir).as_posix()
+            if owner_of(out_dir, rel) != f"fusion:{r.scan}":
+                continue  # changed hands since the start: not ours to delete
             r.stale_ply.unlink()
+            record_files(out_dir, "fusion", {}, forget=[rel])
             logger.warning(
                 "scan %s: removed %s, the PLY of an earlier run (this run fused no point, so it must not "
                 "pass for this run's result)",
@@ -137,8 +192,9 @@ def remove_stale_plys(results: list[ScanResult]) -> None:
             )
 
 
-def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None) -> ScanResult:
-    """Fuse one scan; an earlier PLY that this run cannot replace is reported, not deleted."""
+def _fuse_scan(cfg: FusionConfig, scan: str, ply_rel: str, device: torch.device | None = None) -> ScanResult:
+    """Fuse one scan into ``output/ply_rel``; an earlier PLY that this run cannot replace is reported, not
+    deleted."""
     start = time.perf_counter()
     device = device or resolve_device(cfg.device)
     scan_dir = ScanOutputs(Path(cfg.input) / scan)
@@ -149,13 +205,19 @@ def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None)
     pairs = read_pair_file(pair_path)
     _check_inputs(scan, pair_path, pairs, scan_dir)
     rule = rule_for_scan(cfg, scan)
-    ply_path = out_dir / ply_name_for(cfg.ply_name, scan)
-    check_writable(out_dir)
+    ply_path = out_dir / ply_rel
+    check_writable(ply_path.parent)
     # This scan's outputs only: a fusion of another scan may be writing into the same folder now.
     remove_stale_temporaries(ply_path.parent, targets=[ply_path.name])
     if cfg.save_masks:
         check_writable(out_dir / scan / "mask")
         remove_stale_temporaries(out_dir / scan / "mask")
+
+    # Recorded before they are written, so that the rerun after a kill may replace what the kill left.
+    made = {ply_rel: f"fusion:{scan}"}
+    if cfg.save_masks:
+        made |= {f"{scan}/mask/{ref:08d}_{n}.png": f"fusion:{scan}" for ref, _ in pairs for n in MASKS}
+    record_files(out_dir, "fusion", made)
 
     # Every depth map and camera of the scan is read once (the reference re-reads them per pair).
     views = sorted({v for r, s in pairs for v in (r, *s)})
@@ -202,7 +264,7 @@ def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None)
             final_np = final.cpu().numpy()
             rgb_parts.append(image[final_np])
             if cfg.save_masks:
-                for name in ("photo", "geo", "final"):
+                for name in MASKS:
                     _write_mask(out_dir / scan / "mask" / f"{ref:08d}_{name}.png", out[name].cpu().numpy())
 
     xyz = np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3), np.float32)
@@ -236,7 +298,8 @@ def run_fusion(cfg: FusionConfig) -> list[ScanResult]:
         if not (Path(cfg.input) / scan).is_dir():
             raise FusionError(f"scan folder not found: {Path(cfg.input) / scan}")
     check_writable(Path(cfg.output or cfg.input))
+    plys = plan_outputs(cfg, scans)
     device = resolve_device(cfg.device)
-    results = [_fuse_scan(cfg, scan, device) for scan in scans]
-    remove_stale_plys(results)
+    results = [_fuse_scan(cfg, scan, plys[scan], device) for scan in scans]
+    remove_stale_plys(cfg, results)
     return results

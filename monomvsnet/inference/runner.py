@@ -19,7 +19,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
-from ..config.io import ConfigError
+from ..config.io import MISSING, ConfigError
 from ..config.io import save_yaml as save_config_yaml
 from ..data.common import MVSDataset
 from ..models.checkpoint import build_model
@@ -37,6 +37,7 @@ from ..utils.atomic import (
 )
 from ..utils.distributed import DistInfo, init_distributed
 from ..utils.malloc import peak_memory_gb
+from ..utils.run_dir import check_output_folder, mark_folder
 from .config import PAIR_FILES, InferenceConfig, build_test_dataset, confidence_mode, model_keys
 from .layout import ScanOutputs, write_view
 
@@ -83,24 +84,44 @@ def output_target(path: str | os.PathLike) -> Path:
     return path.resolve() if path.is_symlink() else path
 
 
-def check_earlier_run(path: Path, overwrite: bool) -> None:
-    """Refuse an ``output_dir`` that holds an earlier run (exists, not empty) unless ``overwrite``.
+def run_inputs(cfg: InferenceConfig) -> dict[str, str | None]:
+    """The files and folders the run reads (dataset roots, weights, the ONNX model), by config key: an
+    output_dir may be none of them, nor contain or lie inside one."""
+    roots = cfg.dataset.fields.get("root")
+    roots = roots if isinstance(roots, (list, tuple)) else [roots]
+    inputs: dict[str, str | None] = {
+        f"dataset.root[{i}]" if len(roots) > 1 else "dataset.root": r for i, r in enumerate(roots)
+    }
+    if cfg.runtime == "onnxruntime":
+        inputs["onnx_model"] = cfg.onnx_model
+    else:
+        inputs.update({f"weights.{k}": getattr(cfg.weights, k) for k in ("checkpoint", "mono", "edge")})
+    return {k: v for k, v in inputs.items() if isinstance(v, (str, os.PathLike)) and v != MISSING}
+
+
+def check_earlier_run(path: Path, overwrite: bool, inputs: dict[str, str | None] | None = None) -> bool:
+    """Refuse an ``output_dir`` that holds an earlier run unless ``overwrite``, and with it every folder
+    that :func:`monomvsnet.utils.run_dir.check_output_folder` refuses (not made by test.py, holding files
+    test.py did not make, overlapping an input, the working or home directory).
 
     Reads only, so that every rank can check before any of them writes. An earlier run that an
     interrupted swap moved aside (:func:`monomvsnet.utils.atomic.recover_interrupted_swap`) counts too.
+
+    Returns:
+        whether an earlier run will be replaced.
     """
     target = output_target(path)
     aside = aside_dir_for(target)
-    where = target if target.exists() else aside
-    if not where.exists():
-        return
-    if not where.is_dir():
-        raise ConfigError(f"output_dir={path}: exists and is not a folder")
-    if not overwrite and any(where.iterdir()):
-        raise ConfigError(
-            f"output_dir={path} already holds an earlier run: set overwrite=true to replace it (as a whole, "
-            "once the new run has succeeded) or choose another output_dir"
-        )
+    return check_output_folder(
+        path,
+        "inference",
+        replace=overwrite,
+        option="output_dir",
+        hint="set overwrite=true to replace it (as a whole, once the new run has succeeded)",
+        inputs=inputs,
+        error=ConfigError,
+        look_in=target if target.exists() or not aside.exists() else aside,
+    )
 
 
 def check_output_dir(path: Path) -> Path:
@@ -156,7 +177,7 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
     """
     cfg.validate()
     out_root = Path(cfg.output_dir)
-    check_earlier_run(out_root, cfg.overwrite)  # every rank, before any of them writes
+    check_earlier_run(out_root, cfg.overwrite, run_inputs(cfg))  # every rank, before any writes
     rank = int(os.environ.get("RANK", "0"))
     staging = check_output_dir(out_root) if rank == 0 else staging_dir_for(output_target(out_root))
     ranks = init_distributed(cfg.compute.device)
@@ -235,6 +256,7 @@ def _run(
         # Last, once every rank's views are written: the config marks a complete run.
         save_config_yaml(dataclasses.replace(cfg, model=model.config), out_root / "config.yaml")
         atomic_write_json(out_root / "timing.json", summary)
+        mark_folder(out_root, "inference")
         replaced = final_dir.is_dir() and any(final_dir.iterdir())
         replace_dir(out_root, final_dir)
         if replaced:

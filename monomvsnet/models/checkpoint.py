@@ -81,7 +81,33 @@ def atomic_torch_save(obj: Any, path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(path, "wb") as f:
-        torch.save(obj, f)
+        sink = _WriteErrors(f)
+        try:
+            torch.save(obj, sink)
+        except RuntimeError:
+            # torch's zip writer turns a failed write() into "[enforce fail at inline_container.cc]":
+            # the OSError it swallowed (full disk, file-size limit) is the error.
+            if sink.error is not None:
+                raise sink.error from None
+            raise
+
+
+class _WriteErrors:
+    """A binary file that keeps the OSError of a failed ``write`` (torch.save hides it)."""
+
+    def __init__(self, f: Any) -> None:
+        self._f = f
+        self.error: OSError | None = None
+
+    def write(self, data: Any) -> int:
+        try:
+            return self._f.write(data)
+        except OSError as exc:
+            self.error = exc
+            raise
+
+    def flush(self) -> None:
+        self._f.flush()
 
 
 def save_model_checkpoint(model: torch.nn.Module, path: str | Path, **extra: Any) -> None:

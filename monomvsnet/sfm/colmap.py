@@ -59,6 +59,7 @@ from ..utils.atomic import (
     staging_dir_for,
 )
 from ..utils.errors import run_cli
+from ..utils.run_dir import check_inputs_apart, check_output_folder, mark_folder
 from .colmap_model import (
     ColmapError,
     SparseScene,
@@ -294,7 +295,9 @@ def convert_model(
 
     The scene is written into the sibling folder ``.{out name}.incomplete`` and moved to ``out_dir``
     when it is complete, so ``out_dir`` never holds half a scene or a mix of two; a non-empty
-    ``out_dir`` is refused unless ``cfg.overwrite`` (then replaced as a whole after success).
+    ``out_dir`` is refused unless ``cfg.overwrite`` and it is a scene of this command that holds no file of
+    the user's (:func:`monomvsnet.utils.run_dir.check_output_folder`); then it is replaced as a whole after
+    success.
 
     Raises:
         ColmapError: with what to do (missing/broken model, distorted model without images, fewer than 2
@@ -303,17 +306,23 @@ def convert_model(
     cfg = cfg or ConvertConfig()
     out_dir = Path(out_dir)
     recover_interrupted_swap(out_dir)
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not cfg.overwrite:
-        raise ColmapError(
-            f"output folder {out_dir} is not empty (an earlier scene?): pass --overwrite to replace it (as a "
-            "whole, once the conversion has succeeded), or choose another folder"
-        )
     given = Path(model_dir)
+    inputs = {"MODEL": given, "--images": image_dir}
+    check_output_folder(
+        out_dir,
+        "colmap2mvs",
+        replace=cfg.overwrite,
+        option="OUT",
+        hint="pass --overwrite to replace it (as a whole, once the conversion has succeeded)",
+        inputs=inputs,
+        error=ColmapError,
+    )
     model_dir = find_model_dir(given)
     if image_dir is None and model_dir != given and (given / "images").is_dir():
         image_dir = given / "images"
         logger.info("using the workspace images in %s", image_dir)
     image_dir = None if image_dir is None else Path(image_dir)
+    check_inputs_apart(out_dir, {"MODEL": model_dir, "the images": image_dir}, "OUT", ColmapError)
     staging = staging_dir_for(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     if staging.exists():
@@ -322,6 +331,7 @@ def convert_model(
     staging.mkdir()
     try:
         summary = _convert(model_dir, staging, image_dir, cfg, max_image_size)
+        mark_folder(staging, "colmap2mvs")
         replace_dir(staging, out_dir)
     except BaseException:
         remove_dir(staging)

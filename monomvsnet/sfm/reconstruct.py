@@ -51,9 +51,10 @@ from ..config.sections import WeightsSection
 from ..utils.atomic import atomic_write_json, remove_dir
 from ..utils.errors import run_cli
 from ..utils.malloc import fixed_mmap_threshold, huge_pages
+from ..utils.run_dir import mark_folder
 from .colmap import convert_model
 from .colmap_model import import_pycolmap, undistort_model
-from .previous_run import prepare_out_dir, restore_previous
+from .previous_run import OUTPUT_PARTS, check_out_dir, prepare_out_dir, restore_previous
 from .steps import MATCHERS, STOPS, ReconstructConfig, ReconstructError, Step, list_images, run_sfm
 
 logger = logging.getLogger(__name__)
@@ -158,11 +159,13 @@ def reconstruct(image_dir: str | os.PathLike, out_dir: str | os.PathLike, cfg: R
         inference_config(out_dir / SCENE, out_dir / "depth", cfg)
     if cfg.until == "ply":
         fusion_config(out_dir / "depth", out_dir, cfg)
+    check_out_dir(out_dir, image_dir)
     with Step(1, f"checking the images in {image_dir}"):
         names = list_images(image_dir)
     previous = prepare_out_dir(out_dir, cfg.overwrite)
     try:
         summary = _run_steps(image_dir, out_dir, names, cfg)
+        mark_folder(out_dir, "reconstruct", OUTPUT_PARTS)
     except BaseException:
         if previous is not None:
             restore_previous(out_dir)

@@ -21,11 +21,13 @@ from ..models.checkpoint import RANDOM_BACKBONES_WARNING, atomic_torch_save
 from ..models.weights import check_and_load_state_dict
 from ..utils.atomic import remove_dir, remove_stale_temporaries
 from ..utils.distributed import capture_rng_state, gather_objects, restore_rng_state
+from ..utils.run_dir import mark_folder
 from .config import PREVIOUS_RUN, check_run_dir, earlier_run
 
 logger = logging.getLogger(__name__)
 
 STEP_CHECKPOINT = re.compile(r"^step_(\d+)\.pt$")
+RUN_PARTS = ("config.yaml", "checkpoints", "tb")  # what a run writes into log.run_dir, nothing else
 
 
 class CheckpointMixin:
@@ -49,6 +51,7 @@ class CheckpointMixin:
                 self._move_previous_run_aside()
         folder.mkdir(parents=True, exist_ok=True)
         save_yaml(self.cfg, run / "config.yaml")
+        mark_folder(run, "training", RUN_PARTS)
         self.writer = SummaryWriter(str(run / "tb"))
         if self.cfg.weights.random:
             self.writer.add_text("warnings/random_backbones", RANDOM_BACKBONES_WARNING, 0)
@@ -57,7 +60,7 @@ class CheckpointMixin:
         """log.overwrite=true: the earlier config.yaml, checkpoints/ and tb/ into RUN/.previous-run/."""
         run = self.run_dir
         previous = run / PREVIOUS_RUN
-        parts = ("config.yaml", "checkpoints", "tb")
+        parts = RUN_PARTS
         if previous.exists():
             if list_checkpoints(run) or (run / "checkpoints" / "best.pt").exists():
                 remove_dir(previous)  # what is in the run folder now is newer: keep that one

@@ -24,6 +24,7 @@ from ..config.resources import preset_path, split_list
 from ..config.sections import ComputeSection, DatasetSection, WeightsSection
 from ..data.common import MVSDataConfig
 from ..data.registry import dataset_config as section_config
+from ..utils.run_dir import MARKER, check_inputs_apart, check_not_protected, read_marker
 
 BEST_MODES = ("min", "max")
 # Old key -> new key (still read, with a warning): the sections shared with inference.
@@ -158,12 +159,25 @@ def check_run_dir(log: LogConfig, resuming: bool = False) -> None:
     """
     if resuming or log.run_dir == MISSING:
         return
+    check_not_protected(log.run_dir, "log.run_dir", ConfigError)
     found = earlier_run(log.run_dir)
     if found and not log.overwrite:
         raise ConfigError(
             f"log.run_dir={log.run_dir} already holds a run ({', '.join(found)}): continue it with "
             f"--resume {log.run_dir}, choose another log.run_dir, or set log.overwrite=true to start over "
             "(the earlier run is deleted once the new one has saved its first checkpoint)"
+        )
+    marker = read_marker(log.run_dir)
+    if marker is not None and marker.get("kind") != "training":
+        raise ConfigError(
+            f"log.run_dir={log.run_dir} holds the output of another command ({marker.get('kind')}, "
+            f"{MARKER}): choose another log.run_dir"
+        )
+    if found and marker is None:
+        raise ConfigError(
+            f"log.run_dir={log.run_dir} holds {', '.join(found)} but no {MARKER} of a training run: "
+            "log.overwrite=true replaces only a run folder that train.py made; move them away by hand or "
+            "choose another log.run_dir"
         )
 
 
@@ -238,8 +252,10 @@ def check_run_config(cfg: RunConfig, resuming: bool = False) -> None:
                 raise ConfigError(f"weights.{key}: file not found: {path}", f"weights.{key}")
 
     splits = ["train"] + (["val"] if cfg.data.val is not None else [])
+    inputs = {f"weights.{k}": getattr(w, k) for k in ("checkpoint", "mono", "edge")}
     for split in splits:
         _, ds_cfg = dataset_config(cfg.data, split)
+        inputs[f"data.{split}.root"] = ds_cfg.root
         if not os.path.isdir(ds_cfg.root):
             key = f"data.{split}.root"
             raise ConfigError(f"{key}: dataset folder not found: {ds_cfg.root}", key)
@@ -249,3 +265,5 @@ def check_run_config(cfg: RunConfig, resuming: bool = False) -> None:
                 split_list(scans)
             except ConfigError as exc:
                 raise ConfigError(f"data.{split}.scans: {exc}", f"data.{split}.scans") from None
+    if log.run_dir != MISSING:
+        check_inputs_apart(log.run_dir, inputs, "log.run_dir", ConfigError)

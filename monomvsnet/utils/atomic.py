@@ -89,7 +89,8 @@ def atomic_path(path: PathLike, keep_suffix: bool = True) -> Iterator[Path]:
             for writers that choose the format by it (OpenCV, Open3D).
 
     The block writes the file (it exists, empty); it is then fsynced and renamed. On an exception in the
-    block or in the rename, the temporary is removed and the exception propagates.
+    block or in the rename, the temporary is removed and the exception propagates; an OSError that names
+    no file (a ``write`` on a full disk) or the temporary is raised again naming ``path``.
     """
     path = Path(path)
     ext = path.suffix if keep_suffix and re.fullmatch(r"\.[A-Za-z0-9]{1,5}", path.suffix) else ""
@@ -109,6 +110,12 @@ def atomic_path(path: PathLike, keep_suffix: bool = True) -> Iterator[Path]:
         finally:
             os.close(fd)
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.filename is None or os.fspath(exc.filename) == os.fspath(tmp):
+            # A write() failure (full disk, file-size limit) names no file, or only the temporary.
+            raise type(exc)(exc.errno, exc.strerror, os.fspath(path)) from exc
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -3,7 +3,8 @@
 A :class:`UserError` is a problem the user can fix: a file that is missing or malformed, a config
 value that is out of range, a checkpoint that does not fit. Its message names the file, key or value
 at fault on one line. Every CLI runs its ``main`` through :func:`run_cli`, which turns a UserError
-(and the OS errors of a path the user gave) into ``error: <message>`` on stderr and exit status 2.
+(and the OS errors of a path the user gave or of the storage it writes to: a full disk, a file-size
+limit, a read-only or busy target) into ``error: <message>`` on stderr and exit status 2.
 ``--debug`` on the command line, or ``MONOMVSNET_DEBUG=1`` in the environment, shows the traceback
 instead. Anything else is a bug and keeps its traceback.
 
@@ -14,6 +15,7 @@ user sees the same error with ``num_workers=0`` and ``num_workers=4``.
 
 from __future__ import annotations
 
+import errno
 import os
 import re
 import sys
@@ -25,6 +27,21 @@ EXIT_INTERRUPTED = 130
 
 # OS errors of a path the user gave: a user error, not a bug (the message names the path).
 _PATH_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
+# Failures of the machine's storage rather than of the code: a full disk, a file-size limit, a read-only,
+# busy or foreign target. Reported as one line naming the path, with what the user can do about it.
+_STORAGE_ERRNOS = {
+    errno.ENOSPC: "no space left on the device",
+    errno.EFBIG: "file too large (a file-size limit, ulimit -f, or the file system's largest file)",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EROFS: "read-only file system",
+    errno.EBUSY: "busy (a mount point or a file in use cannot be replaced)",
+    errno.EXDEV: "on another file system than its staging folder (a mount point inside the output?)",
+    errno.ENAMETOOLONG: "file name too long",
+    errno.ETXTBSY: "file busy",
+    errno.EIO: "input/output error of the device",
+    errno.EMLINK: "too many links",
+    errno.ELOOP: "too many levels of symbolic links",
+}
 
 
 class UserError(Exception):
@@ -48,10 +65,18 @@ def one_line(exc: BaseException) -> str:
             if match:
                 text = "\n".join([match.group(1), *lines[i + 1 :]])
                 break
-    if isinstance(exc, _PATH_ERRORS) and getattr(exc, "filename", None) and exc.strerror:
+    if is_storage_error(exc):
+        cause = _STORAGE_ERRNOS[exc.errno]
+        text = f"{exc.filename}: {cause}" if exc.filename else f"cannot write: {cause}"
+    elif isinstance(exc, _PATH_ERRORS) and getattr(exc, "filename", None) and exc.strerror:
         text = f"{exc.filename}: {exc.strerror}"
     parts = [part.strip() for part in text.splitlines() if part.strip()]
     return "; ".join(parts) or type(exc).__name__
+
+
+def is_storage_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is an OS failure of storage (full disk, file-size limit, read-only, busy, ...)."""
+    return isinstance(exc, OSError) and exc.errno in _STORAGE_ERRNOS
 
 
 def debug_requested(argv: Sequence[str]) -> bool:
@@ -79,6 +104,11 @@ def run_cli(
         status = main(argv)
     except (UserError, *_PATH_ERRORS) as exc:
         if debug:
+            raise
+        sys.stderr.write(f"{prefix}error: {one_line(exc)}\n")
+        return EXIT_USER_ERROR
+    except OSError as exc:
+        if debug or not is_storage_error(exc):
             raise
         sys.stderr.write(f"{prefix}error: {one_line(exc)}\n")
         return EXIT_USER_ERROR
