@@ -40,6 +40,7 @@ def files(tmp_path_factory):
     broken = root / "broken"
     shutil.copytree(root / "scene" / "generic", broken)
     (broken / "images" / "00000002.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
+    (root / "alias.yaml").write_text("dataset: &d {num_views: 3}\nother: *d\n")
     return {
         "root": root,
         "generic": root / "scene" / "generic",
@@ -107,6 +108,27 @@ def cases(f) -> list[tuple[str, list[str], tuple[str, ...]]]:
             ("/no/such/model.ckpt",),
         ),
         ("test bad checkpoint", [*infer, f"weights.checkpoint={garbage}"], (garbage,)),
+        (
+            "test config not text",
+            ["test.py", "--config", str(f["broken"] / "images" / "00000000.png")],
+            ("00000000.png", "not a YAML text file"),
+        ),
+        (
+            "test config with aliases",
+            ["test.py", "--config", str(f["root"] / "alias.yaml")],
+            ("alias.yaml", "aliases"),
+        ),
+        (
+            "test non-finite value",
+            [*infer, "weights.random=true", "model.depth_interval_ratio=[.nan,0.5,0.5,0.5]"],
+            ("model.depth_interval_ratio[0]", "finite"),
+        ),
+        ("train non-finite value", [*train, "train.lr=.inf"], ("train.lr", "finite")),
+        (
+            "fusion non-finite value",
+            ["fusion.py", "--config", "configs/fusion_dtu.yaml", "--input", out, "dynamic.conf=.nan"],
+            ("dynamic.conf", "finite"),
+        ),
         (
             "fusion unknown key",
             ["fusion.py", "--config", "configs/fusion_dtu.yaml", "--input", out, "nope=1"],

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import types
 import typing
 from pathlib import Path
@@ -121,6 +122,9 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
                 pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key}: expected a number, got {value!r}", key)
+        if not math.isfinite(value):
+            # No setting of the project means "unbounded" or "undefined" by inf or nan.
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}", key)
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -231,13 +235,30 @@ def parse_overrides(overrides: list[str]) -> dict[str, Any]:
     return nested
 
 
+# The largest config file read; the presets are about 2 kB.
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def read_yaml(path: str | Path) -> dict[str, Any]:
     """A YAML mapping from ``path`` (an empty file is an empty mapping); errors name the file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"config file not found: {path}")
+    size = path.stat().st_size
+    if size > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{path}: {size} bytes is not a config file (at most {MAX_CONFIG_BYTES} bytes)")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a YAML text file (not UTF-8 at byte {exc.start})") from None
+    try:
+        # Anchors and aliases are refused: a config needs none, and nested aliases can expand a small
+        # file into gigabytes.
+        if any(isinstance(event, yaml.AliasEvent) for event in yaml.parse(text, Loader=yaml.SafeLoader)):
+            raise ConfigError(
+                f"{path}: YAML aliases (*name) are not supported in a config; write the values out"
+            )
+        data = yaml.safe_load(text) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
     if not isinstance(data, dict):
@@ -340,6 +361,8 @@ def load_config(cls: type[T], path: str | Path | None = None, overrides: list[st
         try:
             cfg = merge(cfg, upgrade_keys(read_yaml(path), renamed, str(path)))
         except ConfigError as exc:
+            if str(exc).startswith(f"{path}: "):  # read_yaml's own errors name the file
+                raise
             raise ConfigError(f"{path}: {exc}", exc.key) from exc
     if overrides:
         cfg = merge(cfg, upgrade_keys(parse_overrides(list(overrides)), renamed, "command line"))
