@@ -9,7 +9,10 @@ colours), and per scan ``OUT_DIR/{scan}/pair.txt`` or ``{pair_dir}/{scan}/{pair_
 Output: ``{output}/{ply_name}`` per scan (binary PLY, float32 xyz + uint8 rgb, vertices in pair-file
 order of the references and row-major within a view) and, with ``save_masks``,
 ``{output}/{scan}/mask/{id:08d}_{photo,geo,final}.png``. A scan where no point survives gets a
-warning naming it and no PLY.
+warning naming it and no PLY. Next to each PLY ``{stem}.ply`` (also when no point survived), the fusion
+record: ``{stem}.fusion.json`` (the scan folder, the rule, the resolved config and per view the pixels
+with depth, passing the photometric test and kept) and ``{stem}.kept.npz`` (each view's kept-pixel
+mask, bit-packed), which ``python -m monomvsnet.report`` shows.
 
 Re-running (other thresholds) replaces the PLYs: every file is written to a temporary next to it and
 renamed into place (:mod:`monomvsnet.utils.atomic`), so a PLY is always the complete result of one run, and a

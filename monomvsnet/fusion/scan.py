@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
 import time
@@ -27,7 +28,7 @@ from ..inference.layout import (
     read_depth,
     read_view_image,
 )
-from ..utils.atomic import ensure_writable_dir, remove_stale_temporaries
+from ..utils.atomic import atomic_open, atomic_write_json, ensure_writable_dir, remove_stale_temporaries
 from .config import FusionConfig, FusionError, rule_for_scan
 from .kernel import fuse_view
 
@@ -101,6 +102,30 @@ def _check_inputs(scan: str, pair_path: Path, pairs: list, scan_dir: ScanOutputs
         )
 
 
+def fusion_record_paths(ply_path: Path) -> tuple[Path, Path]:
+    """The fusion record of a PLY ``{stem}.ply``: ``{stem}.fusion.json`` (the scan folder, the rule and
+    the resolved config, per view the pixels with depth, those passing the photometric test and those
+    kept) and ``{stem}.kept.npz`` (per view ``v{id:08d}``, the kept-pixel mask, bit-packed row-major,
+    with ``shape``)."""
+    return ply_path.with_name(ply_path.stem + ".fusion.json"), ply_path.with_name(ply_path.stem + ".kept.npz")
+
+
+def write_fusion_record(
+    json_path: Path, masks_path: Path, record: dict, masks: dict[int, np.ndarray]
+) -> None:
+    """Write the fusion record (:func:`fusion_record_paths`): masks first, the JSON (which points at
+    them) last."""
+    shapes = {m.shape for m in masks.values()}
+    arrays = {f"v{v:08d}": np.packbits(m.reshape(-1)) for v, m in masks.items()}
+    arrays["shape"] = np.array(next(iter(shapes)) if shapes else (0, 0), dtype=np.int64)
+    try:
+        with atomic_open(masks_path, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        atomic_write_json(json_path, record)
+    except (OSError, ValueError) as exc:
+        raise FusionError(f"could not write {json_path} / {masks_path}: {exc}") from exc
+
+
 def _write_mask(path: Path, mask: np.ndarray) -> None:
     try:
         imwrite_atomic(path, mask.astype(np.uint8) * 255)
@@ -152,7 +177,8 @@ def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None)
     ply_path = out_dir / ply_name_for(cfg.ply_name, scan)
     check_writable(out_dir)
     # This scan's outputs only: a fusion of another scan may be writing into the same folder now.
-    remove_stale_temporaries(ply_path.parent, targets=[ply_path.name])
+    record_json, record_masks = fusion_record_paths(ply_path)
+    remove_stale_temporaries(ply_path.parent, targets=[ply_path.name, record_json.name, record_masks.name])
     if cfg.save_masks:
         check_writable(out_dir / scan / "mask")
         remove_stale_temporaries(out_dir / scan / "mask")
@@ -173,6 +199,7 @@ def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None)
     H, W = depths.shape[1:]
 
     xyz_parts, rgb_parts = [], []
+    view_stats, kept_masks = [], {}
     # "with": the bar is closed before an error propagates, so the error line is the last one.
     with tqdm(pairs, desc=f"fusion {scan}", unit="view") as bar:
         for ref, srcs in bar:
@@ -201,6 +228,16 @@ def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None)
                 xyz_parts.append(pts[final].float().cpu().numpy())
             final_np = final.cpu().numpy()
             rgb_parts.append(image[final_np])
+            kept_masks[ref] = final_np
+            view_stats.append(
+                {
+                    "view": int(ref),
+                    "pixels": int(H * W),
+                    "valid": int((depths[r] > 0).sum()),
+                    "photo": int(out["photo"].sum()),
+                    "kept": int(final_np.sum()),
+                }
+            )
             if cfg.save_masks:
                 for name in ("photo", "geo", "final"):
                     _write_mask(out_dir / scan / "mask" / f"{ref:08d}_{name}.png", out[name].cpu().numpy())
@@ -208,6 +245,17 @@ def _fuse_scan(cfg: FusionConfig, scan: str, device: torch.device | None = None)
     xyz = np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3), np.float32)
     rgb = np.concatenate(rgb_parts) if rgb_parts else np.zeros((0, 3), np.uint8)
     seconds = time.perf_counter() - start
+    record = {
+        "scan": scan,
+        "input": str(scan_dir.root.resolve()),
+        "pair": str(pair_path.resolve()),
+        "ply": ply_path.name if len(xyz) else None,
+        "num_points": int(len(xyz)),
+        "rule": dataclasses.asdict(rule),
+        "config": dataclasses.asdict(cfg),
+        "views": view_stats,
+    }
+    write_fusion_record(record_json, record_masks, record, kept_masks)
     if len(xyz) == 0:
         stale = ply_path if ply_path.is_file() else None
         logger.warning(
