@@ -163,7 +163,7 @@ def one_error_line(capsys) -> str:
 
 def test_bad_inputs_get_one_line_errors(run_dir, tmp_path, capsys):
     """Exit 2 and one line naming the problem: a folder that is no test.py output, a missing view, a
-    missing GT file, a missing folder."""
+    missing GT file, a missing folder, a view whose confidence map is missing (and no report folder left)."""
     root, out, scene = run_dir
     (tmp_path / "photos").mkdir()
     assert main([str(tmp_path / "photos")]) == 2
@@ -174,6 +174,12 @@ def test_bad_inputs_get_one_line_errors(run_dir, tmp_path, capsys):
     assert "GT depth of scan scan1 view 0 not found" in one_error_line(capsys)
     assert main([str(tmp_path / "nothing")]) == 2
     assert "no such folder" in one_error_line(capsys)
+    broken = tmp_path / "broken"
+    shutil.copytree(out / "scan1", broken / "scan1")
+    (broken / "scan1" / "confidence" / "00000004.pfm").unlink()  # view 4 keeps its depth map
+    assert main([str(broken), "--out", str(tmp_path / "r")]) == 2
+    assert f"{broken / 'scan1' / 'confidence' / '00000004.pfm'}: No such file" in one_error_line(capsys)
+    assert not (tmp_path / "r").exists()
 
 
 def test_report_folder_never_replaces_a_folder_it_did_not_make(run_dir, tmp_path, capsys):
