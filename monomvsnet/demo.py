@@ -11,9 +11,10 @@
    baseline: every view's pixels back-projected onto a fronto-parallel plane at that view's median
    GT depth.
 
-Everything lands in one folder: ``points.ply``, ``depth/`` (PFM + PNG maps), ``train/`` (checkpoints,
-TensorBoard), ``metrics.json``. It shows the whole pipeline working and learning on one small scene;
-it is not a measure of the method's accuracy on real data.
+Everything lands in one folder: ``points.ply`` (with its fusion record), ``depth/`` (PFM + PNG maps),
+``train/`` (checkpoints, TensorBoard), ``metrics.json`` and ``report/index.html`` (the panels of every
+view and the comparison with the baseline, :mod:`monomvsnet.report`). It shows the whole pipeline
+working and learning on one small scene; it is not a measure of the method's accuracy on real data.
 """
 
 from __future__ import annotations
@@ -257,10 +258,22 @@ def run_demo(out: Path, seed: int = 0, steps: int = 400) -> dict:
             "ply": str(fused.ply),
             "depth": str(out / "depth" / scene.name),
             "train": str(out / "train"),
+            "report": str(out / "report" / "index.html"),
         },
     }
     atomic_write_json(out / "metrics.json", metrics)
+    write_demo_report(out)
     return metrics
+
+
+def write_demo_report(out: Path) -> Path:
+    """The report of the demo's folder into ``out/report`` (replacing the report of an earlier run, never
+    a folder the report command did not make); its ``index.html``."""
+    from .report.cli import REPORT_DIR, write_report
+    from .report.inputs import find_run
+
+    logger.info("writing the report (panels of every view) into %s", out / REPORT_DIR)
+    return write_report(find_run(out), out / REPORT_DIR, overwrite=True)
 
 
 def summary(m: dict) -> str:
@@ -294,6 +307,7 @@ def summary(m: dict) -> str:
             f"  time (s): {m['seconds']}",
             f"  outputs: {m['outputs']['ply']}, {m['outputs']['depth']}, metrics.json",
         ]
+        + ([f"  report: {m['outputs']['report']}"] if "report" in m["outputs"] else [])
     )
 
 

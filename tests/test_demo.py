@@ -121,8 +121,9 @@ def test_depth_maps_of_the_wrong_views_fail_the_check(demo_scene, tmp_path):
 
 
 def test_demo_pipeline_writes_cloud_depth_and_metrics(tmp_path, caplog):
-    """render -> train (3 steps) -> infer -> fuse -> DTU evaluation: every output exists and is scored (a
-    short run of the README's run); each stage after training says the expected remaining time."""
+    """render -> train (3 steps) -> infer -> fuse -> DTU evaluation -> report: every output exists and is
+    scored (a short run of the README's run), the report has a row per view; each stage after training says
+    the expected remaining time."""
     with caplog.at_level(logging.INFO, logger="monomvsnet.demo"):
         m = run_demo(tmp_path, seed=0, steps=3)
     stage_lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith(("[3/5]", "[4/5]"))]
@@ -145,6 +146,15 @@ def test_demo_pipeline_writes_cloud_depth_and_metrics(tmp_path, caplog):
         else:
             assert 0 <= r["acc"] <= 20 and 0 <= r["comp"] <= 20
     assert "MonoMVSNet" in summary(m) and "median-depth planes" in summary(m)
+    # The report: one panel row per view, each embedded in the page with the comparison with the baseline.
+    report = tmp_path / "report"
+    assert m["outputs"]["report"] == str(report / "index.html") and f"report: {report}" in summary(m)
+    assert sorted(p.name for p in (report / "generic").iterdir()) == [f"{v:08d}.png" for v in range(16)]
+    page = (report / "index.html").read_text()
+    assert page.count("data:image/png;base64,") == 16 and "against the baseline" in page
+    per_view = json.loads((report / "report.json").read_text())["scans"]["generic"]["views"]
+    assert sorted(per_view, key=int) == [str(v) for v in range(16)]
+    assert all(v["metrics"] is not None for v in per_view.values())  # the demo's scene gives the GT
     json.loads((tmp_path / "metrics.json").read_text(), parse_constant=lambda c: 1 / 0)  # strict JSON
 
 
