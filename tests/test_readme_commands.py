@@ -1,12 +1,12 @@
-"""Every command of the README, run in the form written, on a synthetic dataset in the real layouts.
+"""Every command of the README and docs/, run in the form written, on a synthetic dataset in real layouts.
 
-The commands are read from README.md itself (its ```bash and ```python blocks), so a command that is
-changed or added there is what runs here; a README command with no handler below fails the test. The
-placeholders (``/path/to/dtu_training``, ``/path/to/model.ckpt``, ``photos/``, ...) are replaced by
-files of one workspace: the renderer's dtu_training / dtu_test / generic / dtu_eval layouts, a
-BlendedMVS and a Tanks-and-Temples layout built from the generic one, random-weight checkpoints and
-backbone files. The commands run in that workspace (``configs/``, ``datasets/`` and the scripts are
-linked into it), as a user in a checkout would type them.
+The commands are read from README.md itself (its ```bash and ```python blocks) and from docs/*.md (their
+```bash blocks), so a command that is changed or added there is what runs here; a command with no
+handler below fails the test. The placeholders (``/path/to/dtu_training``, ``/path/to/model.ckpt``,
+``photos/``, ...) are replaced by files of one workspace: the renderer's dtu_training / dtu_test /
+generic / dtu_eval layouts, a BlendedMVS and a Tanks-and-Temples layout built from the generic one,
+random-weight checkpoints and backbone files. The commands run in that workspace (``configs/``,
+``datasets/`` and the scripts are linked into it), as a user in a checkout would type them.
 
 Where a command as written would take hours on a CPU (the DTU schedule, 22 test scans, 832x1152
 benchmarks), "CPU sizing" arguments are appended (``train.max_steps=1``, ``dataset.scans=[scan1]``,
@@ -52,8 +52,9 @@ pytestmark = pytest.mark.slow
 
 
 def readme_commands() -> list[str]:
-    """Each command line of the README's bash blocks (continuations joined, comments dropped)."""
-    text = README.read_text()
+    """Each command line of the bash blocks of the README, then of docs/*.md (continuations joined, comments
+    dropped)."""
+    text = "\n".join(path.read_text() for path in [README, *sorted((REPO / "docs").glob("*.md"))])
     commands = []
     for block in re.findall(r"^```bash\n(.*?)^```", text, flags=re.S | re.M):
         for line in re.sub(r"\\\n\s*", " ", block).splitlines():
@@ -482,6 +483,67 @@ def handle_benchmark(ws: Workspace, command: str) -> None:
     ws.run(command.replace("--sources 10", "--sources 2"))
 
 
+def fused_outputs(ws: Workspace) -> Path:
+    """The PLY (and its fusion record) of the GT-depth outputs: the README's DTU fusion, run if it has not."""
+    ply = ws.data / "outputs" / "mvsnet001_l3.ply"
+    if not ply.is_file():
+        ws.run(f"python fusion.py --config configs/fusion_dtu.yaml --input {ws.data / 'outputs'}")
+    return ply
+
+
+def handle_report(ws: Workspace, command: str) -> None:
+    fused_outputs(ws)
+    command = unbracket(command)
+    out = ws.root / shlex.split(command)[shlex.split(command).index("--out") + 1]
+    shutil.rmtree(out, ignore_errors=True)  # each report command as on a fresh folder
+    ws.run(command)
+    args = shlex.split(command)
+    views = (
+        [int(a) for a in args[args.index("--views") + 1 : args.index("--out")]] if "--views" in args else []
+    )
+    rows = sorted(p.name for p in (out / "scan1").glob("*.png"))
+    assert rows == [f"{v:08d}.png" for v in (views or range(VIEWS))]
+    summary = json.loads((out / "report.json").read_text())["scans"]["scan1"]
+    # The outputs are the GT depth: the error is 0 on every view; fusion kept points of each.
+    assert all(v["metrics"]["mae"] < 1e-3 and v["fusion"]["kept"] > 0 for v in summary["views"].values())
+    assert "data:image/png;base64," in (out / "index.html").read_text()
+
+
+def handle_view(ws: Workspace, command: str) -> None:
+    """The viewer serves its page: the printed address answers with viser's web client."""
+    import urllib.request
+
+    fused_outputs(ws)
+    command = re.sub(r"--port \d+", "--port 0", unbracket(command))
+    proc = subprocess.Popen(
+        shlex.split(command),
+        cwd=ws.root,
+        env=ws.env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    import threading
+
+    timer = threading.Timer(120, proc.kill)  # a viewer that never prints its address ends the loop below
+    timer.start()
+    try:
+        url = None
+        for line in proc.stdout:
+            match = re.match(r"viewer: (http://\S+) \((\d+) points, (\d+) cameras", line)
+            if match:
+                url, cameras = match.group(1), int(match.group(3))
+                break
+        assert url, f"{command}: the viewer did not start"
+        assert cameras == VIEWS
+        with urllib.request.urlopen(url, timeout=30) as page:
+            assert page.status == 200 and b"<html" in page.read().lower()
+    finally:
+        timer.cancel()
+        proc.kill()
+        proc.wait()
+
+
 def handle_pytest(ws: Workspace, command: str) -> None:
     ws.run(command, cwd=REPO)
 
@@ -494,6 +556,7 @@ NOT_RUN = {
     "bash scripts/gpu_check.sh OUT_DIR": "CUDA only",
     'python -m pytest -q -m "not slow"': "a subset of this suite, which CI runs whole",
     'pip install -e ".[onnx]"': "installation (the onnx extra; tests/test_export.py runs with it)",
+    'pip install -e ".[viewer]"': "installation (the viewer extra; the dev extra has viser too)",
     "monomvsnet-export --checkpoint /path/to/model.ckpt --views 5 --height 512 --width 640 "
     "--out model.onnx": "an export takes minutes; tests/test_export.py exports and runs test.py with it",
     "python test.py --config configs/generic_test.yaml dataset.root=/path/to/my_scene runtime=onnxruntime "
@@ -514,6 +577,8 @@ HANDLERS = [
     (r"^tensorboard", handle_tensorboard),
     (r"^python scripts/benchmark", handle_benchmark),
     (r"^python -m pytest", handle_pytest),
+    (r"^(monomvsnet-report|python -m monomvsnet\.report)", handle_report),
+    (r"^monomvsnet-view", handle_view),
 ]
 
 

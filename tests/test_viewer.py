@@ -191,6 +191,7 @@ def test_viewer_draws_the_cloud_and_frusta_in_a_headless_browser(viewer):
     options.binary_location = CHROMIUM
     for flag in BROWSER_FLAGS:
         options.add_argument(flag)
+    # With the driver's path given, selenium skips Selenium Manager (which would look up and download one).
     driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=options)
     try:
         driver.get(viewer.url)
