@@ -173,15 +173,15 @@ def changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(
+    CHROMIUM is None or CHROMEDRIVER is None,
+    reason="no browser: Debian's chromium and chromium-driver are not installed "
+    "(apt-get install chromium chromium-driver)",
+)
 def test_viewer_draws_the_cloud_and_frusta_in_a_headless_browser(viewer):
     """In Debian's chromium (software WebGL): the page connects and draws; hiding the cloud changes at least
     MIN_CLOUD_SHARE of the canvas, hiding the frusta at least MIN_FRUSTA_SHARE, showing a depth map changes
     it again."""
-    if CHROMIUM is None or CHROMEDRIVER is None:
-        pytest.skip(
-            "no browser: Debian's chromium and chromium-driver are not installed "
-            "(apt-get install chromium chromium-driver)"
-        )
     webdriver = pytest.importorskip(
         "selenium.webdriver", reason="selenium is not installed (the dev extra has it)"
     )
