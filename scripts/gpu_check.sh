@@ -8,8 +8,11 @@
 #
 # Writes OUT_DIR/gpu_check.json and prints one table; exits non-zero when an item fails.
 set -euo pipefail
-cd "$(dirname "${BASH_SOURCE[0]}")/.."
+# OUT_DIR is relative to where the script is called from (it runs from the repository root).
 out="${1:-${OUT:-gpu_check_out}}"
+mkdir -p "$out"
+out="$(cd "$out" && pwd)"
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
 device="${DEVICE:-cuda}"
 python="${PYTHON:-python}"
 extra=()

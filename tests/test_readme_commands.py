@@ -1,7 +1,8 @@
 """Every command of the README, run in the form written, on a synthetic dataset in the real layouts.
 
-The commands are read from README.md itself (its ```bash and ```python blocks), so a command that is
-changed or added there is what runs here; a README command with no handler below fails the test. The
+The commands are read from README.md itself (its ```bash and ```python blocks) and from the ```bash
+blocks of docs/*.md, so a command that is changed or added there is what runs here; a command with no
+handler below (or a reason it is not run here) fails the test. The
 placeholders (``/path/to/dtu_training``, ``/path/to/model.ckpt``, ``photos/``, ...) are replaced by
 files of one workspace: the renderer's dtu_training / dtu_test / generic / dtu_eval layouts, a
 BlendedMVS and a Tanks-and-Temples layout built from the generic one, random-weight checkpoints and
@@ -41,6 +42,7 @@ from monomvsnet.synthetic.layouts import render_scene
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
+DOCS = sorted((REPO / "docs").glob("*.md"))
 BIN = Path(sys.executable).parent
 SIZE, VIEWS = 128, 11  # 11 views: every view has the 10 sources that 9-view BlendedMVS training needs
 TNT_SCENES = ("Family", "Horse", "Playground", "Francis", "Train", "Lighthouse", "M60", "Panther")
@@ -52,8 +54,9 @@ pytestmark = pytest.mark.slow
 
 
 def readme_commands() -> list[str]:
-    """Each command line of the README's bash blocks (continuations joined, comments dropped)."""
-    text = README.read_text()
+    """Each command line of the bash blocks of the README and docs/*.md (continuations joined, comments
+    dropped)."""
+    text = "\n".join(path.read_text() for path in (README, *DOCS))
     commands = []
     for block in re.findall(r"^```bash\n(.*?)^```", text, flags=re.S | re.M):
         for line in re.sub(r"\\\n\s*", " ", block).splitlines():
@@ -492,6 +495,9 @@ NOT_RUN = {
     "bash scripts/run.sh test": "this test suite itself: CI runs it as .ci/run",
     'pip install -e ".[colmap]"': "installation (the dev extra that the tests run with includes pycolmap)",
     "bash scripts/gpu_check.sh OUT_DIR": "CUDA only",
+    "bash scripts/gpu_check.sh gpu_check_out": "CUDA only (docs/gpu.md)",
+    "ONLY=inference,tnt bash scripts/gpu_check.sh gpu_check_out": "CUDA only (docs/gpu.md)",
+    "DEVICE=cpu bash scripts/gpu_check.sh gpu_dry_run": "the dry run of docs/gpu.md: tests/test_gpu_check.py",
     'python -m pytest -q -m "not slow"': "a subset of this suite, which CI runs whole",
     'pip install -e ".[onnx]"': "installation (the onnx extra; tests/test_export.py runs with it)",
     "monomvsnet-export --checkpoint /path/to/model.ckpt --views 5 --height 512 --width 640 "
