@@ -21,8 +21,8 @@ Items (each a key of OUT_DIR/gpu_check.json; a failing item records its error an
 A "view" is one reference view: one forward over it and its source views gives its depth map.
 
 ``--tiny`` (what ``DEVICE=cpu bash scripts/gpu_check.sh`` uses, and tests/test_gpu_check.py runs) shrinks
-every size so the logic runs on a CPU in a minute; on the CPU autocast runs as CPU autocast for inference
-and the trainer falls back to float32 (as train.py does), so only the plumbing is checked there.
+every size so the logic runs on a CPU in one to two minutes; on the CPU autocast runs as CPU autocast
+for inference and the trainer falls back to float32 (as train.py does), so only the plumbing is checked.
 Random weights throughout (the cost does not depend on them).
 """
 
@@ -60,6 +60,7 @@ SIZES = {
         "scene": (320, 256, 8),  # test.py/fusion scene: W, H, views
         "tnt": (1920, 1024, 21, 3),
         "warmup": 1,  # untimed forwards before the timed ones (cuDNN autotuning, allocator growth)
+        "tiny": False,
     },
     "tiny": {
         "infer": (64, 64, 2, 1),
@@ -67,11 +68,15 @@ SIZES = {
         "scene": (64, 64, 3),
         "tnt": (64, 64, 3, 1),
         "warmup": 0,
+        "tiny": True,
     },
 }
 # Fused points of DEVICE and the CPU (docs/gpu.md): counts within 0.1 % + 3 points per view (a threshold met
 # at float rounding flips a pixel), and every DEVICE point within 1e-4 of the scene extent of a CPU point.
 FUSION_COUNT_RTOL, FUSION_COUNT_PER_VIEW, FUSION_DIST_RTOL = 1e-3, 3, 1e-4
+# The issue's targets (docs/gpu.md): 1152x832, 5 views, bf16 per view (the paper's Table 7: 0.25 s, 2.01 GB
+# on its GPU), and the Tanks-and-Temples setting within 8 GB. Reported, not judged: a miss does not fail.
+TARGET_BF16_SECONDS, TARGET_BF16_GB, TARGET_TNT_GB = 0.12, 1.0, 8.0
 # Random weights give depth maps that the DTU thresholds reject entirely (no PLY); this relaxed fixed-
 # threshold rule still checks geometric consistency: the device's reprojection decides what survives.
 FUSION_RULE = ["scenes={}", "method=normal", "normal.conf=0", "normal.min_views=1", "normal.dist=2"]
@@ -155,6 +160,11 @@ def check_inference(device: torch.device, sizes: dict, out_dir: Path) -> dict:
             depth_diff_vs_fp32_median=round(float(depth.median()), 4),
             depth_diff_vs_fp32_over_1pct_of_range=round(float((depth > 0.01 * span).float().mean()), 4),
         )
+    if device.type == "cuda" and not sizes["tiny"]:
+        bf16 = result["bf16"]
+        bf16["meets_target"] = bf16["seconds_per_view"] <= TARGET_BF16_SECONDS and (
+            bf16["peak_memory_gb"] <= TARGET_BF16_GB
+        )
     return result
 
 
@@ -176,6 +186,8 @@ def check_tnt(device: torch.device, sizes: dict, out_dir: Path) -> dict:
         model = MonoMVSNet(preset_model(preset)).eval().to(device)
         timing, out = time_inference(model, inputs, device, torch.bfloat16, runs, sizes["warmup"])
         result[preset] = {**timing, "finite": bool(torch.isfinite(out["depth"].float()).all())}
+        if device.type == "cuda" and not sizes["tiny"]:
+            result[preset]["fits_target"] = timing["peak_memory_gb"] <= TARGET_TNT_GB
         del model, out
     return result
 
@@ -404,6 +416,9 @@ def table(result: dict) -> str:
         row = inf.get(name) or {}
         diff = row.get("prob_diff_vs_fp32_max_per_stage")
         note = ok(inf) if diff is None else f"{ok(inf)}; prob diff {max(diff):.4f}"
+        if name == "bf16" and "meets_target" in row:
+            met = "met" if row["meets_target"] else "MISSED"
+            note += f"; target {TARGET_BF16_SECONDS} s, {TARGET_BF16_GB} GB {met}"
         rows.append(
             (
                 "inference",
@@ -435,7 +450,10 @@ def table(result: dict) -> str:
     for preset in ("tnt_intermediate", "tnt_advanced"):
         row = tnt.get(preset) or {}
         setting = f"{tnt.get('size')} x{tnt.get('views')} bf16 {preset}"
-        rows.append(("TnT", setting, row.get("seconds_per_view"), row.get("peak_memory_gb"), ok(tnt)))
+        note = ok(tnt)
+        if "fits_target" in row:
+            note += f"; within {TARGET_TNT_GB} GB: {'yes' if row['fits_target'] else 'NO'}"
+        rows.append(("TnT", setting, row.get("seconds_per_view"), row.get("peak_memory_gb"), note))
     tests = result["tests"]
     rows.append(("tests/test_gpu.py", "", tests.get("seconds"), "", f"{ok(tests)}; {tests.get('summary')}"))
     cells = [[("" if c is None else str(c)) for c in row] for row in rows]

@@ -93,6 +93,18 @@ def test_pass_rules(gpu_check):
     assert gpu_check.passed("tnt", {**tnt, "tnt_advanced": {"finite": True}})
 
 
+def test_table_reports_the_targets(gpu_check):
+    """The table states whether the bf16 inference met the issue's target and whether each TnT preset fit in
+    8 GB (reported, not judged: the items stay ok)."""
+    result = {name: {"ok": True} for name in ITEMS}
+    result["inference"].update(bf16={"seconds_per_view": 0.2, "peak_memory_gb": 0.8, "meets_target": False})
+    result["tnt"].update(tnt_intermediate={"fits_target": True}, tnt_advanced={"fits_target": False})
+    lines = gpu_check.table(result).splitlines()
+    assert any(re.search(r"^inference .* bf16 .*ok; .*target 0.12 s, 1.0 GB MISSED", line) for line in lines)
+    assert any(re.search(r"^TnT .*tnt_intermediate .*ok; within 8.0 GB: yes", line) for line in lines)
+    assert any(re.search(r"^TnT .*tnt_advanced .*ok; within 8.0 GB: NO", line) for line in lines)
+
+
 def test_unknown_item_is_a_usage_error(gpu_check, tmp_path, capsys):
     """--only with a misspelt item exits 2 and names it, before anything runs."""
     assert gpu_check.main(["--out", str(tmp_path), "--device", "cpu", "--only", "inference,trainig"]) == 2
@@ -105,6 +117,29 @@ def test_without_cuda_the_gpu_run_says_so(gpu_check, tmp_path, capsys):
     """The GPU run on a machine without CUDA exits 2 with one line that points at the dry run."""
     assert gpu_check.main(["--out", str(tmp_path)]) == 2
     assert capsys.readouterr().err.strip() == "error: no CUDA device (DEVICE=cpu runs the dry run)"
+
+
+def test_cuda_only_branches_call_existing_torch_cuda_functions(gpu_check, monkeypatch, tmp_path):
+    """The CUDA-only lines (synchronise, peak reset, device name; the dry run takes none of them) call
+    functions that exist in torch.cuda, with the device: each is replaced by a recorder (monkeypatch refuses
+    a name torch.cuda lacks) and the helpers and main() run with device cuda."""
+    calls = []
+    for name in ("synchronize", "empty_cache", "reset_peak_memory_stats", "get_device_name", "is_available"):
+        monkeypatch.setattr(torch.cuda, name, lambda *a, name=name: calls.append((name, a)) or "Fake GPU")
+    cuda = torch.device("cuda")
+    gpu_check.sync(cuda)
+    gpu_check.reset_peak(cuda)
+    monkeypatch.setitem(gpu_check.CHECKS, "tests", lambda *a: {"ok": True, "summary": "4 passed"})
+    assert gpu_check.main(["--out", str(tmp_path), "--only", "tests"]) == 0
+    assert json.loads((tmp_path / "gpu_check.json").read_text())["device"] == "Fake GPU"
+    assert [c[0] for c in calls] == [
+        "synchronize",
+        "empty_cache",
+        "reset_peak_memory_stats",
+        "is_available",
+        "get_device_name",
+    ]
+    assert calls[0][1] == (cuda,) and calls[2][1] == (cuda,) and calls[4][1] == (cuda,)
 
 
 def test_docs_dry_run_command_is_the_one_run_here():
