@@ -1,12 +1,13 @@
 """Every command of the README and docs/, run in the form written, on a synthetic dataset in real layouts.
 
-The commands are read from README.md itself (its ```bash and ```python blocks) and from docs/*.md (their
-```bash blocks), so a command that is changed or added there is what runs here; a command with no
-handler below fails the test. The placeholders (``/path/to/dtu_training``, ``/path/to/model.ckpt``,
-``photos/``, ...) are replaced by files of one workspace: the renderer's dtu_training / dtu_test /
-generic / dtu_eval layouts, a BlendedMVS and a Tanks-and-Temples layout built from the generic one,
-random-weight checkpoints and backbone files. The commands run in that workspace (``configs/``,
-``datasets/`` and the scripts are linked into it), as a user in a checkout would type them.
+The commands are read from README.md itself (its ```bash and ```python blocks) and from the ```bash
+blocks of docs/*.md, so a command that is changed or added there is what runs here; a command with no
+handler below (or a reason it is not run here) fails the test. The
+placeholders (``/path/to/dtu_training``, ``/path/to/model.ckpt``, ``photos/``, ...) are replaced by
+files of one workspace: the renderer's dtu_training / dtu_test / generic / dtu_eval layouts, a
+BlendedMVS and a Tanks-and-Temples layout built from the generic one, random-weight checkpoints and
+backbone files. The commands run in that workspace (``configs/``, ``datasets/`` and the scripts are
+linked into it), as a user in a checkout would type them.
 
 Where a command as written would take hours on a CPU (the DTU schedule, 22 test scans, 832x1152
 benchmarks), "CPU sizing" arguments are appended (``train.max_steps=1``, ``dataset.scans=[scan1]``,
@@ -41,6 +42,7 @@ from monomvsnet.synthetic.layouts import render_scene
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
+DOCS = sorted((REPO / "docs").glob("*.md"))
 BIN = Path(sys.executable).parent
 SIZE, VIEWS = 128, 11  # 11 views: every view has the 10 sources that 9-view BlendedMVS training needs
 TNT_SCENES = ("Family", "Horse", "Playground", "Francis", "Train", "Lighthouse", "M60", "Panther")
@@ -52,9 +54,9 @@ pytestmark = pytest.mark.slow
 
 
 def readme_commands() -> list[str]:
-    """Each command line of the bash blocks of the README, then of docs/*.md (continuations joined, comments
+    """Each command line of the bash blocks of the README and docs/*.md (continuations joined, comments
     dropped)."""
-    text = "\n".join(path.read_text() for path in [README, *sorted((REPO / "docs").glob("*.md"))])
+    text = "\n".join(path.read_text() for path in (README, *DOCS))
     commands = []
     for block in re.findall(r"^```bash\n(.*?)^```", text, flags=re.S | re.M):
         for line in re.sub(r"\\\n\s*", " ", block).splitlines():
@@ -554,6 +556,9 @@ NOT_RUN = {
     "bash scripts/run.sh test": "this test suite itself: CI runs it as .ci/run",
     'pip install -e ".[colmap]"': "installation (the dev extra that the tests run with includes pycolmap)",
     "bash scripts/gpu_check.sh OUT_DIR": "CUDA only",
+    "bash scripts/gpu_check.sh gpu_check_out": "CUDA only (docs/gpu.md)",
+    "ONLY=inference,tnt bash scripts/gpu_check.sh gpu_check_out": "CUDA only (docs/gpu.md)",
+    "DEVICE=cpu bash scripts/gpu_check.sh gpu_dry_run": "the dry run of docs/gpu.md: tests/test_gpu_check.py",
     'python -m pytest -q -m "not slow"': "a subset of this suite, which CI runs whole",
     'pip install -e ".[onnx]"': "installation (the onnx extra; tests/test_export.py runs with it)",
     'pip install -e ".[viewer]"': "installation (the viewer extra; the dev extra has viser too)",
