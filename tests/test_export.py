@@ -269,8 +269,8 @@ def test_runner_session_memory_settings(tmp_path, monkeypatch):
     from monomvsnet.export.exporter import sidecar
     from monomvsnet.utils.atomic import atomic_write_json
 
-    x = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1])
-    y = helper.make_tensor_value_info("depth", TensorProto.FLOAT, [1])
+    x = helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 2, 3, 64, 64])
+    y = helper.make_tensor_value_info("depth", TensorProto.FLOAT, [1, 2, 3, 64, 64])
     graph = helper.make_graph([helper.make_node("Identity", ["images"], ["depth"])], "g", [x], [y])
     path = tmp_path / "m.onnx"
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), path)

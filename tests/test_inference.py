@@ -98,11 +98,12 @@ def forward_single_threaded(model: MonoMVSNet, sample: dict) -> dict:
 
 
 def output_files(out: Path) -> dict[str, bytes]:
-    """Every file under ``out`` except timing.json and config.yaml (they name the run), by relative path."""
+    """Every file under ``out`` except timing.json, config.yaml and the ownership marker (they name the run
+    and its time), by relative path."""
     return {
         str(p.relative_to(out)): p.read_bytes()
         for p in sorted(out.rglob("*"))
-        if p.is_file() and p.name not in ("timing.json", "config.yaml")
+        if p.is_file() and p.name not in ("timing.json", "config.yaml", ".monomvsnet.json")
     }
 
 

@@ -302,6 +302,23 @@ def test_new_run_into_an_earlier_run_needs_overwrite(train_scene, reference_run,
     assert len(list((run_dir / "tb").iterdir())) == 1
 
 
+def test_overwrite_run_never_deletes_its_own_inputs(train_scene, reference_run, tmp_path):
+    """log.overwrite=true with weights.checkpoint inside RUN/checkpoints (which the new run would move
+    aside and delete) is refused naming both, before anything is written; an init checkpoint elsewhere in
+    RUN (not a part the run replaces) is accepted by the check."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run[0], run_dir)
+    init = list_checkpoints(run_dir)[-1]
+    before = snapshot(run_dir)
+    argv = train_argv(train_scene, run_dir, "log.overwrite=true", f"weights.checkpoint={init}")
+    with pytest.raises(ConfigError, match=r"log.run_dir=.* contains weights.checkpoint="):
+        prepare(argv)
+    assert snapshot(run_dir) == before
+    beside = run_dir / "init.pt"
+    shutil.copy(init, beside)
+    prepare(train_argv(train_scene, run_dir, "log.overwrite=true", f"weights.checkpoint={beside}"))
+
+
 # ---------------------------------------------------------------------------------------------- test.py
 
 

@@ -307,7 +307,10 @@ def convert_model(
     out_dir = Path(out_dir)
     recover_interrupted_swap(out_dir)
     given = Path(model_dir)
-    inputs = {"MODEL": given, "--images": image_dir}
+    # The given MODEL may be a COLMAP workspace that holds the output (MODEL/mvs): checked fully against
+    # the model folder found in it below.
+    check_inputs_apart(out_dir, {"MODEL": given}, "OUT", ColmapError, inside_ok=True)
+    inputs = {"--images": image_dir}
     check_output_folder(
         out_dir,
         "colmap2mvs",

@@ -22,12 +22,11 @@ from ..models.weights import check_and_load_state_dict
 from ..utils.atomic import remove_dir, remove_stale_temporaries
 from ..utils.distributed import capture_rng_state, gather_objects, restore_rng_state
 from ..utils.run_dir import mark_folder
-from .config import PREVIOUS_RUN, check_run_dir, earlier_run
+from .config import PREVIOUS_RUN, RUN_PARTS, check_run_dir, earlier_run
 
 logger = logging.getLogger(__name__)
 
 STEP_CHECKPOINT = re.compile(r"^step_(\d+)\.pt$")
-RUN_PARTS = ("config.yaml", "checkpoints", "tb")  # what a run writes into log.run_dir, nothing else
 
 
 class CheckpointMixin:

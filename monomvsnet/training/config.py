@@ -27,6 +27,7 @@ from ..data.registry import dataset_config as section_config
 from ..utils.run_dir import MARKER, check_inputs_apart, check_not_protected, read_marker
 
 BEST_MODES = ("min", "max")
+RUN_PARTS = ("config.yaml", "checkpoints", "tb")  # what a run writes into log.run_dir, nothing else
 # Old key -> new key (still read, with a warning): the sections shared with inference.
 RENAMED = {
     "data.train.fields.*": "data.train.*",
@@ -266,4 +267,5 @@ def check_run_config(cfg: RunConfig, resuming: bool = False) -> None:
             except ConfigError as exc:
                 raise ConfigError(f"data.{split}.scans: {exc}", f"data.{split}.scans") from None
     if log.run_dir != MISSING:
-        check_inputs_apart(log.run_dir, inputs, "log.run_dir", ConfigError)
+        # Only the run's own parts are ever replaced (an init checkpoint beside them is safe).
+        check_inputs_apart(log.run_dir, inputs, "log.run_dir", ConfigError, parts=RUN_PARTS)

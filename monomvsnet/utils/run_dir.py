@@ -171,14 +171,32 @@ def check_not_protected(dest: PathLike, option: str, error: type[UserError] = Us
 
 
 def check_inputs_apart(
-    dest: PathLike, inputs: Mapping[str, PathLike | None], option: str, error: type[UserError] = UserError
+    dest: PathLike,
+    inputs: Mapping[str, PathLike | None],
+    option: str,
+    error: type[UserError] = UserError,
+    *,
+    parts: Iterable[str] | None = None,
+    inside_ok: bool = False,
 ) -> None:
-    """Refuse an output folder that is, contains or lies inside one of the run's inputs (name -> path)."""
+    """Refuse an output folder that is, contains or lies inside one of the run's inputs (name -> path).
+
+    Args:
+        parts: the entries of ``dest`` that the run replaces (a training run's ``checkpoints``, ...): an
+            input elsewhere in ``dest`` is left alone and so allowed.
+        inside_ok: allow ``dest`` inside an input (a COLMAP workspace given as MODEL holding the output).
+    """
     target = _resolved(dest)
     for name, path in inputs.items():
         if path is None or os.fspath(path) == "":
             continue
-        relation = _overlap(target, _resolved(path))
+        source = _resolved(path)
+        relation = _overlap(target, source)
+        if relation == "contains" and parts is not None:
+            if not any(_overlap(target / part, source) in ("is", "contains") for part in parts):
+                continue
+        if relation == "is inside" and inside_ok:
+            continue
         if relation is not None:
             raise error(
                 f"{option}={dest} {relation} {name}={path}, an input of this run: outputs go to a folder "
