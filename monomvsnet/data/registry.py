@@ -13,6 +13,7 @@ from ..config.sections import DatasetSection
 from .blendedmvs import BlendedMVSDataset
 from .common import MVSDataConfig, MVSDataset
 from .dtu import DTUTestDataset, DTUTrainDataset
+from .eth3d import ETH3DDataset
 from .generic import GenericDataset
 from .tanks import TanksDataset
 
@@ -21,6 +22,7 @@ DATASETS: dict[str, type[MVSDataset]] = {
     "dtu_test": DTUTestDataset,
     "blendedmvs": BlendedMVSDataset,
     "tanks": TanksDataset,
+    "eth3d": ETH3DDataset,
     "generic": GenericDataset,
 }
 

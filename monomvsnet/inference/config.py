@@ -20,12 +20,14 @@ from ..data.registry import DATASETS, dataset_config, loader_error
 
 CONFIDENCE_MODES = ("final", "product")
 RUNTIMES = ("torch", "onnxruntime")
-# Pair file of a scan, per loader (copied to the scan's ScanOutputs.pair, which fusion reads).
+# Pair file of a scan, per loader (copied to the scan's ScanOutputs.pair, which fusion reads), or the
+# pairs themselves where the loader computes them (written there instead).
 PAIR_FILES = {
     "dtu_test": lambda ds, scan: ds.root / scan / "pair.txt",
     "tanks": lambda ds, scan: ds.root / scan / ds.config.pair_name,
     "blendedmvs": lambda ds, scan: ds.root / scan / "cams" / "pair.txt",
     "generic": lambda ds, scan: ds.folders[scan] / "pair.txt",
+    "eth3d": lambda ds, scan: ds.pair_source(scan),
 }
 # Old key -> new key (still read, with a warning): the sections shared with training.
 RENAMED = {
@@ -49,8 +51,8 @@ class InferenceConfig:
     """A test run (``test.py``); YAML presets in ``configs/`` override these defaults.
 
     Attributes:
-        dataset: the test set: ``name`` ("dtu_test", "tanks", "blendedmvs" in its validation mode, or
-            "generic") and that loader's fields beside it (``root``, ``scans``, ``num_views``, ``max_h``,
+        dataset: the test set: ``name`` ("dtu_test", "tanks", "eth3d", "blendedmvs" in its validation mode,
+            or "generic") and that loader's fields beside it (``root``, ``scans``, ``num_views``, ``max_h``,
             ...; unset ones take the loader's default, ``mode`` its deterministic one: "test", or "val"
             where it has none). A relative ``scans`` list file is tried from the working directory, then
             as a split list shipped in the package (:func:`monomvsnet.config.resources.split_list`).

@@ -22,6 +22,7 @@ from tqdm import tqdm
 from ..config.io import ConfigError
 from ..config.io import save_yaml as save_config_yaml
 from ..data.common import MVSDataset
+from ..data.pairs import write_pair_file
 from ..models.checkpoint import build_model
 from ..models.monomvsnet import MonoMVSNet
 from ..models.stage import final_confidence
@@ -198,7 +199,11 @@ def _run(
     if ranks.rank == 0:
         for scan in scans:
             (out_root / scan).mkdir(exist_ok=True)
-            atomic_copy(PAIR_FILES[cfg.dataset.name](dataset, scan), ScanOutputs(out_root / scan).pair)
+            source = PAIR_FILES[cfg.dataset.name](dataset, scan)
+            if isinstance(source, list):
+                write_pair_file(ScanOutputs(out_root / scan).pair, source)
+            else:
+                atomic_copy(source, ScanOutputs(out_root / scan).pair)
 
     batches: list[tuple[int, str, int, float]] = []  # (rank, scan, views, forward seconds)
     for scan in scans:
