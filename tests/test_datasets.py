@@ -150,8 +150,8 @@ def test_sample_format_and_collate(scene, name, size, with_gt):
 
 
 def test_registry_and_config_errors(scene):
-    """The registry lists the five loaders; unknown names, fields and modes are ValueErrors naming them."""
-    assert set(DATASETS) == {"dtu_train", "dtu_test", "blendedmvs", "tanks", "generic"}
+    """The registry lists the six loaders; unknown names, fields and modes are ValueErrors naming them."""
+    assert set(DATASETS) == {"dtu_train", "dtu_test", "blendedmvs", "tanks", "eth3d", "generic"}
     with pytest.raises(ValueError, match="unknown dataset 'dtu'"):
         build_dataset("dtu", root="x", scans=["scan1"])
     with pytest.raises(ValueError, match="num_view"):

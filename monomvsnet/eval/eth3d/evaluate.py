@@ -31,7 +31,7 @@ class ETH3DEvalConfig:
         voxel_size: cell size of the averaging grids, metres.
         beam_start_radius: beam radius at the scanner, metres (half of 2.25 mm).
         beam_divergence_halfangle_deg: beam half-angle, degrees.
-        chunk: points per chunk (bounds the temporary memory: about 200 bytes per point of a chunk).
+        chunk: points per chunk (bounds the temporary memory: about 1 kB per point of a chunk).
         workers: KD-tree query threads (-1: all cores).
     """
 
@@ -39,7 +39,7 @@ class ETH3DEvalConfig:
     voxel_size: float = 0.01
     beam_start_radius: float = 0.5 * 0.00225
     beam_divergence_halfangle_deg: float = 0.011
-    chunk: int = 500_000
+    chunk: int = 200_000
     workers: int = 1
 
     def __post_init__(self) -> None:
@@ -184,7 +184,7 @@ def _classify_in_scan(
         idx = idx.reshape(len(todo), k)
         valid = idx < directions.n
         safe = np.where(valid, idx, 0)
-        u = scan[safe] / ranges[safe][..., None]  # M,k,3 unit directions of the candidates
+        u = directions.data[safe]  # M,k,3 unit directions of the candidates
         q = p[todo][:, None]  # M,1,3
         along = np.einsum("mkc,mkc->mk", u, np.broadcast_to(q, u.shape))
         perp2 = np.sum((q - along[..., None] * u) ** 2, axis=-1)
@@ -221,25 +221,30 @@ def accuracy(
     tols = np.asarray(cfg.tolerances)
     num_t = len(tols)
     tols2 = tols**2
-    prepared = []
-    for info, points in scans:
+    first = np.full(len(reconstruction), num_t, np.int16)  # first accurate tolerance index (T: none)
+    front = np.zeros(len(reconstruction), bool)  # in front of a scan point whose beam holds it
+    for info, points in scans:  # one scan's direction tree at a time
         pts = points.astype(np.float64)
         ranges = np.linalg.norm(pts, axis=1)
         pts, ranges = pts[ranges > 0], ranges[ranges > 0]  # a point at the scanner has no ray
-        if len(pts):
-            prepared.append((np.linalg.inv(info.global_T_scan), cKDTree(pts / ranges[:, None]), pts, ranges))
+        if not len(pts):
+            continue
+        tree = cKDTree(pts / ranges[:, None])
+        scan_T_global = np.linalg.inv(info.global_T_scan)
+        for start in range(0, len(reconstruction), cfg.chunk):
+            # Points accurate at every tolerance already: no other scan can change them.
+            ids = start + np.flatnonzero(first[start : start + cfg.chunk] > 0)
+            p = _to_frame(scan_T_global, reconstruction[ids])
+            f, b = _classify_in_scan(tree, pts, ranges, p, tols2, cfg)
+            first[ids] = np.minimum(first[ids], f)
+            front[ids] |= b
+        del tree
     grids = [_CellCounts(2 * (num_t + 1)) for _ in GRID_SHIFTS]
     for start in range(0, len(reconstruction), cfg.chunk):
         chunk = reconstruction[start : start + cfg.chunk]
-        first = np.full(len(chunk), num_t, np.int64)
-        front = np.zeros(len(chunk), bool)
-        for scan_T_global, tree, pts, ranges in prepared:
-            open_ = np.flatnonzero(first > 0)  # accurate at every tolerance: no other scan can change it
-            f, b = _classify_in_scan(tree, pts, ranges, _to_frame(scan_T_global, chunk[open_]), tols2, cfg)
-            first[open_] = np.minimum(first[open_], f)
-            front[open_] |= b
+        labels = 2 * first[start : start + cfg.chunk].astype(np.int64) + front[start : start + cfg.chunk]
         for grid, shift in zip(grids, GRID_SHIFTS):
-            grid.add(_cell_keys(chunk, cfg.voxel_size, shift), 2 * first + front)
+            grid.add(_cell_keys(chunk, cfg.voxel_size, shift), labels)
     total, valid_cells = np.zeros(num_t), np.zeros(num_t)
     for grid in grids:
         table = grid.table().reshape(-1, num_t + 1, 2)  # cells, first accurate index, in front
