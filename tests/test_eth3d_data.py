@@ -46,14 +46,23 @@ def test_text_model_reads_the_written_scene(eth3d):
 
 def test_both_layouts_give_the_same_samples(eth3d):
     """The official layout (COLMAP text model, pairs and ranges computed) and the preprocessed layout
-    (cams_1, pair.txt) of the same scene give the same views, cameras (within 1e-6) and depth ranges."""
+    (cams_1, pair.txt) of the same scene give the same full view selections, the same float64 cameras and
+    depth ranges of every view (within 1e-6 absolute, no relative slack), and the same samples."""
     official, mvsnet = loader(eth3d, "official"), loader(eth3d, "mvsnet")
+    a_scene, b_scene = official.scenes[SCENE], mvsnet.scenes[SCENE]
+    assert a_scene.pairs == b_scene.pairs and len(a_scene.pairs) == 6
+    assert all(len(srcs) == 5 for _, srcs in a_scene.pairs)  # every other view, in score order
+    assert sorted(a_scene.intrinsics) == sorted(b_scene.intrinsics) == list(range(6))
+    for v in range(6):
+        np.testing.assert_allclose(a_scene.intrinsics[v], b_scene.intrinsics[v], atol=1e-6, rtol=0)
+        np.testing.assert_allclose(a_scene.extrinsics[v], b_scene.extrinsics[v], atol=1e-6, rtol=0)
+        np.testing.assert_allclose(a_scene.ranges[v], b_scene.ranges[v], atol=1e-6, rtol=0)
     assert official.metas == mvsnet.metas and len(official) == 6
     for i in range(len(official)):
         a, b = official[i], mvsnet[i]
         assert a["view_ids"].tolist() == b["view_ids"].tolist()
         for key in ("intrinsics", "extrinsics", "depth_range"):
-            np.testing.assert_allclose(a[key].numpy(), b[key].numpy(), atol=1e-6, rtol=1e-6)
+            np.testing.assert_allclose(a[key].numpy(), b[key].numpy(), atol=1e-6, rtol=0)
         np.testing.assert_array_equal(a["images"].numpy(), b["images"].numpy())
     assert tuple(a["images"].shape) == (4, 3, 128, 192)
 
