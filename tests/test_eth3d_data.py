@@ -4,11 +4,11 @@ written in both ETH3D layouts (monomvsnet.synthetic.eth3d)."""
 import numpy as np
 import pytest
 
+from monomvsnet.data.colmap_text import quaternion_to_rotation, read_text_model, rotation_to_quaternion
 from monomvsnet.data.eth3d import ETH3DConfig, ETH3DDataset
 from monomvsnet.data.registry import build_dataset
 from monomvsnet.data.views import read_scan_list
 from monomvsnet.sfm.colmap import ColmapError
-from monomvsnet.sfm.colmap_text import quaternion_to_rotation, read_text_model, rotation_to_quaternion
 from monomvsnet.synthetic.eth3d import SCENE, write_eth3d_scene
 
 

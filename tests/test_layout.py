@@ -18,6 +18,7 @@ PACKAGE = REPO / "monomvsnet"
 LAYERS = [
     ["monomvsnet.utils"],  # atomic writes, errors, malloc, DDP helpers, colour maps
     ["monomvsnet.config"],  # config dataclasses, YAML I/O, shipped presets
+    ["monomvsnet.sfm.colmap_model"],  # the sparse-model type and its pycolmap reader (loaders read it too)
     ["monomvsnet.geometry", "monomvsnet.sampling"],  # camera maths and depth hypotheses
     ["monomvsnet.models"],  # the network and its builder
     ["monomvsnet.data"],  # file formats and loaders

@@ -28,11 +28,13 @@ def test_one_copy_each_the_top_level_names_are_links():
     """configs/ and datasets/*/*.txt of the checkout are symlinks to the package's files."""
     assert (REPO / "configs").is_symlink() and (REPO / "configs").resolve() == PACKAGE / "configs"
     lists = sorted((REPO / "datasets").glob("*/*.txt"))
-    assert len(lists) == 7
+    assert len(lists) == 9  # dtu 3, blendedmvs 2, tnt 2, eth3d 2
     for path in lists:
         assert path.is_symlink(), path
         assert path.resolve() == PACKAGE / "datasets" / path.parent.name / path.name
-    assert all((REPO / "datasets" / name / "README.md").is_file() for name in ("dtu", "blendedmvs", "tnt"))
+    assert all(
+        (REPO / "datasets" / name / "README.md").is_file() for name in ("dtu", "blendedmvs", "tnt", "eth3d")
+    )
 
 
 def test_package_data_declares_every_shipped_file():

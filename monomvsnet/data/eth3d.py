@@ -9,10 +9,10 @@
     {scene}/dslr_calibration_undistorted/points3D.txt
     {scene}/dslr_scan_eval/scan_alignment.mlp           training scenes: the GT of eval.eth3d
 
-The calibration is read without pycolmap (:func:`~monomvsnet.sfm.colmap_text.read_text_model`) and
-converted by the rules of ``monomvsnet-colmap2mvs`` (:mod:`monomvsnet.sfm.colmap`): views are the images
+The calibration is read without pycolmap (:func:`~monomvsnet.data.colmap_text.read_text_model`) and
+converted by the rules of ``monomvsnet-colmap2mvs`` (:mod:`monomvsnet.data.sparse`): views are the images
 sorted by name, K moves to the pixel-centre convention, each view's depth range comes from its sparse
-points (1st / 99th percentile, 10 % near and 15 % far margins, ``ConvertConfig``), and its sources are
+points (1st / 99th percentile, 10 % near and 15 % far margins, ``SparseViewConfig``), and its sources are
 the best views by the MVSNet score over the shared sparse points.
 
 ``layout: mvsnet`` (the preprocessed ETH3D of PatchmatchNet / IterMVS)::
@@ -36,12 +36,12 @@ from typing import ClassVar
 import numpy as np
 
 from ..config.io import ConfigError
-from ..sfm.colmap import ConvertConfig, depth_ranges, select_sources, view_selection_scores
-from ..sfm.colmap_text import read_text_model
 from .cams import read_cam_file
+from .colmap_text import read_text_model
 from .common import MVSDataConfig, MVSDataset, depth_range_of, make_sample, to_float_image
 from .io import MVSFormatError, read_image
 from .sizes import check_same_size, fit_size, resize_view
+from .sparse import SparseViewConfig, depth_ranges, select_sources, view_selection_scores
 from .views import choose_views, fit_sources, read_pairs, read_scan_list, view_ids_in
 
 LAYOUTS = ("official", "mvsnet")
@@ -98,7 +98,7 @@ def read_official_scene(folder: Path, num_sources: int = 10) -> _Scene:
     if not calib.is_dir():
         raise FileNotFoundError(f"ETH3D scene {folder.name}: calibration folder {calib} not found")
     scene = read_text_model(calib)
-    cfg = ConvertConfig(num_sources=num_sources)
+    cfg = SparseViewConfig(num_sources=num_sources)
     ranges = depth_ranges(scene, cfg)
     pairs, _ = select_sources(view_selection_scores(scene, cfg), cfg.num_sources)
     views = range(len(scene.names))

@@ -16,7 +16,7 @@ The COLMAP model has one PINHOLE camera per view and lists the images in reverse
 that are not the view ids (a loader must sort by name). Its sparse points are the GT surface under every
 ``sparse_stride``-th pixel of each view, observed by every view that sees that point (rendered depth within
 0.5 %). The preprocessed layout is written from the same model by the rules of the conversion
-(:mod:`monomvsnet.sfm.colmap`: depth ranges and MVSNet-score pairs), as PatchmatchNet's preprocessing
+(:mod:`monomvsnet.data.sparse`: depth ranges and MVSNet-score pairs), as PatchmatchNet's preprocessing
 derives it from the calibration. The two scans are the rendered depth of views 0 and V - 1 at
 ``scan_factor`` times the resolution, in the camera's frame (the scanner at its centre, z forward), with
 the camera-to-world matrix as the scan's alignment.
@@ -32,13 +32,13 @@ from pathlib import Path
 import numpy as np
 
 from ..data.cams import write_cam_file
+from ..data.colmap_text import write_text_model
 from ..data.io import write_image
 from ..data.pairs import write_pair_file
+from ..data.sparse import SparseViewConfig, depth_ranges, select_sources, view_selection_scores
 from ..eval.eth3d.mlp import write_mlp
 from ..eval.pointcloud import write_ply
-from ..sfm.colmap import ConvertConfig, depth_ranges, select_sources, view_selection_scores
 from ..sfm.colmap_model import SparseScene
-from ..sfm.colmap_text import write_text_model
 from ..utils.atomic import atomic_copy
 from .render import backproject, render_view, to_uint8
 from .scene import make_cameras, make_scene
@@ -132,7 +132,7 @@ def write_eth3d_scene(
         atomic_copy(jpg, mvsnet / "images" / f"{v:08d}.jpg")
     ids = [3 * (num_views - v) + 7 for v in range(num_views)]  # reverse name order, not the view ids
     write_text_model(sparse, official / "dslr_calibration_undistorted", image_ids=ids)
-    cfg = ConvertConfig()
+    cfg = SparseViewConfig()
     ranges = depth_ranges(sparse, cfg)
     pairs, scores = select_sources(view_selection_scores(sparse, cfg), cfg.num_sources)
     for v in range(num_views):

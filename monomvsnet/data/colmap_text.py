@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..sfm.colmap_model import ColmapError, SparseScene, intrinsic_problem
 from ..utils.atomic import atomic_write_text
-from .colmap_model import ColmapError, SparseScene, intrinsic_problem
 
 MODEL_FILES = ("cameras.txt", "images.txt", "points3D.txt")
 
