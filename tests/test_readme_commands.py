@@ -4,7 +4,8 @@ The commands are read from README.md itself (its ```bash and ```python blocks), 
 changed or added there is what runs here; a README command with no handler below fails the test. The
 placeholders (``/path/to/dtu_training``, ``/path/to/model.ckpt``, ``photos/``, ...) are replaced by
 files of one workspace: the renderer's dtu_training / dtu_test / generic / dtu_eval layouts, a
-BlendedMVS and a Tanks-and-Temples layout built from the generic one, random-weight checkpoints and
+BlendedMVS and a Tanks-and-Temples layout built from the generic one, the renderer's ETH3D scene (official
+layout with its laser-scan GT, every ETH3D scene name linked to it), random-weight checkpoints and
 backbone files. The commands run in that workspace (``configs/``, ``datasets/`` and the scripts are
 linked into it), as a user in a checkout would type them.
 
@@ -36,14 +37,19 @@ from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.data.cams import read_cam_file, write_cam_file
 from monomvsnet.data.io import read_image, read_pfm, write_image, write_pfm
 from monomvsnet.eval.tanks.evaluate import write_trajectory
+from monomvsnet.inference.layout import ScanOutputs
 from monomvsnet.models.checkpoint import save_model_checkpoint
+from monomvsnet.synthetic.eth3d import MM_TO_M, write_eth3d_scene
 from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic.render import render_view
+from monomvsnet.synthetic.scene import make_scene
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"
 BIN = Path(sys.executable).parent
 SIZE, VIEWS = 128, 11  # 11 views: every view has the 10 sources that 9-view BlendedMVS training needs
 TNT_SCENES = ("Family", "Horse", "Playground", "Francis", "Train", "Lighthouse", "M60", "Panther")
+ETH3D_SIZE, ETH3D_VIEWS = (192, 128), 6  # the synthetic ETH3D scene (W, H), seed 0
 
 pytestmark = pytest.mark.slow
 
@@ -240,6 +246,13 @@ def build_workspace(root: Path) -> Workspace:
     shutil.move(ply, root / "Barn.ply")
     shutil.move(log, root / "Barn.log")
 
+    # ETH3D, official layout: every training and test scene is the synthetic one (seed 0).
+    eth3d_synth = write_eth3d_scene(data / "eth3d_synth", 0, ETH3D_VIEWS, *ETH3D_SIZE)["official"]
+    eth3d = data / "eth3d"
+    eth3d.mkdir()
+    for scene in {*scan_list("eth3d/train.txt"), *scan_list("eth3d/test.txt")}:
+        (eth3d / scene).symlink_to(eth3d_synth)
+
     # Weights: random backbones in the official files' layout, and whole-model checkpoints.
     weights = data / "weights"
     weights.mkdir()
@@ -290,6 +303,7 @@ def build_workspace(root: Path) -> Workspace:
         '"/path/to/SampleSet/MVS Data"': str(synth / "dtu_eval"),
         "/path/to/gt_depths": str(gen / "depths"),
         "/path/to/outputs": str(data / "outputs"),
+        "/path/to/eth3d": str(eth3d),
     }
     return ws
 
@@ -320,6 +334,7 @@ INFER_SIZING = {
     "dtu_test.yaml": ["dataset.scans=[scan1]", "num_workers=0"],
     "tnt_intermediate.yaml": ["dataset.num_views=5", "dataset.scans=[Family,Lighthouse]", "num_workers=0"],
     "generic_test.yaml": ["num_workers=0"],
+    "eth3d_test.yaml": ["dataset.scans=[courtyard]", "num_workers=0"],
 }
 
 
@@ -375,10 +390,38 @@ def handle_test(ws: Workspace, command: str) -> None:
     assert all(np.isfinite(read_pfm(p)).all() for p in depths[:3])
 
 
+def handle_test_eth3d(ws: Workspace, command: str) -> None:
+    """test.py on the ETH3D scene as written, then the renderer's exact depth (confidence 1) at the cameras
+    test.py wrote in place of the random-weight network's: fusion and eval.eth3d then have a known answer,
+    which holds only if test.py's cameras are the scene's, in metres, in the frame of the scan GT."""
+    handle_test(ws, command)
+    out = ws.root / next(o.split("=", 1)[1] for o in shlex.split(command) if o.startswith("output_dir="))
+    scan = ScanOutputs(out / "courtyard")
+    assert scan.view_ids() == list(range(ETH3D_VIEWS))
+    scene = make_scene(0)
+    for vid in scan.view_ids():
+        cam = read_cam_file(scan.cam(vid))
+        height, width = read_pfm(scan.depth(vid)).shape
+        assert (width, height) == ETH3D_SIZE  # a multiple of 64 under 1920x1280: not resized
+        E_mm = cam.extrinsic.copy()
+        E_mm[:3, 3] /= MM_TO_M
+        depth = render_view(scene, cam.intrinsic, E_mm, width, height, shade=False)["depth"] * MM_TO_M
+        write_pfm(scan.depth(vid), depth.astype(np.float32))
+        write_pfm(scan.confidence(vid), np.ones_like(depth, dtype=np.float32))
+
+
 def handle_fusion(ws: Workspace, command: str) -> None:
     proc = ws.run(command)
     if "fusion_tnt" in command:
         assert "points" in proc.stdout
+        return
+    if "fusion_eth3d" in command:  # handle_test_eth3d's exact depth maps: most pixels are consistent
+        ply = ws.root / "outputs" / "eth3d" / "courtyard.ply"
+        import open3d as o3d
+
+        assert (
+            len(o3d.io.read_point_cloud(str(ply)).points) > ETH3D_VIEWS * ETH3D_SIZE[0] * ETH3D_SIZE[1] // 4
+        )
         return
     ply = ws.data / "outputs" / "mvsnet001_l3.ply"  # the GT-depth outputs: a real cloud
     import open3d as o3d
@@ -395,6 +438,18 @@ def handle_eval_dtu(ws: Workspace, command: str) -> None:
     ws.run(command)
     report = yaml.safe_load((ws.root / "dtu_eval_out" / "dtu_eval.json").read_text())
     assert report["mean"]["acc"] < 0.5 and report["mean"]["comp"] < 1.0  # exact depth: sub-mm (known answer)
+
+
+def handle_eval_eth3d(ws: Workspace, command: str) -> None:
+    """The fusion of exact depth maps against the scene's two laser scans: over 99 % accurate at every
+    tolerance from 1 cm (the fused points lie on the scanned surfaces) and complete at 0.1 m; at 1 cm the
+    completeness is lower: the consistency check drops scanned parts that too few views see."""
+    ws.run(command)
+    result = json.loads((ws.root / "outputs" / "eth3d" / "courtyard.json").read_text())
+    assert result["tolerances"] == [0.01, 0.02, 0.05, 0.1, 0.2, 0.5] and result["num_points"] > 0
+    assert min(result["accuracy"]) > 0.99, result
+    assert result["completeness"][0] > 0.8 and result["completeness"][2] > 0.98, result
+    assert result["completeness"][3] == 1.0, result
 
 
 def handle_eval_depth(ws: Workspace, command: str) -> None:
@@ -503,10 +558,12 @@ NOT_RUN = {
 HANDLERS = [
     (r"^(python|torchrun .*) train\.py", handle_train),
     (r"^python test\.py .*dataset\.root=scene ", handle_test_on_converted_scene),
+    (r"^python test\.py --config configs/eth3d_test\.yaml", handle_test_eth3d),
     (r"^(python|torchrun .*) test\.py", handle_test),
     (r"^python fusion\.py", handle_fusion),
     (r"^python -m monomvsnet\.eval\.dtu", handle_eval_dtu),
     (r"^python -m monomvsnet\.eval\.depth", handle_eval_depth),
+    (r"^python -m monomvsnet\.eval\.eth3d", handle_eval_eth3d),
     (r"^python -m monomvsnet\.eval\.tanks", handle_tanks),
     (r"^python -m monomvsnet\.synthetic", handle_synthetic),
     (r"^monomvsnet-reconstruct", handle_reconstruct),
