@@ -8,6 +8,8 @@ from monomvsnet.data.colmap_text import quaternion_to_rotation, read_text_model,
 from monomvsnet.data.eth3d import ETH3DConfig, ETH3DDataset
 from monomvsnet.data.registry import build_dataset
 from monomvsnet.data.views import read_scan_list
+from monomvsnet.eval.eth3d import evaluate, read_mlp, read_xyz_float32
+from monomvsnet.eval.pointcloud import write_ply
 from monomvsnet.sfm.colmap import ColmapError
 from monomvsnet.synthetic.eth3d import SCENE, write_eth3d_scene
 
@@ -99,3 +101,25 @@ def test_split_lists():
     assert {"courtyard", "terrains", "relief_2"} <= set(train) and {"botanical_garden", "terrace_2"} <= set(
         test
     )
+
+
+def test_renderer_scene_gt_is_in_the_calibration_frame_and_scores_100(eth3d, tmp_path):
+    """The synthetic scene's two scans, moved by their .mlp alignments, are in the calibration's world
+    frame (each lands, through view 0's / view V-1's extrinsic, on its own scan-frame coordinates, the
+    scanner at that camera's centre) and, written as the reconstruction, score 100 % accuracy and
+    completeness at every tolerance."""
+    scans = read_mlp(eth3d["mlp"])
+    assert len(scans) == 2
+    sparse, points = eth3d["sparse"], []
+    for scan, view in zip(scans, (0, len(sparse.names) - 1)):
+        local = read_xyz_float32(scan.path).astype(np.float64)
+        world = local @ scan.global_T_scan[:3, :3].T + scan.global_T_scan[:3, 3]
+        E = sparse.extrinsics[view]
+        np.testing.assert_allclose(world @ E[:3, :3].T + E[:3, 3], local, atol=1e-9)
+        points.append(world)
+    ply = tmp_path / "gt.ply"
+    write_ply(ply, np.concatenate(points).astype(np.float32))
+    result = evaluate(ply, eth3d["mlp"])
+    assert result["num_points"] == result["num_gt_points"] == eth3d["num_gt_points"] > 10000
+    np.testing.assert_allclose(result["accuracy"], 1.0, atol=1e-12)
+    np.testing.assert_allclose(result["completeness"], 1.0, atol=1e-12)

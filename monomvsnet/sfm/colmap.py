@@ -77,8 +77,8 @@ COPY_SUFFIXES = (".jpg", ".jpeg", ".png")  # what the generic loader reads; anyt
 
 @dataclass
 class ConvertConfig(SparseViewConfig):
-    """Parameters of the COLMAP -> MVSNet conversion (see the module docstring for the rules): the depth
-    range and view selection rules of :class:`~monomvsnet.data.sparse.SparseViewConfig`, plus
+    """Parameters of the COLMAP -> MVSNet conversion (see the module docstring for the rules): the fields of
+    the depth ranges and the view selection (:class:`~monomvsnet.data.sparse.SparseViewConfig`) and these.
 
     Attributes:
         num_depth: hypotheses declared on the cam files' depth line
