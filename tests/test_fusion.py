@@ -26,6 +26,7 @@ from monomvsnet.fusion.config import (
     DynamicFusionConfig,
     FusionConfig,
     FusionError,
+    NormalFusionConfig,
     dynamic_rule,
     load_fusion_config,
     normal_rule,
@@ -251,7 +252,7 @@ def test_no_sources_and_float32_close_to_float64():
 
 
 def test_configs_load_and_tnt_scene_table():
-    """The three shipped configs load; the TnT table becomes per-scene rules, unknown keys are errors."""
+    """The four shipped configs load; the TnT table becomes per-scene rules, unknown keys are errors."""
     dtu = load_fusion_config(REPO / "configs" / "fusion_dtu.yaml", [], "in")
     assert rule_for_scan(dtu, "scan1") == dynamic_rule(DynamicFusionConfig())
     normal = load_fusion_config(REPO / "configs" / "fusion_dtu_normal.yaml", [], "in")
@@ -263,6 +264,11 @@ def test_configs_load_and_tnt_scene_table():
     auditorium = rule_for_scan(tnt, "Auditorium")
     assert auditorium.min_count == tuple(range(1, 16)) and auditorium.conf == 0.1
     assert len(tnt.scenes) == 14 and tnt.ply_name == "{scan}.ply"
+    eth3d = load_fusion_config(REPO / "configs" / "fusion_eth3d.yaml", [], "in")
+    assert eth3d.method == "normal" and eth3d.ply_name == "{scan}.ply"
+    assert rule_for_scan(eth3d, "courtyard") == normal_rule(
+        NormalFusionConfig(conf=0.6, dist=1.0, rel=0.01, min_views=2)
+    )
     with pytest.raises(ConfigError, match="scenes.Family"):
         load_fusion_config(REPO / "configs" / "fusion_tnt.yaml", ["scenes.Family.bogus=1"], "in")
     with pytest.raises(ConfigError, match="input"):

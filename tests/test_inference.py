@@ -248,6 +248,7 @@ def test_confidence_modes_and_the_lighthouse_exception():
             "blendedmvs_val.yaml",
             {"name": "blendedmvs", "num_views": 9, "ndepths": (8, 8, 4, 4), "norm": "none"},
         ),
+        ("eth3d_test.yaml", {"name": "eth3d", "num_views": 7, "ndepths": (8, 8, 4, 4), "norm": "none"}),
     ],
 )
 def test_presets_load_and_require_root_and_output(name, expected):
