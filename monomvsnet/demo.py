@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import inspect
 import logging
+import os
 import sys
 import time
 from dataclasses import replace
@@ -45,11 +46,10 @@ from .utils.atomic import (
     recover_interrupted_swap,
     remove_dir,
     replace_dir,
-    staging_dir_for,
 )
 from .utils.errors import UserError, run_cli
 from .utils.malloc import fixed_mmap_threshold
-from .utils.run_dir import check_output_folder, mark_folder
+from .utils.run_dir import check_output_folder, claim_staging, mark_folder
 
 logger = logging.getLogger("monomvsnet.demo")
 
@@ -195,9 +195,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 400) -> dict:
     final = out
     recover_interrupted_swap(final)
     check_output_folder(final, "demo", replace=True, option="--out", hint="", error=UserError)
-    out = staging_dir_for(final)
-    remove_dir(out)  # the unfinished folder of a killed demo
-    out.mkdir(parents=True)
+    out, lock = claim_staging(final, "--out", UserError)
     try:
         metrics = _run_demo(out, final, seed, steps)
         mark_folder(out, "demo")
@@ -205,6 +203,8 @@ def run_demo(out: Path, seed: int = 0, steps: int = 400) -> dict:
     except BaseException:
         remove_dir(out)
         raise
+    finally:
+        os.close(lock)
     return metrics
 
 

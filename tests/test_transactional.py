@@ -449,6 +449,30 @@ def test_kill9_of_test_py_then_rerun_gives_the_uninterrupted_outputs(infer_scene
 # ---------------------------------------------------------------------------------------------- fusion
 
 
+def test_a_second_test_py_into_the_same_folder_is_refused_while_the_first_runs(
+    infer_scene, infer_reference, tmp_path
+):
+    """Two test.py runs into one output_dir: while the first writes its staging folder, the second exits 2
+    with one line naming output_dir and the run in progress, and does not touch the first one's work (before,
+    it deleted the staging folder as the remains of a killed run); the first run's outputs are a fresh
+    run's."""
+    out = tmp_path / "out"
+    first = run_test_py(infer_scene, out, wait=False)
+    staging = staging_dir_for(out)
+    wait_for(lambda: any((staging / "generic" / "depth_est").glob("*.pfm")), first)
+    first.send_signal(signal.SIGSTOP)  # held in the middle of its run while the second one starts
+    try:
+        second = run_test_py(infer_scene, out, "overwrite=true")
+    finally:
+        first.send_signal(signal.SIGCONT)
+    _, err = first.communicate(timeout=300)
+    assert first.returncode == 0, err[-3000:]
+    line = [x for x in second.stderr.splitlines() if "error: " in x]
+    assert second.returncode == 2 and len(line) == 1, second.stderr[-3000:]
+    assert f"output_dir={out}" in line[0] and "another run is writing" in line[0]
+    assert view_files(out) == view_files(infer_reference)
+
+
 @pytest.fixture(scope="module")
 def fusion_inputs(tmp_path_factory):
     """The test.py layout of a 6-view 160x128 scene's GT depth (tests/test_fusion.write_inputs)."""

@@ -38,7 +38,7 @@ from ..utils.atomic import (
 )
 from ..utils.distributed import DistInfo, init_distributed
 from ..utils.malloc import peak_memory_gb
-from ..utils.run_dir import check_output_folder, mark_folder
+from ..utils.run_dir import check_output_folder, claim_staging, mark_folder
 from .config import PAIR_FILES, InferenceConfig, build_test_dataset, confidence_mode, model_keys
 from .layout import ScanOutputs, write_view
 
@@ -125,29 +125,33 @@ def check_earlier_run(path: Path, overwrite: bool, inputs: dict[str, str | None]
     )
 
 
-def check_output_dir(path: Path) -> Path:
-    """Create the run's staging folder next to ``path`` and prove it writable, before any data or weights
-    are read (rank 0 only). A staging folder of a killed run is deleted first, and an earlier result
-    that a killed swap left moved aside is put back.
+def check_output_dir(path: Path) -> tuple[Path, int]:
+    """Create the run's staging folder next to ``path``, lock it for this run and prove it writable, before
+    any data or weights are read (rank 0 only). A staging folder of a killed run is deleted first, one
+    that another running test.py holds is refused, and an earlier result that a killed swap left moved
+    aside is put back.
 
     Returns:
-        the staging folder (:func:`monomvsnet.utils.atomic.staging_dir_for`).
+        the staging folder (:func:`monomvsnet.utils.atomic.staging_dir_for`) and its lock's descriptor
+        (:func:`monomvsnet.utils.run_dir.claim_staging`).
     """
     target = output_target(path)
     staging = staging_dir_for(target)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         recover_interrupted_swap(target)
-        if staging.exists():
-            remove_dir(staging)
-            logger.warning("removed %s, the unfinished output of an interrupted run", staging)
-        ensure_writable_dir(staging)
+        staging, lock = claim_staging(target, "output_dir", ConfigError)
     except OSError as exc:
         raise ConfigError(
             f"output_dir={path}: not a writable folder ({exc.strerror or exc}; the run is written to "
             f"{staging} next to it and moved into place when it has succeeded)"
         ) from None
-    return staging
+    try:
+        ensure_writable_dir(staging)
+    except OSError as exc:
+        os.close(lock)
+        raise ConfigError(f"output_dir={path}: cannot write into {staging} ({exc.strerror or exc})") from None
+    return staging, lock
 
 
 def to_uint8_image(x: torch.Tensor) -> np.ndarray:
@@ -180,7 +184,9 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
     out_root = Path(cfg.output_dir)
     check_earlier_run(out_root, cfg.overwrite, run_inputs(cfg))  # every rank, before any writes
     rank = int(os.environ.get("RANK", "0"))
-    staging = check_output_dir(out_root) if rank == 0 else staging_dir_for(output_target(out_root))
+    staging, lock = (
+        check_output_dir(out_root) if rank == 0 else (staging_dir_for(output_target(out_root)), None)
+    )
     ranks = init_distributed(cfg.compute.device)
     if ranks.world_size > 1:
         dist.barrier()  # the staging folder is ready
@@ -196,6 +202,8 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
         raise
     finally:
         torch.set_num_threads(threads)
+        if lock is not None:
+            os.close(lock)
 
 
 def _run(

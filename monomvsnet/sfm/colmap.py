@@ -56,10 +56,9 @@ from ..utils.atomic import (
     recover_interrupted_swap,
     remove_dir,
     replace_dir,
-    staging_dir_for,
 )
 from ..utils.errors import run_cli
-from ..utils.run_dir import check_inputs_apart, check_output_folder, mark_folder
+from ..utils.run_dir import check_inputs_apart, check_output_folder, claim_staging, mark_folder
 from .colmap_model import (
     ColmapError,
     SparseScene,
@@ -211,12 +210,7 @@ def convert_model(
         logger.info("using the workspace images in %s", image_dir)
     image_dir = None if image_dir is None else Path(image_dir)
     check_inputs_apart(out_dir, {"MODEL": model_dir, "the images": image_dir}, "OUT", ColmapError)
-    staging = staging_dir_for(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    if staging.exists():
-        remove_dir(staging)
-        logger.warning("removed %s, the unfinished output of an interrupted conversion", staging)
-    staging.mkdir()
+    staging, lock = claim_staging(out_dir, "OUT", ColmapError)
     try:
         summary = _convert(model_dir, staging, image_dir, cfg, max_image_size)
         mark_folder(staging, "colmap2mvs")
@@ -224,6 +218,8 @@ def convert_model(
     except BaseException:
         remove_dir(staging)
         raise
+    finally:
+        os.close(lock)
     return summary
 
 

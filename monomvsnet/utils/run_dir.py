@@ -26,13 +26,16 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import json
+import logging
 import os
 import sys
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 
-from .atomic import atomic_write_json, is_temporary
+from .atomic import atomic_write_json, is_temporary, remove_dir, staging_dir_for
 from .errors import UserError
+
+logger = logging.getLogger(__name__)
 
 MARKER = ".monomvsnet.json"
 # Files that file managers put into any folder they show; they never stop a replacement.
@@ -291,3 +294,57 @@ def check_owned_file(
             "the file away"
         )
     return True
+
+
+# ------------------------------------------------------------------------------------ one run at a time
+
+
+def _try_lock(folder: Path) -> int | None:
+    """An exclusive, non-blocking lock on ``folder`` (its descriptor), or None if another process holds
+    one. Not POSIX: always granted (no lock)."""
+    try:
+        import fcntl
+    except ImportError:
+        return os.open(folder, os.O_RDONLY)
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def claim_staging(dest: PathLike, option: str, error: type[UserError] = UserError) -> tuple[Path, int]:
+    """Create the empty staging folder of ``dest`` (:func:`monomvsnet.utils.atomic.staging_dir_for`) and
+    lock it for this process until the returned descriptor is closed (the lock also ends with the process).
+
+    A staging folder that no process holds is the remains of a killed run: it is deleted first (with a
+    warning). One that another process holds is refused: two runs into one folder would delete each other's
+    work.
+
+    Returns:
+        the staging folder and the lock's descriptor (``os.close`` it when the run has ended).
+    """
+    staging = staging_dir_for(dest)
+    busy = error(
+        f"{option}={dest}: another run is writing into it now (its staging folder {staging} is in use); "
+        "wait for that run to end or choose another folder"
+    )
+    if staging.exists():
+        fd = _try_lock(staging) if staging.is_dir() else None
+        if fd is None and staging.is_dir():
+            raise busy
+        if fd is not None:
+            os.close(fd)
+        remove_dir(staging)
+        logger.warning("removed %s, the unfinished output of an interrupted run", staging)
+    staging.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        staging.mkdir()
+    except FileExistsError:  # another run made it between the check and now
+        raise busy from None
+    fd = _try_lock(staging)
+    if fd is None:
+        raise busy
+    return staging, fd
