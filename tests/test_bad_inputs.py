@@ -389,6 +389,23 @@ def test_depth_evaluation_refuses_corrupt_maps(tmp_path, which, value, fragment)
     raises_user_error(lambda: eval_depth.evaluate_folder(pred_dir, gt_dir), str(path), fragment)
 
 
+def test_depth_evaluation_of_another_size_names_both_files_and_the_option(tmp_path):
+    """python -m monomvsnet.eval.depth on a 10x8 prediction against a 20x16 GT: exit 2 with one line naming
+    both files, both sizes and --resize (before, a ValueError traceback); with --resize it is evaluated."""
+    pred_dir, gt_dir = tmp_path / "pred", tmp_path / "gt"
+    pred_dir.mkdir()
+    gt_dir.mkdir()
+    write_pfm(gt_dir / "00000000.pfm", np.full((16, 20), 500.0, np.float32))
+    write_pfm(pred_dir / "00000000.pfm", np.full((8, 10), 500.0, np.float32))
+    cmd = [sys.executable, "-m", "monomvsnet.eval.depth", "--pred", str(pred_dir), "--gt", str(gt_dir)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    errors = [line for line in proc.stderr.splitlines() if "error: " in line]
+    assert proc.returncode == 2 and len(errors) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    for fragment in (pred_dir / "00000000.pfm", gt_dir / "00000000.pfm", "10x8", "20x16", "--resize"):
+        assert str(fragment) in errors[0], (fragment, errors[0])
+    assert subprocess.run([*cmd, "--resize"], capture_output=True, timeout=300).returncode == 0
+
+
 # ----------------------------------------------------------------------------------------------------
 # Pair files, view counts and image sizes
 

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..data.io import check_depth_values, read_pfm
+from ..data.io import MVSFormatError, check_depth_values, read_pfm
 from ..utils.atomic import atomic_write_json
 from ..utils.errors import run_cli
 from .metrics import depth_error_stats
@@ -119,6 +119,12 @@ def evaluate_folder(
         check_depth_values(gt, gt_path, "depth")
         if pred.shape != gt.shape and resize:
             pred = cv2.resize(pred, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST)
+        if pred.shape != gt.shape:
+            raise MVSFormatError(
+                path,
+                f"the prediction is {pred.shape[1]}x{pred.shape[0]} but its GT {gt_path} is "
+                f"{gt.shape[1]}x{gt.shape[0]} (W x H): pass --resize to nearest-resize predictions to the GT",
+            )
         per_image[vid] = depth_metrics(pred, gt)
     return {"images": per_image, "mean": mean_metrics(list(per_image.values()))}
 
