@@ -318,3 +318,38 @@ def test_run_cli_contract_in_process(capsys):
     with pytest.raises(KeyError):
         run_cli(bug, [], prog="tool")
     assert run_cli(lambda argv: None, []) == 0
+
+
+@pytest.mark.parametrize(
+    "code, cause",
+    [
+        ("ENOSPC", "no space left"),
+        ("EFBIG", "file too large"),
+        ("EDQUOT", "quota"),
+        ("EROFS", "read-only"),
+        ("EBUSY", "mount point"),
+        ("EXDEV", "another file system"),
+        ("ENAMETOOLONG", "name too long"),
+    ],
+)
+def test_storage_failures_are_one_line_naming_the_path(capsys, code, cause):
+    """run_cli: an OS failure of the storage (full disk, file-size limit, quota, read-only, busy or
+    cross-device target, too long a name) -> one line naming the path and the cause, exit 2; an OS error of
+    another kind (here: a refused connection) is a bug and keeps its traceback."""
+    import errno as errno_module
+
+    number = getattr(errno_module, code)
+
+    def failing(argv):
+        raise OSError(number, os.strerror(number), "/data/out/scan1/depth_est/00000000.pfm")
+
+    assert run_cli(failing, [], prog="tool") == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("tool: error: /data/out/scan1/depth_est/00000000.pfm: ")
+    assert cause in err
+
+    def network(argv):
+        raise ConnectionRefusedError(errno_module.ECONNREFUSED, "refused")
+
+    with pytest.raises(ConnectionRefusedError):
+        run_cli(network, [], prog="tool")
