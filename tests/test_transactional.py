@@ -473,6 +473,23 @@ def test_a_second_test_py_into_the_same_folder_is_refused_while_the_first_runs(
     assert view_files(out) == view_files(infer_reference)
 
 
+def test_sigterm_of_test_py_cleans_up_and_says_interrupted(infer_scene, tmp_path):
+    """SIGTERM (a scheduler's stop, ``kill``) in the middle of test.py: the run ends as after Ctrl-C, with
+    the line ``interrupted`` and status 130, its staging folder removed and no output folder or temporary
+    left (before, the process died at once and left its staging folder behind)."""
+    out = tmp_path / "out"
+    proc = run_test_py(infer_scene, out, wait=False)
+    staging = staging_dir_for(out)
+    wait_for(lambda: any((staging / "generic" / "depth_est").glob("*.pfm")), proc)
+    proc.send_signal(signal.SIGSTOP)  # at a known moment: one view written, the others not
+    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(signal.SIGCONT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, (proc.returncode, err[-3000:])
+    assert err.strip().splitlines()[-1] == "test.py: interrupted" and "Traceback" not in err
+    assert not staging.exists() and not out.exists() and not temporaries(tmp_path)
+
+
 @pytest.fixture(scope="module")
 def fusion_inputs(tmp_path_factory):
     """The test.py layout of a 6-view 160x128 scene's GT depth (tests/test_fusion.write_inputs)."""

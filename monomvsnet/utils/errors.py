@@ -100,6 +100,7 @@ def run_cli(
     if not debug:
         _quiet_opencv()
     prefix = f"{prog}: " if prog else ""
+    restore = _terminate_as_interrupt()
     try:
         status = main(argv)
     except (UserError, *_PATH_ERRORS) as exc:
@@ -117,7 +118,30 @@ def run_cli(
             raise
         sys.stderr.write(f"{prefix}interrupted\n")
         return EXIT_INTERRUPTED
+    finally:
+        restore()
     return int(status or 0)
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def _terminate_as_interrupt() -> Callable[[], None]:
+    """SIGTERM (a job scheduler's stop, ``kill``) handled as Ctrl-C while a command runs, so that its
+    cleanup runs (staging folders removed, no temporary left) and it ends with ``interrupted``, status
+    130. Only where SIGTERM has its default action, in the main thread (training installs its own stop
+    handler over this one). Returns the function that puts the previous handler back."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous is not signal.SIG_DFL:
+        return lambda: None
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    return lambda: signal.signal(signal.SIGTERM, previous)
 
 
 def _quiet_opencv() -> None:
