@@ -31,6 +31,7 @@ LAYERS = [
     ["monomvsnet.export.runtime"],  # an export in ONNX Runtime (inference's runtime=onnxruntime)
     ["monomvsnet.inference"],  # the run config, the runner and test.py's CLI
     ["monomvsnet.sfm"],  # COLMAP conversion and the photos-to-cloud pipeline (runs inference and fusion)
+    ["monomvsnet.report", "monomvsnet.viewer"],  # what a run made, drawn: panels, HTML page, 3-D viewer
     # the demo, the export's agreement check (it renders a scene and runs both runtimes), the package root
     ["monomvsnet.demo", "monomvsnet.export.check", "monomvsnet"],
 ]

@@ -302,6 +302,27 @@ def test_new_run_into_an_earlier_run_needs_overwrite(train_scene, reference_run,
     assert len(list((run_dir / "tb").iterdir())) == 1
 
 
+def test_a_second_train_py_into_a_running_run_is_refused(train_scene, tmp_path):
+    """train.py --resume RUN (or a new run with log.overwrite=true) while another train.py writes RUN: exit 2
+    with one line naming log.run_dir and the run in progress, RUN untouched; the first run finishes."""
+    run_dir = tmp_path / "run"
+    first = start_training(train_scene, run_dir)
+    wait_for(lambda: bool(list_checkpoints(run_dir)), first)
+    first.send_signal(signal.SIGSTOP)  # held in the middle of its run while the second one starts
+    try:
+        before = snapshot(run_dir)
+        argv = [sys.executable, "train.py", *train_argv(train_scene, run_dir, "log.overwrite=true")]
+        second = subprocess.run(argv, cwd=REPO, env=ENV, capture_output=True, text=True, timeout=300)
+        assert snapshot(run_dir) == before
+    finally:
+        first.send_signal(signal.SIGCONT)
+    _, err = first.communicate(timeout=300)
+    assert first.returncode == 0, err[-3000:]
+    line = [x for x in second.stderr.splitlines() if "error: " in x]
+    assert second.returncode == 2 and len(line) == 1, second.stderr[-3000:]
+    assert f"log.run_dir={run_dir}" in line[0] and "another run is writing" in line[0]
+
+
 def test_overwrite_run_never_deletes_its_own_inputs(train_scene, reference_run, tmp_path):
     """log.overwrite=true with weights.checkpoint inside RUN/checkpoints (which the new run would move
     aside and delete) is refused naming both, before anything is written; an init checkpoint elsewhere in

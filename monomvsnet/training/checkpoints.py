@@ -16,12 +16,12 @@ from pathlib import Path
 
 from torch.utils.tensorboard import SummaryWriter
 
-from ..config.io import save_yaml, to_dict
+from ..config.io import ConfigError, save_yaml, to_dict
 from ..models.checkpoint import RANDOM_BACKBONES_WARNING, atomic_torch_save
 from ..models.weights import check_and_load_state_dict
 from ..utils.atomic import remove_dir, remove_stale_temporaries
 from ..utils.distributed import capture_rng_state, gather_objects, restore_rng_state
-from ..utils.run_dir import mark_folder
+from ..utils.run_dir import lock_folder, mark_folder
 from .config import PREVIOUS_RUN, RUN_PARTS, check_run_dir, earlier_run
 
 logger = logging.getLogger(__name__)
@@ -42,6 +42,9 @@ class CheckpointMixin:
         """
         self._opened = True
         run, folder = self.run_dir, self.run_dir / "checkpoints"
+        run.mkdir(parents=True, exist_ok=True)
+        # Held while the trainer lives: a second train.py (or --resume) into RUN is refused meanwhile.
+        self._run_lock = lock_folder(run, "log.run_dir", ConfigError)
         remove_stale_temporaries(run)
         remove_stale_temporaries(folder)
         if not self.resumed:

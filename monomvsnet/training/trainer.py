@@ -47,6 +47,7 @@ from __future__ import annotations
 import bisect
 import logging
 import math
+import os
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -387,5 +388,9 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
             )
 
     def close(self) -> None:
+        """The TensorBoard writer closed and the run folder's lock released."""
         if self.writer is not None:
             self.writer.close()
+        lock, self._run_lock = getattr(self, "_run_lock", None), None
+        if lock is not None:
+            os.close(lock)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import importlib.metadata
 import json
 import logging
 import os
@@ -45,9 +46,11 @@ PathLike = str | os.PathLike
 
 
 def _version() -> str:
-    from .. import __version__
-
-    return __version__
+    """The installed package's version (read from its metadata: utils does not import the package root)."""
+    try:
+        return importlib.metadata.version("monomvsnet")
+    except importlib.metadata.PackageNotFoundError:  # a source tree that is not installed
+        return "unknown"
 
 
 def _now() -> str:
@@ -348,3 +351,19 @@ def claim_staging(dest: PathLike, option: str, error: type[UserError] = UserErro
     if fd is None:
         raise busy
     return staging, fd
+
+
+def lock_folder(folder: PathLike, option: str, error: type[UserError] = UserError) -> int:
+    """Lock the existing ``folder`` for this process (until the returned descriptor is closed, or the
+    process ends): a second command that writes the same folder as a whole is refused while this one runs.
+
+    Raises:
+        error: another process holds the lock (naming the folder).
+    """
+    fd = _try_lock(Path(folder))
+    if fd is None:
+        raise error(
+            f"{option}={folder}: another run is writing into it now; wait for that run to end or choose "
+            "another folder"
+        )
+    return fd
