@@ -1,14 +1,16 @@
 """Every command of the README and docs/, run in the form written, on a synthetic dataset in real layouts.
 
-The commands are read from README.md itself (its ```bash and ```python blocks) and from the ```bash
-blocks of docs/*.md, so a command that is changed or added there is what runs here; a command with no
-handler below (or a reason it is not run here) fails the test. The
+The commands are read from README.md itself and from docs/*.md (their ```bash and ```python blocks), so
+a command that is changed or added there is what runs here; a command with no handler below (or a reason
+it is not run here) fails the test. The
 placeholders (``/path/to/dtu_training``, ``/path/to/model.ckpt``, ``photos/``, ...) are replaced by
 files of one workspace: the renderer's dtu_training / dtu_test / generic / dtu_eval layouts, a
 BlendedMVS and a Tanks-and-Temples layout built from the generic one, the renderer's ETH3D scene (official
 layout with its laser-scan GT, every ETH3D scene name linked to it), random-weight checkpoints and
 backbone files. The commands run in that workspace (``configs/``, ``datasets/`` and the scripts are
-linked into it), as a user in a checkout would type them.
+linked into it), as a user in a checkout would type them. The README's recipes (test -> fuse -> evaluate
+/ package) run end to end: test.py's depth maps are replaced by the scene's exact depth at the cameras
+test.py wrote, so that the fusion and the evaluation after it have a known answer.
 
 Where a command as written would take hours on a CPU (the DTU schedule, 22 test scans, 832x1152
 benchmarks), "CPU sizing" arguments are appended (``train.max_steps=1``, ``dataset.scans=[scan1]``,
@@ -73,7 +75,8 @@ def readme_commands() -> list[str]:
 
 
 def readme_python_blocks() -> list[str]:
-    return re.findall(r"^```python\n(.*?)^```", README.read_text(), flags=re.S | re.M)
+    text = "\n".join(path.read_text() for path in (README, *DOCS))
+    return re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
 
 
 def unbracket(command: str) -> str:
@@ -393,6 +396,36 @@ def handle_test(ws: Workspace, command: str) -> None:
     assert all(np.isfinite(read_pfm(p)).all() for p in depths[:3])
 
 
+def write_exact_depth(scan: ScanOutputs, metres: bool = False) -> None:
+    """The renderer's depth (confidence 1) at the cameras test.py wrote, in place of the random-weight
+    network's, so that fusion and evaluation after it have a known answer; that holds only if test.py's
+    cameras are the scene's (in mm, or in metres for ETH3D)."""
+    scene = make_scene(0)
+    scale = MM_TO_M if metres else 1.0
+    for vid in scan.view_ids():
+        cam = read_cam_file(scan.cam(vid))
+        height, width = read_pfm(scan.depth(vid)).shape
+        E = cam.extrinsic.copy()
+        E[:3, 3] /= scale
+        depth = render_view(scene, cam.intrinsic, E, width, height, shade=False)["depth"] * scale
+        write_pfm(scan.depth(vid), depth.astype(np.float32))
+        write_pfm(scan.confidence(vid), np.ones_like(depth, dtype=np.float32))
+
+
+# The recipes of the README (test -> fuse -> evaluate / package): test.py's output folders whose depth maps
+# are replaced by the exact depth before the fusion command of the recipe runs.
+RECIPE_OUTPUTS = ("outputs/dtu_test", "outputs/tnt_intermediate")
+
+
+def handle_test_recipe(ws: Workspace, command: str) -> None:
+    handle_test(ws, command)
+    out = ws.root / next(o.split("=", 1)[1] for o in shlex.split(command) if o.startswith("output_dir="))
+    scans = [d for d in sorted(out.iterdir()) if (d / "depth_est").is_dir()]
+    assert scans, f"{command}: no scan written"
+    for folder in scans:
+        write_exact_depth(ScanOutputs(folder))
+
+
 def handle_test_eth3d(ws: Workspace, command: str) -> None:
     """test.py on the ETH3D scene as written, then the renderer's exact depth (confidence 1) at the cameras
     test.py wrote in place of the random-weight network's: fusion and eval.eth3d then have a known answer,
@@ -401,20 +434,27 @@ def handle_test_eth3d(ws: Workspace, command: str) -> None:
     out = ws.root / next(o.split("=", 1)[1] for o in shlex.split(command) if o.startswith("output_dir="))
     scan = ScanOutputs(out / "courtyard")
     assert scan.view_ids() == list(range(ETH3D_VIEWS))
-    scene = make_scene(0)
     for vid in scan.view_ids():
-        cam = read_cam_file(scan.cam(vid))
         height, width = read_pfm(scan.depth(vid)).shape
         assert (width, height) == ETH3D_SIZE  # a multiple of 64 under 1920x1280: not resized
-        E_mm = cam.extrinsic.copy()
-        E_mm[:3, 3] /= MM_TO_M
-        depth = render_view(scene, cam.intrinsic, E_mm, width, height, shade=False)["depth"] * MM_TO_M
-        write_pfm(scan.depth(vid), depth.astype(np.float32))
-        write_pfm(scan.confidence(vid), np.ones_like(depth, dtype=np.float32))
+    write_exact_depth(scan, metres=True)
 
 
 def handle_fusion(ws: Workspace, command: str) -> None:
     proc = ws.run(command)
+    if "--input outputs/dtu_test" in command:  # the DTU recipe, on test.py's cameras with exact depth
+        import open3d as o3d
+
+        ply = ws.root / "outputs" / "dtu_test" / "mvsnet001_l3.ply"
+        assert len(o3d.io.read_point_cloud(str(ply)).points) > 1000
+        return
+    if "--input outputs/tnt_intermediate" in command:  # the TnT recipe: one cloud per scene test.py ran
+        import open3d as o3d
+
+        for scene in ("Family", "Lighthouse"):
+            ply = ws.root / "outputs" / "tnt_intermediate" / f"{scene}.ply"
+            assert len(o3d.io.read_point_cloud(str(ply)).points) > 1000, ply
+        return
     if "fusion_tnt" in command:
         assert "points" in proc.stdout
         return
@@ -433,6 +473,15 @@ def handle_fusion(ws: Workspace, command: str) -> None:
 
 
 def handle_eval_dtu(ws: Workspace, command: str) -> None:
+    """The README's DTU recipe (test.py's cameras, exact depth, fused) and the evaluation page's command (the
+    GT-depth outputs): the exact depth scores sub-mm accuracy and completeness (a known answer)."""
+    if "--pred outputs/dtu_test" in command:
+        ws.run(command)
+        args = shlex.split(command)
+        report = json.loads((ws.root / args[args.index("--out") + 1] / "dtu_eval.json").read_text())
+        assert len(report["scans"]) == 1, report["scans"]  # scan1: the CPU sizing's one scan
+        assert report["mean"]["acc"] < 0.5 and report["mean"]["comp"] < 1.0, report["mean"]
+        return
     if not (ws.data / "outputs" / "mvsnet001_l3.ply").is_file():
         ws.run(f"python fusion.py --config configs/fusion_dtu.yaml --input {ws.data / 'outputs'}")
     command = (
@@ -462,6 +511,13 @@ def handle_eval_depth(ws: Workspace, command: str) -> None:
 
 
 def handle_tanks(ws: Workspace, command: str) -> None:
+    if " package " in command and "--input outputs/tnt_intermediate " in command:
+        # The README's TnT recipe ran two scenes (CPU sizing); the others get the workspace's stand-in clouds.
+        ran = ws.root / "outputs" / "tnt_intermediate"
+        for scene in TNT_SCENES:
+            if not (ran / f"{scene}.ply").is_file():
+                stand_in = ws.root / "outputs" / "tnt_intermediate_fused" / f"{scene}.ply"
+                shutil.copy(stand_in, ran / f"{scene}.ply")
     ws.run(command)
     if " package " in command:
         lines = (ws.root / "submission" / "md5_check.txt").read_text().splitlines()
@@ -605,6 +661,18 @@ def handle_pytest(ws: Workspace, command: str) -> None:
     ws.run(command, cwd=REPO)
 
 
+def handle_config_tables(ws: Workspace, command: str) -> None:
+    """The check of docs/configuration.md's generated tables, as the page types it: they match."""
+    proc = ws.run(command, cwd=REPO)
+    assert "match the dataclasses" in proc.stdout
+
+
+def handle_mkdocs(ws: Workspace, command: str) -> None:
+    """The strict docs build of docs/index.md, into the workspace instead of the checkout's site/."""
+    ws.run(f"{command} --site-dir {ws.root / 'site'}", cwd=REPO)
+    assert (ws.root / "site" / "index.html").is_file()
+
+
 # Commands that are not run here, each with the reason.
 NOT_RUN = {
     "bash scripts/run.sh demo": "set-up + `python -m monomvsnet.demo`, which tests/test_demo.py runs",
@@ -627,6 +695,7 @@ HANDLERS = [
     (r"^(python|torchrun .*) train\.py", handle_train),
     (r"^python test\.py .*dataset\.root=scene ", handle_test_on_converted_scene),
     (r"^python test\.py --config configs/eth3d_test\.yaml", handle_test_eth3d),
+    (rf"^python test\.py .*output_dir=({'|'.join(RECIPE_OUTPUTS)})$", handle_test_recipe),
     (r"^(python|torchrun .*) test\.py", handle_test),
     (r"^python fusion\.py", handle_fusion),
     (r"^python -m monomvsnet\.eval\.dtu", handle_eval_dtu),
@@ -641,6 +710,8 @@ HANDLERS = [
     (r"^python -m pytest", handle_pytest),
     (r"^(monomvsnet-report|python -m monomvsnet\.report)", handle_report),
     (r"^monomvsnet-view", handle_view),
+    (r"^python scripts/config_tables\.py", handle_config_tables),
+    (r"^mkdocs build", handle_mkdocs),
 ]
 
 

@@ -1,10 +1,12 @@
-"""The README's tables of config fields against the dataclasses: every field listed, with its default.
+"""The manual's tables of config fields (docs/configuration.md) against the dataclasses: every field listed,
+with its default.
 
 A table follows a marker line ``<!-- fields: PREFIX=module:Class ... [skip=a,b] -->``: its first column
-lists dotted keys (in backticks), its second the default as YAML. The table must list exactly the keys
-of the named dataclasses (nested sections expanded, each under its prefix; ``skip`` leaves sections out
-that another table documents); rows ending in ``.*`` stand for a section documented elsewhere. The
-marker ``<!-- loader-fields -->`` is followed by the table of every loader's fields and defaults.
+lists dotted keys (in backticks), its ``default`` column the default as YAML. The table must list
+exactly the keys of the named dataclasses (nested sections expanded, each under its prefix; ``skip``
+leaves sections out that another table documents); rows ending in ``.*`` stand for a section
+documented elsewhere. The marker ``<!-- loader-fields -->`` is followed by the table of every loader's
+fields and defaults.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import yaml
 from monomvsnet.config.io import MISSING, extra_field, to_dict
 from monomvsnet.data.registry import DATASETS
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+PAGE = Path(__file__).resolve().parents[1] / "docs" / "configuration.md"
 ABSENT = "–"
 
 
@@ -51,11 +53,15 @@ def field_defaults(
 
 
 def tables(text: str, marker: str) -> list[tuple[str, list[list[str]]]]:
-    """(marker arguments, table rows as cells) of each table after ``<!-- MARKER ... -->``."""
+    """(marker arguments, table rows as cells) of each table after ``<!-- MARKER ... -->``; a fields
+    table's rows are cut to (field, default), the columns its header names so."""
     found = []
     for match in re.finditer(rf"^<!-- {marker}:?(.*?)-->\n((?:\|.*\|\n)+)", text, flags=re.M):
-        lines = match.group(2).strip().splitlines()[2:]  # header and separator off
-        rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in lines]
+        lines = match.group(2).strip().splitlines()
+        header = [c.strip() for c in lines[0].strip().strip("|").split("|")]
+        rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in lines[2:]]
+        if "default" in header:
+            rows = [[row[0], row[header.index("default")]] for row in rows]
         found.append((match.group(1).strip(), rows))
     return found
 
@@ -74,8 +80,8 @@ def same(readme_value: str, default: object) -> bool:
 
 
 def field_tables() -> list[tuple[str, list[list[str]]]]:
-    found = tables(README.read_text(), "fields")
-    assert len(found) >= 3, "README: the training, inference and shared-section field tables"
+    found = tables(PAGE.read_text(), "fields")
+    assert len(found) >= 5, "docs/configuration.md: training, inference, shared-section, model, loss tables"
     return found
 
 
@@ -106,14 +112,14 @@ def test_readme_field_table_matches_the_dataclasses(spec, rows):
         f"missing: {sorted(set(expected) - set(listed))}, not fields: {sorted(set(listed) - set(expected))}"
     )
     for key, value in listed.items():
-        assert same(value, expected[key]), f"{key}: README says {value}, the dataclass {expected[key]!r}"
+        assert same(value, expected[key]), f"{key}: the page says {value}, the dataclass {expected[key]!r}"
 
 
 def test_readme_loader_table_lists_every_loader_field_and_default():
     """The loader-fields table has one column per loader and one row per field, each default as in the
     loader's config dataclass (``???`` required, ``–`` the loader has no such field)."""
-    ((_, rows),) = tables(README.read_text(), "loader-fields")
-    header = re.search(r"<!-- loader-fields -->\n(\|.*\|)\n", README.read_text()).group(1)
+    ((_, rows),) = tables(PAGE.read_text(), "loader-fields")
+    header = re.search(r"<!-- loader-fields -->\n(\|.*\|)\n", PAGE.read_text()).group(1)
     names = [code(c.strip()) for c in header.strip("|").split("|")[1:]]
     assert names == list(DATASETS)
     defaults = {name: field_defaults(DATASETS[name].config_class, "") for name in names}
