@@ -54,7 +54,7 @@ from .utils.run_dir import check_output_folder, mark_folder
 logger = logging.getLogger("monomvsnet.demo")
 
 # The training budget (scene size, batch, steps, the rate and its cut) is the fastest setting measured that
-# still clearly beats the baseline; the README's Quick start gives the measurements behind it.
+# still clearly beats the baseline with both seeds it was measured with (the budgets tried: git history).
 SCENE_SIZE = (256, 192)  # W, H: multiples of 64
 SCENE_VIEWS = 16  # one training sample per view (the generic loader takes every view as a reference)
 # Inference: each view with all 10 sources the scene's pair.txt lists (the DTU test protocol takes 5 views;

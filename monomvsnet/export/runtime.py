@@ -75,7 +75,7 @@ def check_graph_inputs(model_path: str | Path, meta: dict, inputs: list) -> None
 
 
 # How the session holds its memory. Measured on the CPU provider, one thread, at 1152x832 with 5 views
-# (README, "Speed and memory"); neither changes a bit of the outputs.
+# (docs/export.md, "Session settings"); neither changes a bit of the outputs.
 # - No memory pattern: after the first run ONNX Runtime plans one block for the whole run's tensors and
 #   allocates it beside what its arena already holds, so from the second run on the peak RSS was 4.7 GiB
 #   instead of the first run's 2.8 GiB.
@@ -90,8 +90,9 @@ RUN_CONFIG = {"memory.enable_memory_arena_shrinkage": "cpu:0"}
 # NCHWc transformer: convolutions in a channel-blocked layout, with reorder copies at every boundary and the
 # channels padded to the block (16 floats with AVX-512), so the 8-channel full-resolution maps of the finest
 # stage, the largest tensors of the run, took twice their size. At 1152x832 with 5 views, 2 threads, each
-# session in its own process (README, "Export"): peak RSS 2.42-2.44 -> 1.92-1.94 GB together with the heap
-# trim after the load (about 0.07 GB of it), 0.98-1.03x the time, other output bits (the same agreement).
+# session in its own process (docs/performance.md, "ONNX Runtime"): peak RSS 2.42-2.44 -> 1.92-1.94 GB
+# together with the heap trim after the load (about 0.07 GB of it), 0.98-1.03x the time, other output bits
+# (the same agreement).
 GRAPH_OPTIMIZATION = "ORT_ENABLE_EXTENDED"
 
 

@@ -44,7 +44,7 @@ with depth > 0 that pass the photometric test are checked (all pixels with depth
 saved), which gives the same points. Per source and pixel the kernel keeps one number, the first level
 it passes (:class:`LevelIndex`: arithmetic or a table lookup instead of L comparisons); per pixel, packed
 integer fields count the sources at or below every level and test all the ``min_count`` at once
-(:class:`LevelCounter`). ``scripts/benchmark_fusion.py`` times it (figures in the README).
+(:class:`LevelCounter`). ``scripts/benchmark_fusion.py`` times it (figures in docs/performance.md).
 
 Known, intended deviations from the reference (NumPy + cv2.remap):
 * cv2.remap (OpenCV 4.x) rounds the sub-pixel position to 1/32 pixel before the bilinear weights;

@@ -188,7 +188,7 @@ class CVPETransformer(nn.Module):
 
 
 # Elements of the source tokens (N x L x C) from which a training step recomputes the attention layers in the
-# backward. Measured with it on and off, alternating in one process: see the README, "Training memory".
+# backward. Measured with it on and off, alternating in one process: docs/performance.md, "Training memory".
 RECOMPUTE_MIN_TOKEN_ELEMENTS = 1 << 18
 
 

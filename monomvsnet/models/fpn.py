@@ -115,9 +115,9 @@ class FPN4(nn.Module):
         return [out3, _conv3x3_rows(self.out4, t0)]
 
 
-# Training steps measured with the recomputation on and off, alternating in one process (2 cores, 2 threads,
-# 2026-12-15): 640x512, 5 views, batch 1 0.84x the time (peak RSS 4.91 -> 4.40 GB); 320x256, 3 views,
-# batch 2 0.98x; 256x192, 3 views, batch 1 (the demo, 49k pixels per call) 1.07x, hence the threshold.
+# Recomputing the two finest decoder levels saves time and memory on large maps (640x512: 0.84x the time,
+# 0.9x the peak RSS) but costs time on small ones (the demo's 256x192, 49k pixels per call: 1.07x), hence
+# the threshold (docs/performance.md, "Training memory").
 RECOMPUTE_MIN_PIXELS = 1 << 17
 
 # Size of a band without autograd: above glibc's largest automatic mmap threshold (32 MiB), so that the

@@ -96,7 +96,7 @@ def fused_cost_volume(
 
 # Elements of one source's warped volume (B x C x D x H x W) from which a training step recomputes it in
 # the backward (fused_cost_volume). Measured with it on and off, alternating in one process: see the
-# README, "Training memory".
+# docs/performance.md, "Training memory".
 RECOMPUTE_MIN_ELEMENTS = 1 << 21
 
 

@@ -23,7 +23,7 @@ from .colmap_model import import_pycolmap
 logger = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
-# Photo formats OpenCV does not decode: refused by name rather than ignored (README "Your own photos").
+# Photo formats OpenCV does not decode: refused by name rather than ignored (docs/own-photos.md).
 UNSUPPORTED_PHOTO_SUFFIXES = (
     ".heic", ".heif", ".hif", ".avif",  # HEIF containers (phones)
     ".dng", ".raw", ".cr2", ".cr3", ".crw", ".nef", ".nrw", ".arw", ".srf", ".sr2", ".orf", ".rw2",

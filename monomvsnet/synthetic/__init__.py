@@ -7,8 +7,8 @@ Run ``python -m monomvsnet.synthetic --out DIR [--seed 0] [--views 16] [--size 1
 Defaults: 16 views of 160x128 pixels (DTU's training-cam size, the DTU crop geometry at 1/4 scale), all
 four layouts, all 7 training lights: 264 files, 14.95 MB. The network needs W and H divisible by 64: use
 ``--size 320x256`` for it (the demo does, with only ``--layouts generic,dtu_eval``: 12.0 MB) and
-``--size 640x512`` for DTU's full size (rendering times in the README). Output sizes (MB = 10^6 bytes)
-of 16 views with all 7 lights:
+``--size 640x512`` for DTU's full size (rendering times in docs/performance.md). Output sizes (MB =
+10^6 bytes) of 16 views with all 7 lights:
 
                      160x128  320x256  640x512
   generic/images        0.54     2.12     8.05   PNG, zlib level 9 (fine texture: ~1.6 B/pixel)

@@ -177,7 +177,7 @@ def cli_main(argv: Sequence[str] | None = None, prog: str = "monomvsnet-train") 
     The process keeps freed memory for reuse (:func:`monomvsnet.utils.malloc.keep_freed_memory`): every
     step allocates the same large activations again, which glibc's default policy hands back to the
     system and page-faults afresh (320x256, 3 views, batch 2: about 0.93x the step time at the same
-    peak RSS; README, "Training memory"). Each torchrun worker runs this too.
+    peak RSS; docs/performance.md, "Memory policy"). Each torchrun worker runs this too.
     """
 
     def run(args: list[str]) -> int:

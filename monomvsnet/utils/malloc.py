@@ -4,7 +4,7 @@ PyTorch's CPU tensors come straight from malloc. glibc serves blocks above its m
 mmap (returned to the system on free) and smaller ones from its heap (kept, and fragmented). The
 threshold starts at 128 KiB and rises to the size of each freed mmapped block, up to 32 MiB, so after
 a few forward passes every temporary below 32 MiB lives in a growing, fragmented heap, and the peak RSS
-of inference creeps up from view to view (figures in the README, "Speed and memory").
+of inference creeps up from view to view (figures in docs/performance.md, "Memory policy").
 
 The settings hold for the whole process, so the library never calls these functions itself: the entry
 points do (train.py, test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks), one policy per
@@ -42,7 +42,7 @@ def fixed_mmap_threshold(nbytes: int = 16 << 20) -> bool:
     """Inference: blocks of ``nbytes`` and more always use mmap (a fixed threshold stops the creep).
 
     A smaller threshold lowers the peak a little more but page-faults more large temporaries afresh
-    (slower); 16 MiB is the trade-off chosen (README, "Speed and memory"). Returns whether glibc
+    (slower); 16 MiB is the trade-off chosen (docs/performance.md, "Memory policy"). Returns whether glibc
     accepted it.
     """
     return _mallopt(_M_MMAP_THRESHOLD, nbytes)
@@ -91,13 +91,13 @@ def huge_pages() -> bool:
 
     Above the mmap threshold every large temporary of a forward is fresh memory, and the kernel faults
     it in one 4 KiB page at a time: at 1152x832 that was a large share of the forward outside Depth
-    Anything (figures in the README, "Speed and memory"). Where the kernel gives huge pages only on
+    Anything (figures in docs/performance.md, "Huge pages"). Where the kernel gives huge pages only on
     request (mode ``madvise``, the Debian and Ubuntu default), PyTorch asks for them
     (``madvise(MADV_HUGEPAGE)`` on each allocation of 2 MiB and more) when the environment variable
     ``THP_MEM_ALLOC_ENABLE`` is 1. PyTorch reads the variable once, at its first such allocation, so
     this must run before the model is built; it sets the variable unless the user has
     (``THP_MEM_ALLOC_ENABLE=0`` keeps 4 KiB pages) and asks the kernel whether a probe tensor's mapping
-    is eligible. Training steps measured slower with it (README, "Speed and memory"), so only the entry
+    is eligible. Training steps measured slower with it (docs/performance.md, "Huge pages"), so only the entry
     points that infer without training call it (test.py, monomvsnet-reconstruct, the benchmark). In mode
     ``always`` large blocks are eligible without it; in ``never``, or without the file (not Linux), there
     are none.
