@@ -330,8 +330,8 @@ def _fuse_scan(cfg: FusionConfig, scan: str, ply_rel: str, device: torch.device 
         "config": dataclasses.asdict(cfg),
         "views": view_stats,
     }
-    write_fusion_record(record_json, record_masks, record, kept_masks)
     if len(xyz) == 0:
+        write_fusion_record(record_json, record_masks, record, kept_masks)
         stale = ply_path if ply_path.is_file() else None
         logger.warning(
             "scan %s: no point survived fusion (method %s, %d views); no PLY written%s",
@@ -342,6 +342,8 @@ def _fuse_scan(cfg: FusionConfig, scan: str, ply_rel: str, device: torch.device 
         )
         return ScanResult(scan, 0, None, seconds, len(pairs), stale_ply=stale)
     write_ply(ply_path, xyz, rgb)
+    # The record after the cloud it describes: a write that fails (full disk) leaves neither.
+    write_fusion_record(record_json, record_masks, record, kept_masks)
     logger.info("scan %s: %d points -> %s (%.1f s)", scan, len(xyz), ply_path, seconds)
     return ScanResult(scan, len(xyz), ply_path, seconds, len(pairs))
 
