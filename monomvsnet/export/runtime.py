@@ -74,25 +74,14 @@ def check_graph_inputs(model_path: str | Path, meta: dict, inputs: list) -> None
         )
 
 
-# How the session holds its memory. Measured on the CPU provider, one thread, at 1152x832 with 5 views
-# (docs/export.md, "Session settings"); neither changes a bit of the outputs.
-# - No memory pattern: after the first run ONNX Runtime plans one block for the whole run's tensors and
-#   allocates it beside what its arena already holds, so from the second run on the peak RSS was 4.7 GiB
-#   instead of the first run's 2.8 GiB.
-# - The arena shrinks at the end of every run (returns the regions no tensor uses): without it the arena's
-#   fragmentation adds up, to 3.6 GiB at the second run. Both together: 2.8 GiB at every run, for 25.7 CPU
-#   seconds per run against 25.0 with the defaults (within the spread of the runs).
-# The arena itself stays: without it every tensor is a malloc, and under the mmap threshold that the entry
-# points set (monomvsnet.utils.malloc) the heap fragments to a higher peak (3.1 GiB), 12 % slower.
+# How the session holds its memory (docs/export.md, "Session settings"; neither changes an output bit).
+# The memory pattern is off: planned after the first run, it is one more block beside the arena's.
+# The arena shrinks after every run, since its fragmentation otherwise grows run by run; the arena itself
+# stays, as a malloc per tensor fragments the heap under the entry points' mmap threshold.
 MEMORY_PATTERN = False
 RUN_CONFIG = {"memory.enable_memory_arena_shrinkage": "cpu:0"}
-# Graph optimisations up to "extended" (all but the layout ones). The "all" level adds the CPU provider's
-# NCHWc transformer: convolutions in a channel-blocked layout, with reorder copies at every boundary and the
-# channels padded to the block (16 floats with AVX-512), so the 8-channel full-resolution maps of the finest
-# stage, the largest tensors of the run, took twice their size. At 1152x832 with 5 views, 2 threads, each
-# session in its own process (docs/performance.md, "ONNX Runtime"): peak RSS 2.42-2.44 -> 1.92-1.94 GB
-# together with the heap trim after the load (about 0.07 GB of it), 0.98-1.03x the time, other output bits
-# (the same agreement).
+# Graph optimisations up to "extended": the "all" level adds the CPU provider's NCHWc layout, whose padding
+# of 8-channel maps to the 16-float AVX-512 block doubles the finest stage's full-resolution maps.
 GRAPH_OPTIMIZATION = "ORT_ENABLE_EXTENDED"
 
 
