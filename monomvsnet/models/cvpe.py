@@ -284,6 +284,116 @@ class SourceEnhancer(nn.Module):
             out.append(getattr(self, f"smooth_{k}")(up.add_(fine)))  # in place: no extra full-size map
         return [o.reshape(B, S, *o.shape[1:]) for o in out]
 
+    def enhance_per_source(
+        self,
+        ref: torch.Tensor,
+        src: list[list[torch.Tensor]],
+        K1: torch.Tensor,
+        extrinsics: torch.Tensor,
+        depth_range: torch.Tensor,
+    ) -> list[list[torch.Tensor]]:
+        """:meth:`forward` in eval mode without autograd, holding per source only its features.
+
+        The same values as :meth:`forward` bit for bit: the two steps whose numbers depend on the batch
+        size (the camera MLP of the CVPE gates, and the linear attention's einsums) run on all sources
+        at once as there; the CVPE warps and convolutions, and the pathway to the finer stages, run one
+        source at a time (per-image convolutions). Each source's FPN maps of the finer stages are
+        released (set to None in ``src``) once its enhanced map of that stage exists.
+
+        Args:
+            ref: ``[B, 64, h, w]`` reference stage-1 feature.
+            src: per source, per stage ``[B, C_s, H_s, W_s]``; emptied as described.
+            K1, extrinsics, depth_range: as in :meth:`forward`.
+
+        Returns:
+            Per stage, the enhanced features as a list over sources of ``[B, C_s, H_s, W_s]``.
+        """
+        S = len(src)
+        B, C, h, w = ref.shape
+        src1 = torch.stack([views[0] for views in src], dim=1).reshape(B * S, C, h, w)  # index b * S + n
+        for views in src:
+            views[0] = None
+        encoder = self.FMT_with_CVPE.cam_encode
+        cvpe = None
+        if encoder is not None:
+            cvpe = self._cvpe_per_source(encoder, ref, src1.view(B, S, C, h, w), K1, extrinsics, depth_range)
+        pe = sinusoidal_position_encoding(C, h, w, ref.device).to(ref.dtype)
+        ref_in = ref.unsqueeze(1).expand(B, S, C, h, w).reshape(B * S, C, h, w) + pe
+        src_in = src1.add_(pe)
+        if cvpe is not None:
+            ref_in.add_(cvpe[1].flatten(0, 1))
+            src_in.add_(cvpe[0].flatten(0, 1))
+            del cvpe
+        tokens = self.FMT_with_CVPE(_tokens(src_in), _tokens(ref_in))
+        del src_in, ref_in
+        coarse = tokens.transpose(1, 2).reshape(B, S, C, h, w)
+        del tokens
+        out = [[coarse[:, n] for n in range(S)]] + [[] for _ in src[0][1:]]
+        for n, views in enumerate(src):
+            prev = out[0][n]
+            for k in range(1, len(views)):
+                reduced = getattr(self, f"dim_reduction_{k}")(prev)
+                up = F.interpolate(reduced, size=views[k].shape[-2:], mode="bilinear", align_corners=False)
+                del reduced
+                prev = getattr(self, f"smooth_{k}")(up.add_(views[k]))
+                views[k] = None  # this source's FPN map of stage k is no longer needed
+                del up
+                out[k].append(prev)
+        return out
+
+    def _cvpe_per_source(
+        self,
+        encoder: CameraEncoder,
+        ref: torch.Tensor,
+        src: torch.Tensor,
+        K1: torch.Tensor,
+        extrinsics: torch.Tensor,
+        depth_range: torch.Tensor,
+    ) -> torch.Tensor:
+        """The eval-mode CVPE of :meth:`_cvpe` with one source's two warped volumes at a time.
+
+        The camera gates of all ``2 B S`` cameras come from one call (small matrix products round
+        differently for other batch sizes); the feature path is per image, so it runs per source.
+
+        Args:
+            ref: ``[B, C, h, w]``; src: ``[B, S, C, h, w]`` stage-1 features.
+
+        Returns:
+            ``[2, B, S, C, h, w]``: index 0 is the reference warped onto each source (``cvpe_ref`` of
+            :meth:`_cvpe`), index 1 each source warped onto the reference (``cvpe_src``).
+        """
+        B, S, _, h, w = src.shape
+        V = S + 1
+        P = projection_matrix(K1, extrinsics)  # B,V,4,4
+        i2w = image_to_world(
+            K1.reshape(B * V, 3, 3), extrinsics.reshape(B * V, 4, 4), (h, w), self.camera_mode
+        )
+        i2w = i2w.view(B, V, 4, 4)
+        cameras = torch.cat(
+            [i2w[:, 1:].reshape(B * S, 4, 4), i2w[:, :1].expand(B, S, 4, 4).reshape(B * S, 4, 4)]
+        )
+        gates = encoder.camera_gate(cameras)
+        gates = gates.view(2, B, S, *gates.shape[1:])  # direction, batch element, source
+        ones = torch.ones(B, h, w, device=ref.device, dtype=ref.dtype)
+        planes = 1.0 / inverse_hypotheses(
+            ones / depth_range[:, 1, None, None], ones / depth_range[:, 0, None, None], self.planes
+        )
+        out = None
+        for n in range(S):
+            P_src = P[:, n + 1]
+            volumes = torch.cat(
+                [
+                    plane_sweep_warp(ref, relative_projection(P[:, 0], P_src), planes),
+                    plane_sweep_warp(src[:, n], relative_projection(P_src, P[:, 0]), planes),
+                ]
+            )  # 2B,C,P,h,w
+            both = encoder.apply_gate(volumes, gates[:, :, n].flatten(0, 1))
+            del volumes
+            if out is None:
+                out = both.new_empty((2, B, S, *both.shape[1:]))
+            out[:, :, n] = both.view(2, B, *both.shape[1:])
+        return out
+
     def _cvpe(
         self,
         encoder: CameraEncoder,

@@ -123,25 +123,37 @@ class MonoMVSNet(nn.Module):
             del mono_in
             mono_depth = mono_depth.view(B, -1, 1, H, W)[:, 0]  # B,1,H,W of the reference
 
-        feats = self._features(images, tokens)  # per stage B,V,C,h,w
-        del tokens
-        ref_feats = [f[:, 0] for f in feats]
-        src_feats = [f[:, 1:] for f in feats]
-
-        edge_prob = None
-        if self.edge is not None:
-            with torch.no_grad():
-                raw = images[:, 0] if edge_images is None else edge_images
-                edge_prob = torch.sigmoid(self.edge(prepare_edge_input(raw, cfg.edge_input)))
-
         stage_K = [scale_intrinsics(intrinsics, 0.5 ** (3 - s)) for s in range(cfg.num_stages)]
-        if self.transformer is not None:
-            src_feats = self.transformer(ref_feats[0], src_feats, stage_K[0], extrinsics, depth_range)
-            if not torch.is_grad_enabled():
-                # Without autograd nothing else holds the FPN maps of the sources: a copy of the reference
-                # slices lets them go (4/5 of the feature memory with 5 views; same values).
-                ref_feats = [f.clone() for f in ref_feats]
-        del feats
+        if self._per_source(images):
+            # Without autograd at the sizes where the FPN decodes one image at a time: each view's features
+            # are separate tensors, and each source's FPN maps are released as soon as its enhanced maps
+            # exist (see many_views in the docs); the same values as the batched path below.
+            views = self._features_per_view(images, tokens)
+            del tokens
+            ref_feats = views[0]
+            sources = views[1:]
+            del views
+            edge_prob = self._edge(images, edge_images)
+            if self.transformer is not None:
+                src_feats = self.transformer.enhance_per_source(
+                    ref_feats[0], sources, stage_K[0], extrinsics, depth_range
+                )
+            else:
+                src_feats = [[v[s] for v in sources] for s in range(cfg.num_stages)]
+            del sources
+        else:
+            feats = self._features(images, tokens)  # per stage B,V,C,h,w
+            del tokens
+            ref_feats = [f[:, 0] for f in feats]
+            src_feats = [f[:, 1:] for f in feats]
+            edge_prob = self._edge(images, edge_images)
+            if self.transformer is not None:
+                src_feats = self.transformer(ref_feats[0], src_feats, stage_K[0], extrinsics, depth_range)
+                if not torch.is_grad_enabled():
+                    # Without autograd nothing else holds the FPN maps of the sources: a copy of the reference
+                    # slices lets them go (4/5 of the feature memory with 5 views; same values).
+                    ref_feats = [f.clone() for f in ref_feats]
+            del feats
 
         mono_guide = mono_depth if cfg.mono_sampling else None
         stages: list[dict] = []
@@ -190,6 +202,60 @@ class MonoMVSNet(nn.Module):
             "stages": stages,
         }
 
+    def _edge(self, images: torch.Tensor, edge_images: torch.Tensor | None) -> torch.Tensor | None:
+        """TEED edge probability ``[B, 1, H, W]`` of the reference (None without an edge network)."""
+        if self.edge is None:
+            return None
+        with torch.no_grad():
+            raw = images[:, 0] if edge_images is None else edge_images
+            return torch.sigmoid(self.edge(prepare_edge_input(raw, self.config.edge_input)))
+
+    def _decode_chunk(self, images: torch.Tensor) -> int:
+        """``ModelConfig.fpn_decode_chunk`` with 0 (automatic) resolved for these images."""
+        chunk = self.config.fpn_decode_chunk
+        if chunk == 0:
+            # Automatic: without autograd one image at a time bounds the full-resolution decoder maps by
+            # one image; small images decode at once (their maps are small, and convolutions over very
+            # few pixels can round differently for another batch size).
+            big = images.shape[-2] * images.shape[-1] >= CHUNK_MIN_PIXELS
+            chunk = 1 if big and not torch.is_grad_enabled() else 0
+        return chunk
+
+    def _per_source(self, images: torch.Tensor) -> bool:
+        """Whether the forward keeps each view's features apart (:meth:`_features_per_view`)."""
+        return (
+            not torch.is_grad_enabled()
+            and not is_exporting()
+            and not self.training
+            and self._decode_chunk(images) == 1
+        )
+
+    def _features_per_view(
+        self, images: torch.Tensor, tokens: torch.Tensor | None
+    ) -> list[list[torch.Tensor]]:
+        """The features of :meth:`_features`, one view at a time (eval, without autograd).
+
+        Only one view's encoder maps exist at once. The FPN's convolutions give each image the same
+        values in a batch of B as in a batch of B x V (oneDNN splits them per image), so the features
+        equal the batched ones bit for bit; a test compares the two.
+
+        Returns:
+            Per view (reference first), per stage coarse to fine, ``[B, C_s, h_s, w_s]``.
+        """
+        cfg = self.config
+        B, V = images.shape[:2]
+        mono_feat = self.vit_down(tokens) if self.vit_down is not None else None
+        views = []
+        for v in range(V):
+            enc = self.feature.encode(self._normalise(images[:, v]))
+            if mono_feat is not None and cfg.mono_feature_views == "all":
+                enc[3] = enc[3] + mono_feat.view(B, V, *mono_feat.shape[1:])[:, v]
+            elif mono_feat is not None and v == 0:
+                enc[3] = enc[3] + mono_feat
+            views.append(self.feature.decode(enc, 1))
+            del enc
+        return views
+
     def _features(self, images: torch.Tensor, tokens: torch.Tensor | None) -> list[torch.Tensor]:
         """FPN features of all views, with the monocular feature added to the coarsest encoder map.
 
@@ -202,13 +268,7 @@ class MonoMVSNet(nn.Module):
         """
         cfg = self.config
         B, V = images.shape[:2]
-        chunk = cfg.fpn_decode_chunk
-        if chunk == 0:
-            # Automatic: without autograd one image at a time bounds the full-resolution decoder maps by
-            # one image; small images decode at once (their maps are small, and convolutions over very
-            # few pixels can round differently for another batch size).
-            big = images.shape[-2] * images.shape[-1] >= CHUNK_MIN_PIXELS
-            chunk = 1 if big and not torch.is_grad_enabled() else 0
+        chunk = self._decode_chunk(images)
         if self.feature.training and cfg.train_bn_per_view:
             # The authors' loop: one FPN call per view (reference first, then the sources in order) on
             # a batch of B images, so that each BatchNorm normalises with one view's batch statistics

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -34,7 +36,7 @@ def group_correlation(
 
 def fused_cost_volume(
     ref: torch.Tensor,
-    src: torch.Tensor,
+    src: torch.Tensor | Sequence[torch.Tensor],
     src_P_ref: torch.Tensor,
     hypotheses: torch.Tensor,
     groups: int,
@@ -48,7 +50,7 @@ def fused_cost_volume(
 
     Args:
         ref: ``[B, C, H, W]``.
-        src: ``[B, S, C, H, W]`` source features.
+        src: ``[B, S, C, H, W]`` source features, or a sequence of S ``[B, C, H, W]``.
         src_P_ref: ``[B, S, 4, 4]`` relative projections.
         hypotheses: ``[B, D, H, W]`` depths.
         groups: G.
@@ -70,9 +72,10 @@ def fused_cost_volume(
         and not is_exporting()
         and B * C * hypotheses.shape[1] * H * W >= RECOMPUTE_MIN_ELEMENTS
     )
-    for n in range(src.shape[1]):
+    sources = src if not isinstance(src, torch.Tensor) else [src[:, n] for n in range(src.shape[1])]
+    for n, src_n in enumerate(sources):
         if lean:
-            warped = plane_sweep_warp(src[:, n], src_P_ref[:, n], hypotheses)
+            warped = plane_sweep_warp(src_n, src_P_ref[:, n], hypotheses)
             corr = group_correlation(ref, warped, groups, in_place=True)
             del warped
             weight = _visibility_weight(corr, temperature, C)
@@ -83,7 +86,7 @@ def fused_cost_volume(
                 fused = fused + weight.unsqueeze(1) * corr
             del corr, weight
             continue
-        args = (ref, src[:, n], src_P_ref[:, n], hypotheses, groups, temperature)
+        args = (ref, src_n, src_P_ref[:, n], hypotheses, groups, temperature)
         if recompute:
             weighted, weight = checkpoint(_weighted_source_cost, *args, use_reentrant=False)
         else:
@@ -153,7 +156,7 @@ def next_inverse_range(depth: torch.Tensor, hypotheses: torch.Tensor, ratio: flo
 def run_stage(
     regularizer: nn.Module,
     ref: torch.Tensor,
-    src: torch.Tensor,
+    src: torch.Tensor | Sequence[torch.Tensor],
     src_P_ref: torch.Tensor,
     hypotheses: torch.Tensor,
     groups: int,
