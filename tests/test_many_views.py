@@ -6,6 +6,8 @@ source's FPN maps once its enhanced maps exist (``MonoMVSNet._per_source``). The
 by counting live tensor bytes (:class:`monomvsnet.utils.live_memory.LiveTensorBytes`), not by timing or RSS.
 """
 
+from pathlib import Path
+
 import pytest
 import torch
 from test_model import make_inputs
@@ -53,42 +55,80 @@ def test_per_source_path_equals_the_batched_path_bit_for_bit(models, B):
         assert torch.equal(x["hypotheses"], y["hypotheses"]), s
 
 
-def _peaks(model: MonoMVSNet, V: int) -> tuple[int, int]:
-    """(peak of the whole forward, peak inside the source enhancer) in live tensor bytes, inputs excluded."""
+def _peaks(model: MonoMVSNet, V: int) -> dict[str, int]:
+    """Peak live tensor bytes (inputs excluded) of the whole forward (``total``), inside the source
+    enhancer (``enhancer``: CVPE, attention, pathway) and inside its attention layers (``attention``)."""
     inputs = make_inputs(1, V, H, W, seed=1)
-    enhancer = model.transformer
-    inner = {"peak": 0}
+    peaks = {"enhancer": 0, "attention": 0}
 
-    def watch(method):
+    def watch(method, key):
         def watched(*args):
+            outer = meter.window_peak
             meter.reset_window()
             out = method(*args)
-            inner["peak"] = max(inner["peak"], meter.window_peak)
+            peaks[key] = max(peaks[key], meter.window_peak)
+            meter.window_peak = max(outer, meter.window_peak)  # the enclosing window goes on
             return out
 
         return watched
 
-    # The batched path calls forward, the per-source path enhance_per_source.
-    names = [n for n in ("forward", "enhance_per_source") if hasattr(enhancer, n)]
-    for name in names:
-        setattr(enhancer, name, watch(getattr(enhancer, name)))
+    # The batched path calls forward, the per-source path enhance_per_source / forward_per_item.
+    watched = [
+        (obj, name, key)
+        for obj, key in ((model.transformer, "enhancer"), (model.transformer.FMT_with_CVPE, "attention"))
+        for name in ("forward", "enhance_per_source", "forward_per_item")
+        if hasattr(obj, name)
+    ]
+    for obj, name, key in watched:
+        setattr(obj, name, watch(getattr(obj, name), key))
     try:
         with torch.no_grad(), LiveTensorBytes() as meter:
             model(*inputs)
     finally:
-        for name in names:
-            delattr(enhancer, name)  # back to the class's methods
-    return meter.peak, inner["peak"]
+        for obj, name, _ in watched:
+            delattr(obj, name)  # back to the class's methods
+    return {"total": meter.peak, **peaks}
 
 
 def test_each_extra_source_adds_about_its_features_to_the_peak(models):
-    """From 3 to 12 views each extra source view raises the peak of live tensor bytes by at most 1.1x the
-    bytes of its features at all stages (what later stages read; the peak is in the FPN step there), and
-    from 6 to 12 views the peak inside the source enhancer (CVPE, batched attention, pathway) by at most
-    1.6x (the attention holds about six stage-1-sized maps per source besides the finer features). The
-    batched path adds 2.3x to 3.5x the features to the peak and 2.9x inside the enhancer."""
+    """Each extra source view raises the peak of live tensor bytes of the forward by at most 1.1x the
+    bytes of its features at all stages (what later stages read; 3 to 12 views, where the FPN step holds
+    the peak), and the peaks inside the source enhancer (CVPE, attention, pathway) and inside its
+    attention layers (which hold about four stage-1-sized maps per source besides the finer features:
+    1.2x) by at most 1.25x (3 to 6 views). The batched path adds 3.1x the features to the peak and 2.9x inside
+    the enhancer."""
     per_source, _ = models
     feat = feature_bytes_per_view(per_source.config, H, W)
-    (total3, _), (_, enh6), (total12, enh12) = (_peaks(per_source, V) for V in (3, 6, 12))
-    assert (total12 - total3) / 9 <= 1.1 * feat, (total12 - total3) / 9 / feat
-    assert (enh12 - enh6) / 6 <= 1.6 * feat, (enh12 - enh6) / 6 / feat
+    p3, p6, p12 = (_peaks(per_source, V) for V in (3, 6, 12))
+    assert (p12["total"] - p3["total"]) / 9 <= 1.1 * feat, (p12["total"] - p3["total"]) / 9 / feat
+    for key in ("enhancer", "attention"):
+        assert (p6[key] - p3[key]) / 3 <= 1.25 * feat, (key, (p6[key] - p3[key]) / 3 / feat)
+
+
+def test_view_sweep_reports_the_slope_per_extra_view(monkeypatch, capsys):
+    """scripts/benchmark_views.py runs benchmark.py once per view count (sorted, each once) and reports,
+    between the fewest and the most views, the rise per extra view and the ratio of the peaks."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "scripts"))
+    import benchmark_views
+
+    calls = []
+
+    def fake(views, extra):
+        calls.append((views, extra))
+        return {
+            "views": views,
+            "peak_memory_gb": 1.0 + 0.05 * views,
+            "seconds_per_view_median": 2.0 * views,
+            "peak_memory_kind": "peak RSS",
+            "machine": {"cpu": "test"},
+        }
+
+    monkeypatch.setattr(benchmark_views, "run_benchmark", fake)
+    out = benchmark_views.main(["--views", "21,5,11,5", "--height", "64"])
+    assert calls == [(5, ["--height", "64"]), (11, ["--height", "64"]), (21, ["--height", "64"])]
+    assert out["peak_memory_gb_per_extra_view"] == pytest.approx(0.05)
+    assert out["seconds_per_extra_view"] == pytest.approx(2.0)
+    assert out["peak_ratio_last_to_first"] == pytest.approx(2.05 / 1.25)
+    assert "per extra view: 0.0500 GB" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        benchmark_views.main(["--views", "5"])

@@ -158,6 +158,46 @@ class AttentionLayer(nn.Module):
         x = self.norm1(x + self.attention(x, source))
         return self.norm2(x + self.linear2(F.relu(self.linear1(x))))
 
+    def forward_per_item(self, x: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` without autograd, one of the N items at a time; the same values.
+
+        Only the attention normaliser ``z`` is computed on all N items at once (that einsum rounds
+        differently for another batch size); projections, the key-value products, LayerNorm and the
+        feed-forward part give an item the same values alone. So the token-sized temporaries exist for
+        one item instead of N.
+
+        Args:
+            x: ``[N, L, C]`` queries; source ``[N, S, C]`` keys/values (may be ``x``).
+
+        Returns:
+            ``[N, L, C]``, a new tensor.
+        """
+        att = self.attention
+        N, L, C = x.shape
+        h = att.heads
+        kv, k_sum = [], []
+        for n in range(N):
+            k = F.elu(att.key_projection(source[n : n + 1]).view(1, -1, h, C // h)) + 1
+            v = att.value_projection(source[n : n + 1]).view(1, -1, h, C // h)
+            kv.append(torch.einsum("nshd,nshm->nhmd", k, v))
+            k_sum.append(k.sum(dim=1))
+            del k, v
+        q = F.elu(att.query_projection(x).view(N, L, h, C // h)) + 1
+        z = 1.0 / (torch.einsum("nlhd,nhd->nlh", q, torch.cat(k_sum)) + 1e-6)
+        del q  # each item's queries are made again below (the same values): one item's instead of N
+        out = None
+        for n in range(N):
+            q = F.elu(att.query_projection(x[n : n + 1]).view(1, L, h, C // h)) + 1
+            a = torch.einsum("nlhd,nhmd,nlh->nlhm", q, kv[n], z[n : n + 1])
+            del q
+            y = self.norm1(x[n : n + 1] + att.out_projection(a.reshape(1, L, C)))
+            del a
+            y = self.norm2(y + self.linear2(F.relu(self.linear1(y))))
+            if out is None:
+                out = y.new_empty((N, L, C))
+            out[n] = y[0]
+        return out
+
 
 class CVPETransformer(nn.Module):
     """The 8 alternating self/cross layers, with the camera encoder producing the CVPE."""
@@ -184,6 +224,17 @@ class CVPETransformer(nn.Module):
         for name, layer in zip(self.layer_names, self.layers):
             source = src if name == "self" else ref
             src = checkpoint(layer, src, source, use_reentrant=False) if recompute else layer(src, source)
+        return src
+
+    def forward_per_item(self, tokens: list[torch.Tensor]) -> torch.Tensor:
+        """:meth:`forward` without autograd, each layer by :meth:`AttentionLayer.forward_per_item`.
+
+        ``tokens`` is ``[src, ref]`` and is emptied, so that the first layer's input is freed once used.
+        """
+        src, ref = tokens
+        tokens.clear()
+        for name, layer in zip(self.layer_names, self.layers):
+            src = layer.forward_per_item(src, src if name == "self" else ref)
         return src
 
 
@@ -310,22 +361,26 @@ class SourceEnhancer(nn.Module):
         """
         S = len(src)
         B, C, h, w = ref.shape
-        src1 = torch.stack([views[0] for views in src], dim=1).reshape(B * S, C, h, w)  # index b * S + n
+        src1 = torch.stack([views[0] for views in src], dim=1)  # B,S,C,h,w
         for views in src:
             views[0] = None
-        encoder = self.FMT_with_CVPE.cam_encode
-        cvpe = None
-        if encoder is not None:
-            cvpe = self._cvpe_per_source(encoder, ref, src1.view(B, S, C, h, w), K1, extrinsics, depth_range)
         pe = sinusoidal_position_encoding(C, h, w, ref.device).to(ref.dtype)
-        ref_in = ref.unsqueeze(1).expand(B, S, C, h, w).reshape(B * S, C, h, w) + pe
-        src_in = src1.add_(pe)
-        if cvpe is not None:
-            ref_in.add_(cvpe[1].flatten(0, 1))
-            src_in.add_(cvpe[0].flatten(0, 1))
-            del cvpe
-        tokens = self.FMT_with_CVPE(_tokens(src_in), _tokens(ref_in))
-        del src_in, ref_in
+        ref_in = ref.unsqueeze(1).expand(B, S, C, h, w) + pe  # B,S,C,h,w
+        encoder = self.FMT_with_CVPE.cam_encode
+        if encoder is None:
+            src1.add_(pe)
+        else:
+            for n, cvpe_ref, cvpe_src in self._cvpe_per_source(
+                encoder, ref, src1, K1, extrinsics, depth_range
+            ):
+                # Source n's own warp is made: its encodings can go onto its feature now (in place, as
+                # forward's src1 + pe + cvpe_ref).
+                src1[:, n].add_(pe).add_(cvpe_ref)
+                ref_in[:, n].add_(cvpe_src)
+                del cvpe_ref, cvpe_src
+        tokens = [_tokens(src1.view(B * S, C, h, w)), _tokens(ref_in.view(B * S, C, h, w))]
+        del src1, ref_in
+        tokens = self.FMT_with_CVPE.forward_per_item(tokens)
         coarse = tokens.transpose(1, 2).reshape(B, S, C, h, w)
         del tokens
         out = [[coarse[:, n] for n in range(S)]] + [[] for _ in src[0][1:]]
@@ -349,18 +404,19 @@ class SourceEnhancer(nn.Module):
         K1: torch.Tensor,
         extrinsics: torch.Tensor,
         depth_range: torch.Tensor,
-    ) -> torch.Tensor:
+    ):
         """The eval-mode CVPE of :meth:`_cvpe` with one source's two warped volumes at a time.
 
         The camera gates of all ``2 B S`` cameras come from one call (small matrix products round
         differently for other batch sizes); the feature path is per image, so it runs per source.
 
         Args:
-            ref: ``[B, C, h, w]``; src: ``[B, S, C, h, w]`` stage-1 features.
+            ref: ``[B, C, h, w]``; src: ``[B, S, C, h, w]`` stage-1 features (source n is read before
+                ``n`` is yielded).
 
-        Returns:
-            ``[2, B, S, C, h, w]``: index 0 is the reference warped onto each source (``cvpe_ref`` of
-            :meth:`_cvpe`), index 1 each source warped onto the reference (``cvpe_src``).
+        Yields:
+            Per source ``(n, cvpe_ref, cvpe_src)``, each map ``[B, C, h, w]``: the reference warped onto
+            source n (``cvpe_ref`` of :meth:`_cvpe`), and source n warped onto the reference (``cvpe_src``).
         """
         B, S, _, h, w = src.shape
         V = S + 1
@@ -378,7 +434,6 @@ class SourceEnhancer(nn.Module):
         planes = 1.0 / inverse_hypotheses(
             ones / depth_range[:, 1, None, None], ones / depth_range[:, 0, None, None], self.planes
         )
-        out = None
         for n in range(S):
             P_src = P[:, n + 1]
             volumes = torch.cat(
@@ -389,10 +444,8 @@ class SourceEnhancer(nn.Module):
             )  # 2B,C,P,h,w
             both = encoder.apply_gate(volumes, gates[:, :, n].flatten(0, 1))
             del volumes
-            if out is None:
-                out = both.new_empty((2, B, S, *both.shape[1:]))
-            out[:, :, n] = both.view(2, B, *both.shape[1:])
-        return out
+            yield n, both[:B], both[B:]
+            del both
 
     def _cvpe(
         self,

@@ -41,7 +41,10 @@ class MonoMVSNet(nn.Module):
     Memory: without autograd (``torch.inference_mode()`` / ``torch.no_grad()``) the forward takes the
     lean path by itself: the FPN decoder runs one image at a time (``ModelConfig.fpn_decode_chunk=0``,
     automatic), large intermediates are freed as soon as they are used, and sums go in place; the
-    outputs equal the autograd path's bit for bit. What the model cannot do is choose glibc's malloc
+    outputs equal the autograd path's bit for bit. At those sizes each view's FPN runs alone and the
+    sources are enhanced one at a time, so each extra source view adds about its own features to the
+    peak, and 1.5x that inside the CVPE attention, which runs on all sources at once (docs/many_views.md).
+    What the model cannot do is choose glibc's malloc
     policy, which is process-wide: under glibc's default (a moving mmap threshold) the heap fragments
     and the peak RSS of repeated 1152x832 forwards creeps (1.72 to 1.98 GB over four views). A process
     that runs many forwards should call ``monomvsnet.utils.malloc.fixed_mmap_threshold()`` once at start-up,
