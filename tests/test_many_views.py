@@ -2,7 +2,8 @@
 
 Without autograd, at the sizes where the FPN decodes one image at a time (``fpn_decode_chunk`` 1, the
 automatic choice from 256x256 pixels), the forward keeps each view's features apart and releases each
-source's FPN maps once its enhanced maps exist (``MonoMVSNet._per_source``). The memory claims are checked
+source's FPN maps once its enhanced maps exist (``MonoMVSNet._per_source``,
+:mod:`monomvsnet.models.per_source`). The memory claims are checked
 by counting live tensor bytes (:class:`monomvsnet.utils.live_memory.LiveTensorBytes`), not by timing or RSS.
 """
 
@@ -13,6 +14,8 @@ import torch
 from test_model import make_inputs
 
 from monomvsnet import ModelConfig, MonoMVSNet
+from monomvsnet.models import monomvsnet as network_module
+from monomvsnet.models import per_source
 from monomvsnet.utils.live_memory import LiveTensorBytes
 
 H, W = 128, 192
@@ -72,21 +75,19 @@ def _peaks(model: MonoMVSNet, V: int) -> dict[str, int]:
 
         return watched
 
-    # The batched path calls forward, the per-source path enhance_per_source / forward_per_item.
-    watched = [
-        (obj, name, key)
-        for obj, key in ((model.transformer, "enhancer"), (model.transformer.FMT_with_CVPE, "attention"))
-        for name in ("forward", "enhance_per_source", "forward_per_item")
-        if hasattr(obj, name)
+    # The batched path calls the modules' forward, the per-source path the functions of per_source.
+    targets = [
+        (model.transformer, "forward", "enhancer"),
+        (model.transformer.FMT_with_CVPE, "forward", "attention"),
+        (network_module, "enhance_per_source", "enhancer"),
+        (per_source, "transformer_per_item", "attention"),
     ]
-    for obj, name, key in watched:
-        setattr(obj, name, watch(getattr(obj, name), key))
-    try:
+    with pytest.MonkeyPatch.context() as mp:
+        for owner, name, key in targets:
+            if hasattr(owner, name):
+                mp.setattr(owner, name, watch(getattr(owner, name), key))
         with torch.no_grad(), LiveTensorBytes() as meter:
             model(*inputs)
-    finally:
-        for obj, name, _ in watched:
-            delattr(obj, name)  # back to the class's methods
     return {"total": meter.peak, **peaks}
 
 

@@ -158,46 +158,6 @@ class AttentionLayer(nn.Module):
         x = self.norm1(x + self.attention(x, source))
         return self.norm2(x + self.linear2(F.relu(self.linear1(x))))
 
-    def forward_per_item(self, x: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
-        """:meth:`forward` without autograd, one of the N items at a time; the same values.
-
-        Only the attention normaliser ``z`` is computed on all N items at once (that einsum rounds
-        differently for another batch size); projections, the key-value products, LayerNorm and the
-        feed-forward part give an item the same values alone. So the token-sized temporaries exist for
-        one item instead of N.
-
-        Args:
-            x: ``[N, L, C]`` queries; source ``[N, S, C]`` keys/values (may be ``x``).
-
-        Returns:
-            ``[N, L, C]``, a new tensor.
-        """
-        att = self.attention
-        N, L, C = x.shape
-        h = att.heads
-        kv, k_sum = [], []
-        for n in range(N):
-            k = F.elu(att.key_projection(source[n : n + 1]).view(1, -1, h, C // h)) + 1
-            v = att.value_projection(source[n : n + 1]).view(1, -1, h, C // h)
-            kv.append(torch.einsum("nshd,nshm->nhmd", k, v))
-            k_sum.append(k.sum(dim=1))
-            del k, v
-        q = F.elu(att.query_projection(x).view(N, L, h, C // h)) + 1
-        z = 1.0 / (torch.einsum("nlhd,nhd->nlh", q, torch.cat(k_sum)) + 1e-6)
-        del q  # each item's queries are made again below (the same values): one item's instead of N
-        out = None
-        for n in range(N):
-            q = F.elu(att.query_projection(x[n : n + 1]).view(1, L, h, C // h)) + 1
-            a = torch.einsum("nlhd,nhmd,nlh->nlhm", q, kv[n], z[n : n + 1])
-            del q
-            y = self.norm1(x[n : n + 1] + att.out_projection(a.reshape(1, L, C)))
-            del a
-            y = self.norm2(y + self.linear2(F.relu(self.linear1(y))))
-            if out is None:
-                out = y.new_empty((N, L, C))
-            out[n] = y[0]
-        return out
-
 
 class CVPETransformer(nn.Module):
     """The 8 alternating self/cross layers, with the camera encoder producing the CVPE."""
@@ -224,17 +184,6 @@ class CVPETransformer(nn.Module):
         for name, layer in zip(self.layer_names, self.layers):
             source = src if name == "self" else ref
             src = checkpoint(layer, src, source, use_reentrant=False) if recompute else layer(src, source)
-        return src
-
-    def forward_per_item(self, tokens: list[torch.Tensor]) -> torch.Tensor:
-        """:meth:`forward` without autograd, each layer by :meth:`AttentionLayer.forward_per_item`.
-
-        ``tokens`` is ``[src, ref]`` and is emptied, so that the first layer's input is freed once used.
-        """
-        src, ref = tokens
-        tokens.clear()
-        for name, layer in zip(self.layer_names, self.layers):
-            src = layer.forward_per_item(src, src if name == "self" else ref)
         return src
 
 
@@ -334,118 +283,6 @@ class SourceEnhancer(nn.Module):
             up = F.interpolate(reduced, size=fine.shape[-2:], mode="bilinear", align_corners=False)
             out.append(getattr(self, f"smooth_{k}")(up.add_(fine)))  # in place: no extra full-size map
         return [o.reshape(B, S, *o.shape[1:]) for o in out]
-
-    def enhance_per_source(
-        self,
-        ref: torch.Tensor,
-        src: list[list[torch.Tensor]],
-        K1: torch.Tensor,
-        extrinsics: torch.Tensor,
-        depth_range: torch.Tensor,
-    ) -> list[list[torch.Tensor]]:
-        """:meth:`forward` in eval mode without autograd, holding per source only its features.
-
-        The same values as :meth:`forward` bit for bit: the two steps whose numbers depend on the batch
-        size (the camera MLP of the CVPE gates, and the linear attention's einsums) run on all sources
-        at once as there; the CVPE warps and convolutions, and the pathway to the finer stages, run one
-        source at a time (per-image convolutions). Each source's FPN maps of the finer stages are
-        released (set to None in ``src``) once its enhanced map of that stage exists.
-
-        Args:
-            ref: ``[B, 64, h, w]`` reference stage-1 feature.
-            src: per source, per stage ``[B, C_s, H_s, W_s]``; emptied as described.
-            K1, extrinsics, depth_range: as in :meth:`forward`.
-
-        Returns:
-            Per stage, the enhanced features as a list over sources of ``[B, C_s, H_s, W_s]``.
-        """
-        S = len(src)
-        B, C, h, w = ref.shape
-        src1 = torch.stack([views[0] for views in src], dim=1)  # B,S,C,h,w
-        for views in src:
-            views[0] = None
-        pe = sinusoidal_position_encoding(C, h, w, ref.device).to(ref.dtype)
-        ref_in = ref.unsqueeze(1).expand(B, S, C, h, w) + pe  # B,S,C,h,w
-        encoder = self.FMT_with_CVPE.cam_encode
-        if encoder is None:
-            src1.add_(pe)
-        else:
-            for n, cvpe_ref, cvpe_src in self._cvpe_per_source(
-                encoder, ref, src1, K1, extrinsics, depth_range
-            ):
-                # Source n's own warp is made: its encodings can go onto its feature now (in place, as
-                # forward's src1 + pe + cvpe_ref).
-                src1[:, n].add_(pe).add_(cvpe_ref)
-                ref_in[:, n].add_(cvpe_src)
-                del cvpe_ref, cvpe_src
-        tokens = [_tokens(src1.view(B * S, C, h, w)), _tokens(ref_in.view(B * S, C, h, w))]
-        del src1, ref_in
-        tokens = self.FMT_with_CVPE.forward_per_item(tokens)
-        coarse = tokens.transpose(1, 2).reshape(B, S, C, h, w)
-        del tokens
-        out = [[coarse[:, n] for n in range(S)]] + [[] for _ in src[0][1:]]
-        for n, views in enumerate(src):
-            prev = out[0][n]
-            for k in range(1, len(views)):
-                reduced = getattr(self, f"dim_reduction_{k}")(prev)
-                up = F.interpolate(reduced, size=views[k].shape[-2:], mode="bilinear", align_corners=False)
-                del reduced
-                prev = getattr(self, f"smooth_{k}")(up.add_(views[k]))
-                views[k] = None  # this source's FPN map of stage k is no longer needed
-                del up
-                out[k].append(prev)
-        return out
-
-    def _cvpe_per_source(
-        self,
-        encoder: CameraEncoder,
-        ref: torch.Tensor,
-        src: torch.Tensor,
-        K1: torch.Tensor,
-        extrinsics: torch.Tensor,
-        depth_range: torch.Tensor,
-    ):
-        """The eval-mode CVPE of :meth:`_cvpe` with one source's two warped volumes at a time.
-
-        The camera gates of all ``2 B S`` cameras come from one call (small matrix products round
-        differently for other batch sizes); the feature path is per image, so it runs per source.
-
-        Args:
-            ref: ``[B, C, h, w]``; src: ``[B, S, C, h, w]`` stage-1 features (source n is read before
-                ``n`` is yielded).
-
-        Yields:
-            Per source ``(n, cvpe_ref, cvpe_src)``, each map ``[B, C, h, w]``: the reference warped onto
-            source n (``cvpe_ref`` of :meth:`_cvpe`), and source n warped onto the reference (``cvpe_src``).
-        """
-        B, S, _, h, w = src.shape
-        V = S + 1
-        P = projection_matrix(K1, extrinsics)  # B,V,4,4
-        i2w = image_to_world(
-            K1.reshape(B * V, 3, 3), extrinsics.reshape(B * V, 4, 4), (h, w), self.camera_mode
-        )
-        i2w = i2w.view(B, V, 4, 4)
-        cameras = torch.cat(
-            [i2w[:, 1:].reshape(B * S, 4, 4), i2w[:, :1].expand(B, S, 4, 4).reshape(B * S, 4, 4)]
-        )
-        gates = encoder.camera_gate(cameras)
-        gates = gates.view(2, B, S, *gates.shape[1:])  # direction, batch element, source
-        ones = torch.ones(B, h, w, device=ref.device, dtype=ref.dtype)
-        planes = 1.0 / inverse_hypotheses(
-            ones / depth_range[:, 1, None, None], ones / depth_range[:, 0, None, None], self.planes
-        )
-        for n in range(S):
-            P_src = P[:, n + 1]
-            volumes = torch.cat(
-                [
-                    plane_sweep_warp(ref, relative_projection(P[:, 0], P_src), planes),
-                    plane_sweep_warp(src[:, n], relative_projection(P_src, P[:, 0]), planes),
-                ]
-            )  # 2B,C,P,h,w
-            both = encoder.apply_gate(volumes, gates[:, :, n].flatten(0, 1))
-            del volumes
-            yield n, both[:B], both[B:]
-            del both
 
     def _cvpe(
         self,

@@ -16,6 +16,7 @@ from .cvpe import SourceEnhancer
 from .edge import TEED, load_teed_weights, prepare_edge_input
 from .fpn import FPN4, vit_down
 from .mono import DepthAnythingV2, load_depth_anything_weights, mono_prior
+from .per_source import enhance_per_source
 from .regularizer import CostRegularizer
 from .stage import next_inverse_range, run_stage
 
@@ -138,8 +139,8 @@ class MonoMVSNet(nn.Module):
             del views
             edge_prob = self._edge(images, edge_images)
             if self.transformer is not None:
-                src_feats = self.transformer.enhance_per_source(
-                    ref_feats[0], sources, stage_K[0], extrinsics, depth_range
+                src_feats = enhance_per_source(
+                    self.transformer, ref_feats[0], sources, stage_K[0], extrinsics, depth_range
                 )
             else:
                 src_feats = [[v[s] for v in sources] for s in range(cfg.num_stages)]

@@ -1,0 +1,189 @@
+"""The source enhancer (CVPE, attention, pathway) one source view at a time: inference without autograd.
+
+:func:`enhance_per_source` gives the values of :meth:`SourceEnhancer.forward` in eval mode bit for bit,
+holding per source only its features (docs/many_views.md). Two steps have numbers that depend on the
+batch size and stay batched over all sources: the small matrix products of the CVPE camera MLP, and the
+normaliser einsum of the linear attention (``nlhd,nhd->nlh``). Everything else (the CVPE warps and
+convolutions, the attention's projections, key-value products, LayerNorms and feed-forward layers, the
+pathway's convolutions) gives an item the same values in a batch of one, so it runs one source at a time.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from ..geometry import plane_sweep_warp, projection_matrix, relative_projection
+from ..sampling import inverse_hypotheses
+from .cvpe import (
+    AttentionLayer,
+    CameraEncoder,
+    CVPETransformer,
+    SourceEnhancer,
+    _tokens,
+    image_to_world,
+    sinusoidal_position_encoding,
+)
+
+
+def enhance_per_source(
+    enhancer: SourceEnhancer,
+    ref: torch.Tensor,
+    src: list[list[torch.Tensor]],
+    K1: torch.Tensor,
+    extrinsics: torch.Tensor,
+    depth_range: torch.Tensor,
+) -> list[list[torch.Tensor]]:
+    """``enhancer.forward`` in eval mode without autograd, one source at a time; the same values.
+
+    Each source's FPN maps are released (set to None in ``src``) once they are used: the stage-1 map when
+    the attention inputs are made, a finer stage's map once the source's enhanced map of that stage exists.
+
+    Args:
+        enhancer: the model's ``transformer``.
+        ref: ``[B, 64, h, w]`` reference stage-1 feature.
+        src: per source, per stage ``[B, C_s, H_s, W_s]``; emptied as described.
+        K1: ``[B, V, 3, 3]`` stage-1 intrinsics.
+        extrinsics: ``[B, V, 4, 4]``.
+        depth_range: ``[B, 2]``.
+
+    Returns:
+        Per stage, the enhanced features as a list over sources of ``[B, C_s, H_s, W_s]``.
+    """
+    S = len(src)
+    B, C, h, w = ref.shape
+    src1 = torch.stack([views[0] for views in src], dim=1)  # B,S,C,h,w
+    for views in src:
+        views[0] = None
+    pe = sinusoidal_position_encoding(C, h, w, ref.device).to(ref.dtype)
+    ref_in = ref.unsqueeze(1).expand(B, S, C, h, w) + pe  # B,S,C,h,w
+    encoder = enhancer.FMT_with_CVPE.cam_encode
+    if encoder is None:
+        src1.add_(pe)
+    else:
+        cvpe = _cvpe_per_source(
+            encoder, enhancer.planes, enhancer.camera_mode, ref, src1, K1, extrinsics, depth_range
+        )
+        for n, cvpe_ref, cvpe_src in cvpe:
+            # Source n's own warp is made: its encodings go onto its feature now (in place, as forward's
+            # src1 + pe + cvpe_ref).
+            src1[:, n].add_(pe).add_(cvpe_ref)
+            ref_in[:, n].add_(cvpe_src)
+            del cvpe_ref, cvpe_src
+    tokens = [_tokens(src1.view(B * S, C, h, w)), _tokens(ref_in.view(B * S, C, h, w))]
+    del src1, ref_in
+    tokens = transformer_per_item(enhancer.FMT_with_CVPE, tokens)
+    coarse = tokens.transpose(1, 2).reshape(B, S, C, h, w)
+    del tokens
+    out = [[coarse[:, n] for n in range(S)]] + [[] for _ in src[0][1:]]
+    for n, views in enumerate(src):
+        prev = out[0][n]
+        for k in range(1, len(views)):
+            reduced = getattr(enhancer, f"dim_reduction_{k}")(prev)
+            up = F.interpolate(reduced, size=views[k].shape[-2:], mode="bilinear", align_corners=False)
+            del reduced
+            prev = getattr(enhancer, f"smooth_{k}")(up.add_(views[k]))
+            views[k] = None  # this source's FPN map of stage k is no longer needed
+            del up
+            out[k].append(prev)
+    return out
+
+
+def _cvpe_per_source(
+    encoder: CameraEncoder,
+    planes: int,
+    camera_mode: str,
+    ref: torch.Tensor,
+    src: torch.Tensor,
+    K1: torch.Tensor,
+    extrinsics: torch.Tensor,
+    depth_range: torch.Tensor,
+):
+    """The eval-mode CVPE of ``SourceEnhancer._cvpe`` with one source's two warped volumes at a time.
+
+    The camera gates of all ``2 B S`` cameras come from one call; the feature path is per image.
+
+    Args:
+        ref: ``[B, C, h, w]``; src: ``[B, S, C, h, w]`` stage-1 features (source n is read before ``n``
+            is yielded).
+
+    Yields:
+        Per source ``(n, cvpe_ref, cvpe_src)``, each ``[B, C, h, w]``: the reference warped onto source n
+        (``cvpe_ref`` of ``_cvpe``), and source n warped onto the reference (``cvpe_src``).
+    """
+    B, S, _, h, w = src.shape
+    V = S + 1
+    P = projection_matrix(K1, extrinsics)  # B,V,4,4
+    i2w = image_to_world(K1.reshape(B * V, 3, 3), extrinsics.reshape(B * V, 4, 4), (h, w), camera_mode)
+    i2w = i2w.view(B, V, 4, 4)
+    cameras = torch.cat([i2w[:, 1:].reshape(B * S, 4, 4), i2w[:, :1].expand(B, S, 4, 4).reshape(B * S, 4, 4)])
+    gates = encoder.camera_gate(cameras)
+    gates = gates.view(2, B, S, *gates.shape[1:])  # direction, batch element, source
+    ones = torch.ones(B, h, w, device=ref.device, dtype=ref.dtype)
+    depths = 1.0 / inverse_hypotheses(
+        ones / depth_range[:, 1, None, None], ones / depth_range[:, 0, None, None], planes
+    )
+    for n in range(S):
+        P_src = P[:, n + 1]
+        volumes = torch.cat(
+            [
+                plane_sweep_warp(ref, relative_projection(P[:, 0], P_src), depths),
+                plane_sweep_warp(src[:, n], relative_projection(P_src, P[:, 0]), depths),
+            ]
+        )  # 2B,C,P,h,w
+        both = encoder.apply_gate(volumes, gates[:, :, n].flatten(0, 1))
+        del volumes
+        yield n, both[:B], both[B:]
+        del both
+
+
+def transformer_per_item(transformer: CVPETransformer, tokens: list[torch.Tensor]) -> torch.Tensor:
+    """``transformer.forward`` without autograd, each layer by :func:`attention_layer_per_item`.
+
+    ``tokens`` is ``[src, ref]`` and is emptied, so that the first layer's input is freed once used.
+    """
+    src, ref = tokens
+    tokens.clear()
+    for name, layer in zip(transformer.layer_names, transformer.layers):
+        src = attention_layer_per_item(layer, src, src if name == "self" else ref)
+    return src
+
+
+def attention_layer_per_item(layer: AttentionLayer, x: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
+    """``layer(x, source)`` without autograd, one of the N items at a time; the same values.
+
+    Only the attention normaliser ``z`` is computed on all N items at once; the queries are made for it
+    and made again for each item's turn (the same values), so the token-sized temporaries exist for one
+    item instead of N.
+
+    Args:
+        x: ``[N, L, C]`` queries; source ``[N, S, C]`` keys/values (may be ``x``).
+
+    Returns:
+        ``[N, L, C]``, a new tensor.
+    """
+    att = layer.attention
+    N, L, C = x.shape
+    h = att.heads
+    kv, k_sum = [], []
+    for n in range(N):
+        k = F.elu(att.key_projection(source[n : n + 1]).view(1, -1, h, C // h)) + 1
+        v = att.value_projection(source[n : n + 1]).view(1, -1, h, C // h)
+        kv.append(torch.einsum("nshd,nshm->nhmd", k, v))
+        k_sum.append(k.sum(dim=1))
+        del k, v
+    q = F.elu(att.query_projection(x).view(N, L, h, C // h)) + 1
+    z = 1.0 / (torch.einsum("nlhd,nhd->nlh", q, torch.cat(k_sum)) + 1e-6)
+    del q
+    out = None
+    for n in range(N):
+        q = F.elu(att.query_projection(x[n : n + 1]).view(1, L, h, C // h)) + 1
+        a = torch.einsum("nlhd,nhmd,nlh->nlhm", q, kv[n], z[n : n + 1])
+        del q
+        y = layer.norm1(x[n : n + 1] + att.out_projection(a.reshape(1, L, C)))
+        del a
+        y = layer.norm2(y + layer.linear2(F.relu(layer.linear1(y))))
+        if out is None:
+            out = y.new_empty((N, L, C))
+        out[n] = y[0]
+    return out
