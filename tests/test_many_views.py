@@ -27,6 +27,22 @@ def feature_bytes_per_view(cfg: ModelConfig, H: int, W: int) -> int:
     return sum(4 * c * (H // k) * (W // k) for c, k in zip(cfg.stage_channels, scales))
 
 
+def test_live_tensor_bytes_counts_storages_once_and_frees_them():
+    """The meter's peak is the largest sum of live storages made inside it: a view or an in-place op adds
+    nothing, a freed tensor's bytes are subtracted, and tensors made before the block are not counted."""
+    before = torch.ones(1000)
+    with LiveTensorBytes() as meter:
+        a = torch.zeros(1000)  # 4000 bytes
+        b = a.view(10, 100).add_(1)  # same storage
+        c = before * 2  # 4000 bytes
+        del a, b, c
+        d = torch.zeros(1500)  # 6000 bytes: below the 8000 of a and c together
+        assert meter.current == 6000
+    assert meter.peak == 8000
+    assert sorted(s.nbytes for s in meter.at_peak) == [4000, 4000]
+    del d
+
+
 @pytest.fixture(scope="module")
 def models(one_torch_thread):
     """The per-source path (chunk 1) and the batched path (all images at once) with the same weights and

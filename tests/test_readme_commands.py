@@ -534,6 +534,7 @@ def handle_benchmark(ws: Workspace, command: str) -> None:
     command = command.replace("--height 832 --width 1152", "--height 128 --width 128").replace(
         "--runs 3", "--runs 1"
     )
+    command = command.replace("--height 1024 --width 1920", "--height 128 --width 192")
     command = command.replace("--height 256 --width 320", "--height 64 --width 64").replace(
         "--ab-pairs 6", "--ab-pairs 1"
     )

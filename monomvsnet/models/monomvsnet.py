@@ -39,19 +39,19 @@ class MonoMVSNet(nn.Module):
     match the authors' checkpoint, so their state dict loads without renaming. ``mono``
     (Depth Anything V2) and ``edge`` (TEED) are frozen and stay in eval mode.
 
-    Memory: without autograd (``torch.inference_mode()`` / ``torch.no_grad()``) the forward takes the
-    lean path by itself: the FPN decoder runs one image at a time (``ModelConfig.fpn_decode_chunk=0``,
-    automatic), large intermediates are freed as soon as they are used, and sums go in place; the
-    outputs equal the autograd path's bit for bit. At those sizes each view's FPN runs alone and the
-    sources are enhanced one at a time, so each extra source view adds about its own features to the
-    peak, and 1.5x that inside the CVPE attention, which runs on all sources at once (docs/many_views.md).
-    What the model cannot do is choose glibc's malloc
-    policy, which is process-wide: under glibc's default (a moving mmap threshold) the heap fragments
-    and the peak RSS of repeated 1152x832 forwards creeps (1.72 to 1.98 GB over four views). A process
-    that runs many forwards should call ``monomvsnet.utils.malloc.fixed_mmap_threshold()`` once at start-up,
-    as ``test.py`` and ``scripts/benchmark.py`` do, and on CPU ``monomvsnet.utils.malloc.huge_pages()``
-    before the model is built (large tensors on transparent huge pages: fewer page faults, a faster
-    forward with the same outputs).
+    Memory: without autograd (``torch.inference_mode()`` / ``torch.no_grad()``) the forward takes the lean
+    path by itself: the FPN decoder runs one image at a time (``ModelConfig.fpn_decode_chunk=0``,
+    automatic), large intermediates are freed as soon as they are used, and sums go in place; the outputs
+    equal the autograd path's bit for bit. At those sizes on the CPU each view's FPN runs alone and the
+    sources are enhanced one at a time (:mod:`monomvsnet.models.per_source`), so each extra source view
+    adds 1.0x to 1.2x its own features to the peak (docs/many_views.md). What the model cannot do is
+    choose glibc's malloc policy, which is process-wide: under glibc's default (a moving mmap threshold)
+    the heap fragments and the peak RSS of repeated 1152x832 forwards creeps (1.72 to 1.98 GB over four
+    views). A process that runs many forwards should call
+    ``monomvsnet.utils.malloc.fixed_mmap_threshold()`` once at start-up, as ``test.py`` and
+    ``scripts/benchmark.py`` do, and on CPU ``monomvsnet.utils.malloc.huge_pages()`` before the model is
+    built (large tensors on transparent huge pages: fewer page faults, a faster forward with the same
+    outputs).
 
     Training: in train mode the FPN runs once per view and the CVPE camera encoder once per source
     view and direction, so that BatchNorm sees the authors' per-view batches
@@ -226,9 +226,15 @@ class MonoMVSNet(nn.Module):
         return chunk
 
     def _per_source(self, images: torch.Tensor) -> bool:
-        """Whether the forward keeps each view's features apart (:meth:`_features_per_view`)."""
+        """Whether the forward keeps each view's features apart (:meth:`_features_per_view`).
+
+        On the CPU only: there its outputs are checked to equal the batched path's bit for bit (oneDNN and
+        MKL give an image the same values in any batch); cuDNN and cuBLAS may choose other algorithms for
+        another batch size, which has not been checked on a GPU.
+        """
         return (
-            not torch.is_grad_enabled()
+            images.device.type == "cpu"
+            and not torch.is_grad_enabled()
             and not is_exporting()
             and not self.training
             and self._decode_chunk(images) == 1
