@@ -144,12 +144,15 @@ def transformer_per_item(transformer: CVPETransformer, tokens: list[torch.Tensor
     """
     src, ref = tokens
     tokens.clear()
-    for name, layer in zip(transformer.layer_names, transformer.layers):
-        src = attention_layer_per_item(layer, src, src if name == "self" else ref)
+    for i, (name, layer) in enumerate(zip(transformer.layer_names, transformer.layers)):
+        # From the second layer on, src is the previous layer's output (contiguous, ours): overwritten.
+        src = attention_layer_per_item(layer, src, src if name == "self" else ref, out=src if i else None)
     return src
 
 
-def attention_layer_per_item(layer: AttentionLayer, x: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
+def attention_layer_per_item(
+    layer: AttentionLayer, x: torch.Tensor, source: torch.Tensor, out: torch.Tensor | None = None
+) -> torch.Tensor:
     """``layer(x, source)`` without autograd, one of the N items at a time; the same values.
 
     Only the attention normaliser ``z`` is computed on all N items at once; the queries are made for it
@@ -158,9 +161,10 @@ def attention_layer_per_item(layer: AttentionLayer, x: torch.Tensor, source: tor
 
     Args:
         x: ``[N, L, C]`` queries; source ``[N, S, C]`` keys/values (may be ``x``).
+        out: where to write the result; may be ``x`` (each item is written after its last read).
 
     Returns:
-        ``[N, L, C]``, a new tensor.
+        ``[N, L, C]``: ``out``, or a new tensor.
     """
     att = layer.attention
     N, L, C = x.shape
@@ -172,10 +176,13 @@ def attention_layer_per_item(layer: AttentionLayer, x: torch.Tensor, source: tor
         kv.append(torch.einsum("nshd,nshm->nhmd", k, v))
         k_sum.append(k.sum(dim=1))
         del k, v
-    q = F.elu(att.query_projection(x).view(N, L, h, C // h)) + 1
-    z = 1.0 / (torch.einsum("nlhd,nhd->nlh", q, torch.cat(k_sum)) + 1e-6)
+    # The queries of all items, made per item, in the N,h,L,d order that the normaliser einsum's batched
+    # matrix product reads (so that it needs no reordered copy of them; the same values).
+    q = x.new_empty((N, h, L, C // h))
+    for n in range(N):
+        q[n] = (F.elu(att.query_projection(x[n : n + 1]).view(L, h, C // h)) + 1).transpose(0, 1)
+    z = 1.0 / (torch.einsum("nlhd,nhd->nlh", q.permute(0, 2, 1, 3), torch.cat(k_sum)) + 1e-6)
     del q
-    out = None
     for n in range(N):
         q = F.elu(att.query_projection(x[n : n + 1]).view(1, L, h, C // h)) + 1
         a = torch.einsum("nlhd,nhmd,nlh->nlhm", q, kv[n], z[n : n + 1])
@@ -185,5 +192,5 @@ def attention_layer_per_item(layer: AttentionLayer, x: torch.Tensor, source: tor
         y = layer.norm2(y + layer.linear2(F.relu(layer.linear1(y))))
         if out is None:
             out = y.new_empty((N, L, C))
-        out[n] = y[0]
+        out[n] = y[0]  # with out=x: item n of x has been read for the last time
     return out
