@@ -111,15 +111,15 @@ def test_each_extra_source_adds_about_its_features_to_the_peak(models):
     """Each extra source view raises the peak of live tensor bytes of the forward by at most 1.1x the
     bytes of its features at all stages (what later stages read; 3 to 12 views, where the FPN step holds
     the peak), and the peaks inside the source enhancer (CVPE, attention, pathway) and inside its
-    attention layers (which hold about four stage-1-sized maps per source besides the finer features:
-    1.2x) by at most 1.25x (3 to 6 views). The batched path adds 3.1x the features to the peak and 2.9x inside
+    attention layers (which hold three stage-1-sized maps per source besides the finer features: 1.14x)
+    by at most 1.2x (3 to 6 views). The batched path adds 3.1x the features to the peak and 2.9x inside
     the enhancer."""
     per_source, _ = models
     feat = feature_bytes_per_view(per_source.config, H, W)
     p3, p6, p12 = (_peaks(per_source, V) for V in (3, 6, 12))
     assert (p12["total"] - p3["total"]) / 9 <= 1.1 * feat, (p12["total"] - p3["total"]) / 9 / feat
     for key in ("enhancer", "attention"):
-        assert (p6[key] - p3[key]) / 3 <= 1.25 * feat, (key, (p6[key] - p3[key]) / 3 / feat)
+        assert (p6[key] - p3[key]) / 3 <= 1.2 * feat, (key, (p6[key] - p3[key]) / 3 / feat)
 
 
 def test_view_sweep_reports_the_slope_per_extra_view(monkeypatch, capsys):
