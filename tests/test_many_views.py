@@ -1,0 +1,151 @@
+"""Memory per source view at inference: the per-source path's outputs and its live tensor bytes.
+
+Without autograd, at the sizes where the FPN decodes one image at a time (``fpn_decode_chunk`` 1, the
+automatic choice from 256x256 pixels), the forward keeps each view's features apart and releases each
+source's FPN maps once its enhanced maps exist (``MonoMVSNet._per_source``,
+:mod:`monomvsnet.models.per_source`). The memory claims are checked
+by counting live tensor bytes (:class:`monomvsnet.utils.live_memory.LiveTensorBytes`), not by timing or RSS.
+"""
+
+from pathlib import Path
+
+import pytest
+import torch
+from test_model import make_inputs
+
+from monomvsnet import ModelConfig, MonoMVSNet
+from monomvsnet.models import monomvsnet as network_module
+from monomvsnet.models import per_source
+from monomvsnet.utils.live_memory import LiveTensorBytes
+
+H, W = 128, 192
+
+
+def feature_bytes_per_view(cfg: ModelConfig, H: int, W: int) -> int:
+    """float32 bytes of one view's features at all stages (what the cost volumes of later stages read)."""
+    scales = [2 ** (cfg.num_stages - 1 - s) for s in range(cfg.num_stages)]
+    return sum(4 * c * (H // k) * (W // k) for c, k in zip(cfg.stage_channels, scales))
+
+
+def test_live_tensor_bytes_counts_storages_once_and_frees_them():
+    """The meter's peak is the largest sum of live storages made inside it: a view or an in-place op adds
+    nothing, a freed tensor's bytes are subtracted, and tensors made before the block are not counted."""
+    before = torch.ones(1000)
+    with LiveTensorBytes() as meter:
+        a = torch.zeros(1000)  # 4000 bytes
+        b = a.view(10, 100).add_(1)  # same storage
+        c = before * 2  # 4000 bytes
+        del a, b, c
+        d = torch.zeros(1500)  # 6000 bytes: below the 8000 of a and c together
+        assert meter.current == 6000
+    assert meter.peak == 8000
+    assert sorted(s.nbytes for s in meter.at_peak) == [4000, 4000]
+    del d
+
+
+@pytest.fixture(scope="module")
+def models(one_torch_thread):
+    """The per-source path (chunk 1) and the batched path (all images at once) with the same weights and
+    non-trivial BatchNorm statistics."""
+    torch.manual_seed(0)
+    per_source = MonoMVSNet(ModelConfig(fpn_decode_chunk=1)).eval()
+    for m in per_source.modules():
+        if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
+            m.running_mean.uniform_(-0.1, 0.1)
+            m.running_var.uniform_(0.5, 1.5)
+    batched = MonoMVSNet(ModelConfig(fpn_decode_chunk=1000)).eval()
+    batched.load_state_dict(per_source.state_dict())
+    return per_source, batched
+
+
+@pytest.mark.parametrize("B", [1, 2])
+def test_per_source_path_equals_the_batched_path_bit_for_bit(models, B):
+    """The per-source path (features per view, CVPE and pathway per source) gives every output of the
+    batched path exactly (torch.equal), for one sample and for a batch of two."""
+    per_source, batched = models
+    inputs = make_inputs(B, 4, H, W, seed=4)
+    with torch.no_grad():
+        assert per_source._per_source(inputs[0]) and not batched._per_source(inputs[0])
+        a, b = per_source(*inputs), batched(*inputs)
+    for key in ("depth", "confidence", "depth_expectation", "mono_depth", "edge"):
+        assert torch.equal(a[key], b[key]), key
+    for s, (x, y) in enumerate(zip(a["stages"], b["stages"])):
+        assert torch.equal(x["prob_volume"], y["prob_volume"]), s
+        assert torch.equal(x["hypotheses"], y["hypotheses"]), s
+
+
+def _peaks(model: MonoMVSNet, V: int) -> dict[str, int]:
+    """Peak live tensor bytes (inputs excluded) of the whole forward (``total``), inside the source
+    enhancer (``enhancer``: CVPE, attention, pathway) and inside its attention layers (``attention``)."""
+    inputs = make_inputs(1, V, H, W, seed=1)
+    peaks = {"enhancer": 0, "attention": 0}
+
+    def watch(method, key):
+        def watched(*args):
+            outer = meter.window_peak
+            meter.reset_window()
+            out = method(*args)
+            peaks[key] = max(peaks[key], meter.window_peak)
+            meter.window_peak = max(outer, meter.window_peak)  # the enclosing window goes on
+            return out
+
+        return watched
+
+    # The batched path calls the modules' forward, the per-source path the functions of per_source.
+    targets = [
+        (model.transformer, "forward", "enhancer"),
+        (model.transformer.FMT_with_CVPE, "forward", "attention"),
+        (network_module, "enhance_per_source", "enhancer"),
+        (per_source, "transformer_per_item", "attention"),
+    ]
+    with pytest.MonkeyPatch.context() as mp:
+        for owner, name, key in targets:
+            if hasattr(owner, name):
+                mp.setattr(owner, name, watch(getattr(owner, name), key))
+        with torch.no_grad(), LiveTensorBytes() as meter:
+            model(*inputs)
+    return {"total": meter.peak, **peaks}
+
+
+def test_each_extra_source_adds_about_its_features_to_the_peak(models):
+    """Each extra source view raises the peak of live tensor bytes of the forward by at most 1.1x the
+    bytes of its features at all stages (what later stages read; 3 to 12 views, where the FPN step holds
+    the peak), and the peaks inside the source enhancer (CVPE, attention, pathway) and inside its
+    attention layers (which hold three stage-1-sized maps per source besides the finer features: 1.14x)
+    by at most 1.2x (3 to 6 views). The batched path adds 3.1x the features to the peak and 2.9x inside
+    the enhancer."""
+    per_source, _ = models
+    feat = feature_bytes_per_view(per_source.config, H, W)
+    p3, p6, p12 = (_peaks(per_source, V) for V in (3, 6, 12))
+    assert (p12["total"] - p3["total"]) / 9 <= 1.1 * feat, (p12["total"] - p3["total"]) / 9 / feat
+    for key in ("enhancer", "attention"):
+        assert (p6[key] - p3[key]) / 3 <= 1.2 * feat, (key, (p6[key] - p3[key]) / 3 / feat)
+
+
+def test_view_sweep_reports_the_slope_per_extra_view(monkeypatch, capsys):
+    """scripts/benchmark_views.py runs benchmark.py once per view count (sorted, each once) and reports,
+    between the fewest and the most views, the rise per extra view and the ratio of the peaks."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "scripts"))
+    import benchmark_views
+
+    calls = []
+
+    def fake(views, extra):
+        calls.append((views, extra))
+        return {
+            "views": views,
+            "peak_memory_gb": 1.0 + 0.05 * views,
+            "seconds_per_view_median": 2.0 * views,
+            "peak_memory_kind": "peak RSS",
+            "machine": {"cpu": "test"},
+        }
+
+    monkeypatch.setattr(benchmark_views, "run_benchmark", fake)
+    out = benchmark_views.main(["--views", "21,5,11,5", "--height", "64"])
+    assert calls == [(5, ["--height", "64"]), (11, ["--height", "64"]), (21, ["--height", "64"])]
+    assert out["peak_memory_gb_per_extra_view"] == pytest.approx(0.05)
+    assert out["seconds_per_extra_view"] == pytest.approx(2.0)
+    assert out["peak_ratio_last_to_first"] == pytest.approx(2.05 / 1.25)
+    assert "per extra view: 0.0500 GB" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        benchmark_views.main(["--views", "5"])
