@@ -41,4 +41,5 @@ nav:
   - Failure behaviour: failure-behaviour.md
   - Architecture: architecture.md
   - Performance: performance.md
+  - Many views: many-views.md
   - GPU check: gpu.md

@@ -1,7 +1,7 @@
 """The source enhancer (CVPE, attention, pathway) one source view at a time: inference without autograd.
 
 :func:`enhance_per_source` gives the values of :meth:`SourceEnhancer.forward` in eval mode bit for bit,
-holding per source only its features (docs/many_views.md). Two steps have numbers that depend on the
+holding per source only its features (docs/many-views.md). Two steps have numbers that depend on the
 batch size and stay batched over all sources: the small matrix products of the CVPE camera MLP, and the
 normaliser einsum of the linear attention (``nlhd,nhd->nlh``). Everything else (the CVPE warps and
 convolutions, the attention's projections, key-value products, LayerNorms and feed-forward layers, the
