@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import inspect
 import logging
-import os
 import sys
 import time
 from dataclasses import replace
@@ -49,7 +48,7 @@ from .utils.atomic import (
 )
 from .utils.errors import UserError, run_cli
 from .utils.malloc import fixed_mmap_threshold
-from .utils.run_dir import check_output_folder, claim_staging, mark_folder
+from .utils.run_dir import check_output_folder, claim_staging, mark_folder, release_lock
 
 logger = logging.getLogger("monomvsnet.demo")
 
@@ -204,7 +203,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 400) -> dict:
         remove_dir(out)
         raise
     finally:
-        os.close(lock)
+        release_lock(lock)
     return metrics
 
 

@@ -38,7 +38,7 @@ from ..utils.atomic import (
 )
 from ..utils.distributed import DistInfo, init_distributed
 from ..utils.malloc import peak_memory_gb
-from ..utils.run_dir import check_output_folder, claim_staging, mark_folder
+from ..utils.run_dir import check_output_folder, claim_staging, mark_folder, release_lock
 from .config import PAIR_FILES, InferenceConfig, build_test_dataset, confidence_mode, model_keys
 from .layout import ScanOutputs, write_view
 
@@ -149,7 +149,7 @@ def check_output_dir(path: Path) -> tuple[Path, int]:
     try:
         ensure_writable_dir(staging)
     except OSError as exc:
-        os.close(lock)
+        release_lock(lock)
         raise ConfigError(f"output_dir={path}: cannot write into {staging} ({exc.strerror or exc})") from None
     return staging, lock
 
@@ -203,7 +203,7 @@ def run_inference(cfg: InferenceConfig, explicit_model_keys: set[str] | None = N
     finally:
         torch.set_num_threads(threads)
         if lock is not None:
-            os.close(lock)
+            release_lock(lock)
 
 
 def _run(

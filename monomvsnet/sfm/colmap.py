@@ -58,7 +58,7 @@ from ..utils.atomic import (
     replace_dir,
 )
 from ..utils.errors import run_cli
-from ..utils.run_dir import check_inputs_apart, check_output_folder, claim_staging, mark_folder
+from ..utils.run_dir import check_inputs_apart, check_output_folder, claim_staging, mark_folder, release_lock
 from .colmap_model import (
     ColmapError,
     SparseScene,
@@ -219,7 +219,7 @@ def convert_model(
         remove_dir(staging)
         raise
     finally:
-        os.close(lock)
+        release_lock(lock)
     return summary
 
 

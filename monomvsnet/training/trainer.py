@@ -47,7 +47,6 @@ from __future__ import annotations
 import bisect
 import logging
 import math
-import os
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -71,6 +70,7 @@ from ..utils.distributed import (
     mean_over_ranks,
     seed_process,
 )
+from ..utils.run_dir import release_lock
 from .checkpoints import CheckpointMixin
 from .config import RunConfig
 from .signals import StopSignalMixin
@@ -393,4 +393,4 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
             self.writer.close()
         lock, self._run_lock = getattr(self, "_run_lock", None), None
         if lock is not None:
-            os.close(lock)
+            release_lock(lock)

@@ -116,6 +116,9 @@ def _locked(folder: Path) -> Iterator[None]:
     except ImportError:  # not POSIX: no lock
         yield
         return
+    if _key(folder) in _HELD:  # this process holds the folder's run lock: no other can write it
+        yield
+        return
     fd = os.open(folder, os.O_RDONLY)  # the folder itself: no lock file left behind
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
@@ -302,6 +305,24 @@ def check_owned_file(
 # ------------------------------------------------------------------------------------ one run at a time
 
 
+# The folders whose run lock this process holds (device, inode) -> descriptor. flock locks of one process
+# through two descriptors exclude each other, so the record lock (_locked) is skipped inside them.
+_HELD: dict[tuple[int, int], int] = {}
+
+
+def _key(folder: Path) -> tuple[int, int]:
+    st = os.stat(folder)
+    return st.st_dev, st.st_ino
+
+
+def release_lock(fd: int) -> None:
+    """Release a lock of :func:`claim_staging` or :func:`lock_folder` (close its descriptor)."""
+    for key, held in list(_HELD.items()):
+        if held == fd:
+            del _HELD[key]
+    os.close(fd)
+
+
 def _try_lock(folder: Path) -> int | None:
     """An exclusive, non-blocking lock on ``folder`` (its descriptor), or None if another process holds
     one. Not POSIX: always granted (no lock)."""
@@ -327,7 +348,7 @@ def claim_staging(dest: PathLike, option: str, error: type[UserError] = UserErro
     work.
 
     Returns:
-        the staging folder and the lock's descriptor (``os.close`` it when the run has ended).
+        the staging folder and the lock's descriptor (:func:`release_lock` when the run has ended).
     """
     staging = staging_dir_for(dest)
     busy = error(
@@ -350,6 +371,7 @@ def claim_staging(dest: PathLike, option: str, error: type[UserError] = UserErro
     fd = _try_lock(staging)
     if fd is None:
         raise busy
+    _HELD[_key(staging)] = fd
     return staging, fd
 
 
@@ -366,4 +388,5 @@ def lock_folder(folder: PathLike, option: str, error: type[UserError] = UserErro
             f"{option}={folder}: another run is writing into it now; wait for that run to end or choose "
             "another folder"
         )
+    _HELD[_key(Path(folder))] = fd
     return fd
