@@ -241,11 +241,13 @@ class MonoMVSNet(nn.Module):
         )
 
     def _features_per_view(
-        self, images: torch.Tensor, tokens: torch.Tensor | None
+        self, images: torch.Tensor, tokens: torch.Tensor | None, chunk: int = 1
     ) -> list[list[torch.Tensor]]:
-        """The features of :meth:`_features`, one view at a time (eval, without autograd).
+        """The features of :meth:`_features`, one FPN call per view (reference first), each decoded in
+        chunks of ``chunk`` images.
 
-        Only one view's encoder maps exist at once. The FPN's convolutions give each image the same
+        Training uses it for the authors' per-view BatchNorm statistics; eval without autograd for its
+        memory: only one view's encoder maps exist at once. The FPN's convolutions give each image the same
         values in a batch of B as in a batch of B x V (oneDNN splits them per image), so the features
         equal the batched ones bit for bit; a test compares the two.
 
@@ -262,7 +264,7 @@ class MonoMVSNet(nn.Module):
                 enc[3] = enc[3] + mono_feat.view(B, V, *mono_feat.shape[1:])[:, v]
             elif mono_feat is not None and v == 0:
                 enc[3] = enc[3] + mono_feat
-            views.append(self.feature.decode(enc, 1))
+            views.append(self.feature.decode(enc, chunk))
             del enc
         return views
 
@@ -283,16 +285,7 @@ class MonoMVSNet(nn.Module):
             # The authors' loop: one FPN call per view (reference first, then the sources in order) on
             # a batch of B images, so that each BatchNorm normalises with one view's batch statistics
             # and updates its running statistics once per view.
-            mono_feat = self.vit_down(tokens) if self.vit_down is not None else None
-            views = []
-            for v in range(V):
-                enc = self.feature.encode(self._normalise(images[:, v]))
-                if mono_feat is not None and cfg.mono_feature_views == "all":
-                    enc[3] = enc[3] + mono_feat.view(B, V, *mono_feat.shape[1:])[:, v]
-                elif mono_feat is not None and v == 0:
-                    enc[3] = enc[3] + mono_feat
-                views.append(self.feature.decode(enc, chunk))
-                del enc
+            views = self._features_per_view(images, tokens, chunk)
             return [torch.stack(level, dim=1) for level in zip(*views)]
 
         enc = self.feature.encode(self._normalise(images.flatten(0, 1)))
