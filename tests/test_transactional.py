@@ -318,9 +318,7 @@ def test_a_second_train_py_into_a_running_run_is_refused(train_scene, tmp_path):
         first.send_signal(signal.SIGCONT)
     _, err = first.communicate(timeout=300)
     assert first.returncode == 0, err[-3000:]
-    line = [x for x in second.stderr.splitlines() if "error: " in x]
-    assert second.returncode == 2 and len(line) == 1, second.stderr[-3000:]
-    assert f"log.run_dir={run_dir}" in line[0] and "another run is writing" in line[0]
+    one_line_error(second, f"log.run_dir={run_dir}", "another run is writing")
 
 
 def test_overwrite_run_never_deletes_its_own_inputs(train_scene, reference_run, tmp_path):
@@ -488,9 +486,7 @@ def test_a_second_test_py_into_the_same_folder_is_refused_while_the_first_runs(
         first.send_signal(signal.SIGCONT)
     _, err = first.communicate(timeout=300)
     assert first.returncode == 0, err[-3000:]
-    line = [x for x in second.stderr.splitlines() if "error: " in x]
-    assert second.returncode == 2 and len(line) == 1, second.stderr[-3000:]
-    assert f"output_dir={out}" in line[0] and "another run is writing" in line[0]
+    one_line_error(second, f"output_dir={out}", "another run is writing")
     assert view_files(out) == view_files(infer_reference)
 
 

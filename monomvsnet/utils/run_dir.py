@@ -355,12 +355,12 @@ def claim_staging(dest: PathLike, option: str, error: type[UserError] = UserErro
         f"{option}={dest}: another run is writing into it now (its staging folder {staging} is in use); "
         "wait for that run to end or choose another folder"
     )
-    if staging.exists():
-        fd = _try_lock(staging) if staging.is_dir() else None
-        if fd is None and staging.is_dir():
+    if staging.is_dir():
+        fd = _try_lock(staging)
+        if fd is None:
             raise busy
-        if fd is not None:
-            os.close(fd)
+        os.close(fd)
+    if staging.exists() or staging.is_symlink():
         remove_dir(staging)
         logger.warning("removed %s, the unfinished output of an interrupted run", staging)
     staging.parent.mkdir(parents=True, exist_ok=True)
