@@ -27,7 +27,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-from .utils.tracing import is_exporting, running_sum
+from .utils.tracing import running_sum
 
 # Projected depths exactly equal to zero are replaced by this before the perspective division.
 _Z_EPS = 1e-9
@@ -114,12 +114,18 @@ def plane_sweep_grid(src_P_ref: torch.Tensor, depth: torch.Tensor) -> torch.Tens
     return uv.permute(0, 2, 3, 1).reshape(B, D, H, W, 2)
 
 
-def sample_at_pixels(src: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+def sample_at_pixels(
+    src: torch.Tensor, uv: torch.Tensor, export_gather_channels: int | None = None
+) -> torch.Tensor:
     """Bilinearly sample ``src`` at pixel coordinates, zeros outside.
 
     Args:
         src: ``[B, C, Hs, Ws]`` map.
         uv: ``[B, D, H, W, 2]`` pixel coordinates in ``src``.
+        export_gather_channels: None for the eager form (``grid_sample``, on the CPU over channel groups,
+            :func:`cpu_channel_groups`); a number for the exported form: one ``grid_sample``, or
+            :func:`gather_bilinear` for maps of at least that many channels (the execution policy's
+            ``gather_min_channels``).
 
     Returns:
         ``[B, C, D, H, W]``.
@@ -129,9 +135,10 @@ def sample_at_pixels(src: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     # align_corners=True puts pixel centres at the integer coordinates (module docstring).
     norm = uv.new_tensor([(Ws - 1) / 2, (Hs - 1) / 2])
     grid = (uv / norm - 1).reshape(B, D * H, W, 2)
-    if is_exporting() and C >= GATHER_MIN_CHANNELS:
+    exported = export_gather_channels is not None
+    if exported and C >= export_gather_channels:
         return gather_bilinear(src, grid).view(B, C, D, H, W)
-    groups = cpu_channel_groups(src, grid)
+    groups = 1 if exported else cpu_channel_groups(src, grid)  # exported: one GridSample node
     if groups > 1:  # channel groups as batch elements: the same numbers, one thread per group
         src, grid = _channel_groups_as_batch(src, groups), _repeat_per_group(grid, groups)
     out = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
@@ -163,22 +170,16 @@ def cpu_channel_groups(src: torch.Tensor, grid: torch.Tensor, threads: int | Non
     256x192 training step 1.8x faster (17.6 -> 9.8 ms), the 16- to 64-channel ones 1.5-1.7x.
 
     ``G`` is the largest divisor of ``C`` up to ``ceil(threads / B)`` (1 where the batch already fills the
-    threads). Always 1 while exporting (one GridSample node), off the CPU, where the grid needs a gradient
+    threads). Always 1 off the CPU, where the grid needs a gradient
     (its gradient would be summed over the groups in another order), and where the groups are not a view
     of ``src``: a layout other than the standard one or channels-last at batch 1.
     """
     B, C = src.shape[:2]
     viewable = src.is_contiguous() or (B == 1 and src.is_contiguous(memory_format=torch.channels_last))
-    if src.device.type != "cpu" or grid.requires_grad or not viewable or is_exporting():
+    if src.device.type != "cpu" or grid.requires_grad or not viewable:
         return 1
     want = -(-(torch.get_num_threads() if threads is None else threads) // B)
     return max(g for g in range(1, min(C, want) + 1) if C % g == 0)
-
-
-# While exporting, maps of at least this many channels are warped by gather_bilinear: in ONNX Runtime
-# (CPU, one thread) it took 0.5-0.6x the time of GridSample on the cost-volume and CVPE warps of 16, 32 and
-# 64 channels, but 1.1x on the 8-channel full-resolution ones (its per-point weight products dominate).
-GATHER_MIN_CHANNELS = 16
 
 
 def gather_bilinear(src: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
@@ -225,7 +226,12 @@ def gather_bilinear(src: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     return torch.stack(out).view(B, C, H, W)
 
 
-def plane_sweep_warp(src: torch.Tensor, src_P_ref: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+def plane_sweep_warp(
+    src: torch.Tensor,
+    src_P_ref: torch.Tensor,
+    depth: torch.Tensor,
+    export_gather_channels: int | None = None,
+) -> torch.Tensor:
     """Warp a source map onto the reference grid at each hypothesis depth.
 
     For reference pixel ``(u, v)`` and depth ``d``, the point ``P_ref^-1 (u d, v d, d, 1)`` is
@@ -236,13 +242,14 @@ def plane_sweep_warp(src: torch.Tensor, src_P_ref: torch.Tensor, depth: torch.Te
         src: ``[B, C, Hs, Ws]`` source feature or image.
         src_P_ref: ``[B, 4, 4]`` relative projection ``P_src @ P_ref^-1`` at this resolution.
         depth: ``[B, D, H, W]`` reference depth hypotheses.
+        export_gather_channels: the sampling form (:func:`sample_at_pixels`); None: eager.
 
     Returns:
         ``[B, C, D, H, W]`` warped source.
     """
     with torch.no_grad():
         uv = plane_sweep_grid(src_P_ref, depth)
-    return sample_at_pixels(src, uv)
+    return sample_at_pixels(src, uv, export_gather_channels)
 
 
 def backproject(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> torch.Tensor:

@@ -42,6 +42,7 @@ model, cores, threads) and the load average before and after the run are part of
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -59,10 +60,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
 from monomvsnet.config.sections import WeightsSection  # noqa: E402
-from monomvsnet.models import cvpe as cvpe_module  # noqa: E402
-from monomvsnet.models import fpn as fpn_module  # noqa: E402
-from monomvsnet.models import stage as stage_module  # noqa: E402
 from monomvsnet.models.checkpoint import build_model  # noqa: E402
+from monomvsnet.models.execution import RuntimeSettings  # noqa: E402
 from monomvsnet.utils.malloc import (  # noqa: E402
     fixed_mmap_threshold,
     huge_pages,
@@ -268,25 +267,19 @@ def train_step(model: MonoMVSNet, batch, autocast) -> None:
 
 # --ab: switches that can be flipped inside one process, so that both sides share the machine's drift.
 # "recompute" flips the training step's recomputation of its largest activations (the FPN's finest
-# levels, each source's cost volume, the CVPE attention layers: their modules' size thresholds).
+# levels, each source's cost volume, the CVPE attention layers: the size thresholds of RuntimeSettings).
 AB_TOGGLES = ("fast-kernels", "recompute")
-_RECOMPUTE_THRESHOLDS = (
-    (fpn_module, "RECOMPUTE_MIN_PIXELS"),
-    (stage_module, "RECOMPUTE_MIN_ELEMENTS"),
-    (cvpe_module, "RECOMPUTE_MIN_TOKEN_ELEMENTS"),
-)
-_RECOMPUTE_DEFAULTS = {name: getattr(module, name) for module, name in _RECOMPUTE_THRESHOLDS}
+_RECOMPUTE_THRESHOLDS = ("recompute_min_pixels", "recompute_min_elements", "recompute_min_token_elements")
 
 
 def set_toggle(model: MonoMVSNet, toggle: str, on: bool) -> None:
-    """Turn an ``--ab`` switch on (the default setting) or off."""
+    """Turn an ``--ab`` switch of ``model.runtime`` on (the default setting) or off."""
     if toggle == "fast-kernels":
-        for module in model.modules():
-            if hasattr(module, "fast"):
-                module.fast = on
+        model.runtime = dataclasses.replace(model.runtime, fast_kernels=on)
     elif toggle == "recompute":
-        for module, name in _RECOMPUTE_THRESHOLDS:
-            setattr(module, name, _RECOMPUTE_DEFAULTS[name] if on else 1 << 62)
+        defaults = RuntimeSettings()
+        values = {name: getattr(defaults, name) if on else 1 << 62 for name in _RECOMPUTE_THRESHOLDS}
+        model.runtime = dataclasses.replace(model.runtime, **values)
     else:
         raise ValueError(f"--ab: unknown switch {toggle!r} (one of {', '.join(AB_TOGGLES)})")
 
@@ -347,9 +340,9 @@ def main(argv=None) -> dict:
     p.add_argument("--breakdown", action="store_true", help="per-module time split")
     p.add_argument("--train-step", action="store_true", help="also time forward+backward at batch 2")
     p.add_argument("--ndepths", default="8,8,4,4")
-    p.add_argument("--fpn-decode-chunk", type=int, default=0, help="ModelConfig.fpn_decode_chunk")
+    p.add_argument("--fpn-decode-chunk", type=int, default=0, help="compute.fpn_decode_chunk")
     p.add_argument(
-        "--plain-kernels", action="store_true", help="ModelConfig.fast_kernels=false (PyTorch's own dispatch)"
+        "--plain-kernels", action="store_true", help="compute.fast_kernels=false (PyTorch's own dispatch)"
     )
     p.add_argument(
         "--no-huge-pages",
@@ -379,18 +372,14 @@ def main(argv=None) -> dict:
     fixed_mmap_threshold()  # as test.py does
     on_huge_pages = not args.no_huge_pages and huge_pages()  # as test.py does, before the model is built
     device = torch.device(args.device)
-    cfg = ModelConfig(
-        ndepths=tuple(int(d) for d in args.ndepths.split(",")),
-        fpn_decode_chunk=args.fpn_decode_chunk,
-        fast_kernels=not args.plain_kernels,
-    )
+    cfg = ModelConfig(ndepths=tuple(int(d) for d in args.ndepths.split(",")))
     # A checkpoint builds the model config it stores (ours) or the released one (the authors').
     weights = WeightsSection(checkpoint=args.checkpoint) if args.checkpoint else None
     model = build_model(None if args.checkpoint else cfg, weights, seed=0)
     model = model.to(device).eval()
-    for module in model.modules():  # the kernel choice is not a weight: the flag wins over a stored one
-        if hasattr(module, "fast"):
-            module.fast = not args.plain_kernels
+    model.runtime = RuntimeSettings(
+        fast_kernels=not args.plain_kernels, fpn_decode_chunk=args.fpn_decode_chunk
+    )
     timer = ModuleTimer(model, device) if args.breakdown else None
     # The yardstick: Depth Anything V2's forward alone, timed in every run (hooks cost microseconds).
     yardstick = timer or ModuleTimer.only(model, device, "depth_anything")
@@ -443,7 +432,7 @@ def main(argv=None) -> dict:
         "scene": args.scene,
         "dtype": args.dtype,
         "ndepths": ",".join(map(str, model.config.ndepths)),  # a checkpoint's own config wins
-        "fpn_decode_chunk": model.config.fpn_decode_chunk,
+        "fpn_decode_chunk": model.runtime.fpn_decode_chunk,
         "seconds_per_view_median": statistics.median(times),
         "seconds_per_view_min": min(times),
         "seconds_per_view_max": max(times),

@@ -244,7 +244,7 @@ def check_training(device: torch.device, sizes: dict, out_dir: Path) -> dict:
         cfg = load_run_config(None, train_overrides(scene, out_dir / f"train_{amp}", device, V, B, amp))
         train_set, _ = build_datasets(cfg)
         batch = default_collate([train_set[i] for i in range(B)])
-        model = build_model(cfg.model, cfg.weights, seed=cfg.train.seed)
+        model = build_model(cfg.model, cfg.weights, seed=cfg.train.seed).set_runtime(cfg.compute)
         trainer = Trainer(
             cfg,
             model,

@@ -61,12 +61,14 @@ def test_benchmark_reports_time_memory_breakdown_and_fusion(bench_script, tmp_pa
 def test_ab_alternates_a_switch_in_one_process_and_restores_it(bench_script):
     """--ab recompute --train-step: forwards and training steps timed with the switch on and off, the
     given number of pairs a side after a warm-up pair, the ratio of the medians; afterwards the switch is
-    back at its default. Off means the recomputation thresholds are out of reach; on, the modules' own."""
+    back at its default. Off means the recomputation thresholds are out of reach; on, the defaults of
+    RuntimeSettings."""
     import statistics
 
-    from monomvsnet.models import stage
+    from monomvsnet import MonoMVSNet
 
-    default = stage.RECOMPUTE_MIN_ELEMENTS
+    model = MonoMVSNet()
+    default = model.runtime.recompute_min_elements
     argv = "--height 64 --width 64 --views 3 --runs 1 --warmup 0 --scene random --train-step".split()
     result = bench_script.main([*argv, "--ab", "recompute", "--ab-pairs", "2"])
     ab = result["ab"]
@@ -75,23 +77,24 @@ def test_ab_alternates_a_switch_in_one_process_and_restores_it(bench_script):
         on, off = ab[f"{name}_on_seconds"], ab[f"{name}_off_seconds"]
         assert len(on) == len(off) == 2 and min(on + off) > 0
         assert ab[f"{name}_ratio_on_to_off"] == pytest.approx(statistics.median(on) / statistics.median(off))
-    assert stage.RECOMPUTE_MIN_ELEMENTS == default
-    bench_script.set_toggle(None, "recompute", False)
-    assert stage.RECOMPUTE_MIN_ELEMENTS > 1 << 60
-    bench_script.set_toggle(None, "recompute", True)
-    assert stage.RECOMPUTE_MIN_ELEMENTS == default
+    bench_script.set_toggle(model, "recompute", False)
+    assert model.runtime.recompute_min_elements > 1 << 60
+    bench_script.set_toggle(model, "recompute", True)
+    assert model.runtime.recompute_min_elements == default
 
 
 def test_ab_fast_kernels_flips_every_module_and_restores_them(bench_script):
-    """The fast-kernels switch turns the ``fast`` flag of every module that has one off and on again."""
+    """The fast-kernels switch turns the model's ``runtime.fast_kernels`` (which every block reads through the
+    execution policy) off and on again."""
     from monomvsnet import MonoMVSNet
 
     model = MonoMVSNet()
-    flagged = [m for m in model.modules() if hasattr(m, "fast")]
-    assert len(flagged) > 3 and all(m.fast for m in flagged)
+    assert model.runtime.fast_kernels
     bench_script.set_toggle(model, "fast-kernels", False)
-    assert not any(m.fast for m in flagged)
+    assert not model.runtime.fast_kernels
+    images = torch.rand(1, 2, 3, 64, 64)
+    assert not model.execution_policy(images).fast_kernels
     bench_script.set_toggle(model, "fast-kernels", True)
-    assert all(m.fast for m in flagged)
+    assert model.runtime.fast_kernels and model.execution_policy(images).fast_kernels
     with pytest.raises(ValueError, match="unknown switch 'warp'"):
         bench_script.set_toggle(model, "warp", True)

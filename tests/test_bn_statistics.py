@@ -17,6 +17,7 @@ from test_model import make_inputs
 
 from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.config.model import LossConfig
+from monomvsnet.models.execution import PLAIN, ExecutionPolicy
 from monomvsnet.models.fpn import FPN4
 from monomvsnet.models.mono import mono_prior
 from monomvsnet.training.losses import MonoMVSLoss
@@ -32,13 +33,13 @@ class PerViewFPN(nn.Module):
         super().__init__()
         self.fpn, self.views = fpn, views
 
-    def encode(self, images: torch.Tensor) -> list[torch.Tensor]:
+    def encode(self, images: torch.Tensor, policy: ExecutionPolicy = PLAIN) -> list[torch.Tensor]:
         x = images.view(-1, self.views, *images.shape[1:])
-        per_view = [self.fpn.encode(x[:, v]) for v in range(self.views)]  # reference first
+        per_view = [self.fpn.encode(x[:, v], policy) for v in range(self.views)]  # reference first
         return [torch.stack(level, dim=1).flatten(0, 1) for level in zip(*per_view)]
 
-    def decode(self, enc, chunk=0):
-        return self.fpn.decode(enc, chunk)
+    def decode(self, enc, policy: ExecutionPolicy = PLAIN):
+        return self.fpn.decode(enc, policy)
 
 
 class PerCallCameraEncoder(nn.Module):

@@ -44,7 +44,13 @@ def test_training_and_inference_share_the_sections_under_the_same_names():
     data = typing.get_type_hints(type(RunConfig().data))
     assert data["train"] is test["dataset"] is DatasetSection
     assert [f.name for f in dataclasses.fields(WeightsSection)] == ["checkpoint", "mono", "edge", "random"]
-    assert [f.name for f in dataclasses.fields(ComputeSection)] == ["device", "autocast", "threads"]
+    assert [f.name for f in dataclasses.fields(ComputeSection)] == [
+        "device",
+        "autocast",
+        "threads",
+        "fast_kernels",
+        "fpn_decode_chunk",
+    ]
     old_train = {"amp", "init_from", "mono_weights", "edge_weights", "random_backbones", "device"}
     assert not old_train & {f.name for f in dataclasses.fields(type(RunConfig().train))}
     old_test = {
@@ -89,6 +95,8 @@ TRAIN_OLD = {
     "train.random_backbones=true": ("weights.random", lambda c: c.weights.random is True),
     "data.train.fields.root=/r": ("data.train.root", lambda c: c.data.train.fields["root"] == "/r"),
     "data.val.fields.mode=val": ("data.val.mode", lambda c: c.data.val.fields["mode"] == "val"),
+    "model.fast_kernels=false": ("compute.fast_kernels", lambda c: c.compute.fast_kernels is False),
+    "model.fpn_decode_chunk=2": ("compute.fpn_decode_chunk", lambda c: c.compute.fpn_decode_chunk == 2),
 }
 TEST_OLD = {
     "checkpoint=/a.ckpt": ("weights.checkpoint", lambda c: c.weights.checkpoint == "/a.ckpt"),
@@ -102,6 +110,8 @@ TEST_OLD = {
         "dataset.pad_sources",
         lambda c: c.dataset.fields["pad_sources"] is False,
     ),
+    "model.fast_kernels=false": ("compute.fast_kernels", lambda c: c.compute.fast_kernels is False),
+    "model.fpn_decode_chunk=2": ("compute.fpn_decode_chunk", lambda c: c.compute.fpn_decode_chunk == 2),
 }
 
 
@@ -314,3 +324,56 @@ def test_training_check_names_the_new_weight_keys(tmp_path):
     with pytest.raises(ConfigError, match=r"weights\.mono: required") as err:
         check_run_config(cfg)
     assert err.value.key == "weights.mono"
+
+
+# ------------------------------------------------------------------------------ speed switches
+
+
+def test_speed_switches_are_runtime_settings_not_model_fields(tmp_path):
+    """fast_kernels and fpn_decode_chunk are compute fields, not ModelConfig fields, so a saved checkpoint
+    stores neither; a checkpoint written before the move (its stored model config holds both) still loads,
+    with the rest of its config, and ModelConfig.from_dict drops exactly these two legacy keys."""
+    fields = {f.name for f in dataclasses.fields(ModelConfig)}
+    assert not {"fast_kernels", "fpn_decode_chunk"} & fields
+    assert ComputeSection().fast_kernels is True and ComputeSection().fpn_decode_chunk == 0
+    torch.manual_seed(0)
+    cfg = ModelConfig(
+        use_mono_feature=False, mono_sampling=False, return_mono_depth=False, ndepths=(8, 4, 4, 4)
+    )
+    model = MonoMVSNet(cfg)
+    checkpoint.save_model_checkpoint(model, tmp_path / "new.ckpt")
+    stored = torch.load(tmp_path / "new.ckpt", weights_only=True)["config"]["model"]
+    assert not {"fast_kernels", "fpn_decode_chunk"} & set(stored)
+    old = {
+        "model": model.state_dict(),
+        "config": {"model": {**stored, "fast_kernels": False, "fpn_decode_chunk": 2}},
+    }
+    torch.save(old, tmp_path / "old.ckpt")
+    loaded = checkpoint.build_model(weights=WeightsSection(checkpoint=str(tmp_path / "old.ckpt")))
+    assert loaded.config == cfg
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), model.state_dict().values()))
+    with pytest.raises(ValueError, match="unknown model config key"):
+        ModelConfig.from_dict({**stored, "fast_kernel": True})  # only the two known keys are dropped
+
+
+def test_old_speed_switch_on_an_inference_command_line_is_not_a_model_field():
+    """model.fast_kernels on the test command line sets compute.fast_kernels and is not taken for a model
+    field over the checkpoint's stored config."""
+    cfg, explicit = load_inference_config(
+        None,
+        [
+            *INFER,
+            "dataset.name=generic",
+            "weights.random=true",
+            "model.fast_kernels=false",
+            "model.ndepths=[8,4,4,4]",
+        ],
+    )
+    assert cfg.compute.fast_kernels is False and explicit == {"ndepths"}
+
+
+def test_compute_fpn_decode_chunk_must_not_be_negative():
+    """compute.fpn_decode_chunk=-1 is an error naming the key."""
+    with pytest.raises(ConfigError, match="compute.fpn_decode_chunk=-1") as info:
+        ComputeSection(fpn_decode_chunk=-1).validate()
+    assert info.value.key == "compute.fpn_decode_chunk"

@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from monomvsnet.models.cvpe import SourceEnhancer, image_to_world, sinusoidal_position_encoding
+from monomvsnet.models.execution import ExecutionPolicy
 
 K = torch.tensor([[2.0, 0.0, 4.0], [0.0, 2.0, 3.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
 E = torch.tensor(
@@ -111,12 +112,10 @@ def test_position_encoding_hand_values():
     torch.testing.assert_close(pe[:, 1, 2], torch.tensor(expected, dtype=torch.float32))
 
 
-def test_exported_form_one_encoder_call_per_volume_is_the_same_maths(monkeypatch):
+def test_exported_form_one_encoder_call_per_volume_is_the_same_maths():
     """While exported, the eval-mode CVPE calls the camera encoder once per warped volume (one volume
     alive at a time in ONNX Runtime) instead of once over all of them: the same enhanced source
     features to float rounding, pairs in the same order (batch 2, 3 sources, BatchNorm statistics set)."""
-    from monomvsnet.models import cvpe
-
     torch.manual_seed(0)
     B, V, C, h, w = 2, 4, 16, 4, 6
     enhancer = SourceEnhancer(d_model=C, heads=2, pairs=1, planes=2).eval()
@@ -136,7 +135,6 @@ def test_exported_form_one_encoder_call_per_volume_is_the_same_maths(monkeypatch
         torch.tensor([[1.0, 10.0]] * B),
     )
     with torch.no_grad():
-        (want,) = enhancer(*inputs)
-        monkeypatch.setattr(cvpe, "is_exporting", lambda: True)
-        (got,) = enhancer(*inputs)
+        (want,) = enhancer(*inputs, ExecutionPolicy(lean=True))
+        (got,) = enhancer(*inputs, ExecutionPolicy(lean=True, export=True))
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)

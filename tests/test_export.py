@@ -236,7 +236,7 @@ def test_running_sum_makes_onnx_runtime_add_term_by_term(running, most_alive, tm
     assert torch.equal(torch.from_numpy(got), want)
 
 
-def test_linear_attention_export_form_is_the_same_maths(monkeypatch):
+def test_linear_attention_export_form_is_the_same_maths():
     """The CVPE linear attention's exported form (batched matrix products instead of ONNX Runtime's slow
     Einsum) gives the einsum form's output to float rounding."""
     from monomvsnet.models import cvpe
@@ -245,8 +245,7 @@ def test_linear_attention_export_form_is_the_same_maths(monkeypatch):
     x, source = torch.randn(2, 300, 64), torch.randn(2, 200, 64)
     with torch.no_grad():
         want = attention(x, source)
-        monkeypatch.setattr(cvpe, "is_exporting", lambda: True)
-        got = attention(x, source)
+        got = attention(x, source, exported=True)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
 
 

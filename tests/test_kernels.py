@@ -1,4 +1,5 @@
-"""The fast CPU kernels (``ModelConfig.fast_kernels``) compute what PyTorch's plain calls compute.
+"""The fast CPU kernels (``compute.fast_kernels``, the execution policy's ``fast_kernels``) compute what
+PyTorch's plain calls compute.
 
 oneDNN 3-D convolutions, (1, 3, 3) convolutions folded into 2-D ones over the depth slices, and the
 channels-last FPN: forward, backward and BatchNorm statistics agree with the plain path to float
@@ -14,6 +15,7 @@ from conftest import cpu_run_overrides
 from torch.profiler import ProfilerActivity, profile
 
 from monomvsnet import ModelConfig, MonoMVSNet
+from monomvsnet.models.execution import ExecutionPolicy, RuntimeSettings, decide
 from monomvsnet.models.fpn import FPN4
 from monomvsnet.models.kernels import batch_norm, conv3d
 from monomvsnet.models.regularizer import CostRegularizer
@@ -29,6 +31,11 @@ LAYERS = {
         8, 4, (1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1), output_padding=(0, 1, 1), bias=False
     ),
 }
+
+
+FAST = ExecutionPolicy(fast_kernels=True)  # with autograd
+FAST_LEAN = ExecutionPolicy(lean=True, fast_kernels=True)
+PLAIN_LEAN = ExecutionPolicy(lean=True)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -77,15 +84,13 @@ def test_fast_regulariser_avoids_the_slow_batch1_conv3d_kernel():
     """Batch 1: PyTorch's own dispatch runs the slow reference conv3d kernel (what the fast path exists
     to avoid); the fast path runs none, and its output equals the plain one to rounding."""
     torch.manual_seed(0)
-    fast = CostRegularizer(4, fast_kernels=True).eval()
-    plain = CostRegularizer(4, fast_kernels=False).eval()
-    plain.load_state_dict(fast.state_dict())
+    net = CostRegularizer(4).eval()
     x = torch.randn(1, 4, 4, 32, 40)
     with torch.inference_mode():
-        assert "aten::slow_conv3d_forward" in _kernel_names(lambda: plain(x))
-        names = _kernel_names(lambda: fast(x))
+        assert "aten::slow_conv3d_forward" in _kernel_names(lambda: net(x, PLAIN_LEAN))
+        names = _kernel_names(lambda: net(x, FAST_LEAN))
         assert not {"aten::slow_conv3d_forward", "aten::slow_conv_transpose3d"} & names
-        assert _close(fast(x), plain(x))
+        assert _close(net(x, FAST_LEAN), net(x, PLAIN_LEAN))
 
 
 def test_training_backward_of_batch1_conv3d_runs_on_onednn(monkeypatch):
@@ -112,8 +117,8 @@ def test_training_backward_of_batch1_conv3d_runs_on_onednn(monkeypatch):
 
     monkeypatch.setattr(kernels, "_convolution_backward", watched)
     torch.manual_seed(0)
-    net = CostRegularizer(4, fast_kernels=True).train()
-    net(torch.randn(1, 4, 4, 192, 256)).square().mean().backward()
+    net = CostRegularizer(4).train()
+    net(torch.randn(1, 4, 4, 192, 256), FAST).square().mean().backward()
     assert len(backends) == 3  # conv2, conv4, conv6
     assert all(b == (torch._C._ConvBackend.Mkldnn, torch._C._ConvBackend.Slow3d) for b in backends), backends
 
@@ -161,12 +166,12 @@ def test_fast_fpn_matches_plain_in_train_and_eval():
     """Channels-last FPN: standard-layout features equal to rounding, and the same BatchNorm running
     statistics after a train-mode call."""
     torch.manual_seed(0)
-    fast, plain = FPN4(fast=True), FPN4(fast=False)
+    fast, plain = FPN4(), FPN4()
     plain.load_state_dict(fast.state_dict())
     x = torch.rand(2, 3, 64, 96)
     for train in (True, False):
         fast.train(train), plain.train(train)
-        a, b = fast.decode(fast.encode(x)), plain.decode(plain.encode(x))
+        a, b = fast.decode(fast.encode(x, FAST), FAST), plain.decode(plain.encode(x))
         assert all(f.is_contiguous() for f in a)
         assert all(_close(f, g, 1e-4) for f, g in zip(a, b))
     for name, buf in fast.state_dict().items():
@@ -178,8 +183,9 @@ def test_fast_network_inference_matches_plain():
     """Whole network, eval: probability volumes equal to 1e-4; the WTA depth is the same hypothesis for
     all but a few near-tie pixels (random weights give near-uniform probabilities)."""
     torch.manual_seed(0)
-    fast = MonoMVSNet(ModelConfig(fast_kernels=True)).eval()
-    plain = MonoMVSNet(ModelConfig(fast_kernels=False)).eval()
+    fast = MonoMVSNet(ModelConfig()).eval()
+    plain = MonoMVSNet(ModelConfig()).eval()
+    plain.runtime = RuntimeSettings(fast_kernels=False)
     plain.load_state_dict(fast.state_dict())
     from test_model import make_inputs
 
@@ -210,9 +216,9 @@ def test_twenty_training_steps_follow_the_plain_loss_curve(tmp_path):
     render_scene(tmp_path / "scene", seed=0, num_views=4, width=64, height=64, layouts=("dtu_training",))
     scene = tmp_path / "scene" / "dtu_training"
     runs = {
-        "fast": ["model.fast_kernels=true"],
-        "plain": ["model.fast_kernels=false"],
-        "plain, lr x (1 + 1e-7)": ["model.fast_kernels=false", "train.lr=1.0000001e-3"],
+        "fast": ["compute.fast_kernels=true"],
+        "plain": ["compute.fast_kernels=false"],
+        "plain, lr x (1 + 1e-7)": ["compute.fast_kernels=false", "train.lr=1.0000001e-3"],
     }
     curves = {}
     for name, extra in runs.items():
@@ -230,31 +236,42 @@ def test_twenty_training_steps_follow_the_plain_loss_curve(tmp_path):
 
 def test_tracing_takes_the_plain_ops(monkeypatch):
     """Under torch.onnx / torch.export / torch.compile the layers trace the portable ops (the oneDNN call
-    and the channels-last layout are eager-CPU choices): the module's own result, bit for bit."""
+    and the channels-last layout are eager-CPU choices, off in the policy decide() gives): the module's own
+    result, bit for bit."""
     torch.manual_seed(0)
     layer = LAYERS["3x3x3 conv"]
     x = torch.randn(1, 8, 4, 16, 20)
+    images = torch.rand(1, 2, 3, 64, 64)
+
+    def conv(policy):
+        return conv3d(layer, x, policy.fast_kernels, policy.lean)
+
     with torch.inference_mode():
-        assert not torch.equal(conv3d(layer, x), layer(x))  # eager: oneDNN, another summation order
+        eager = decide(RuntimeSettings(), images, training=False)
+        assert not torch.equal(conv(eager), layer(x))  # eager: oneDNN, another summation order
         monkeypatch.setattr(torch.onnx, "is_in_onnx_export", lambda: True)
-        assert torch.equal(conv3d(layer, x), layer(x))
+        assert torch.equal(conv(decide(RuntimeSettings(), images, training=False)), layer(x))
 
 
 def test_export_flag_is_false_on_a_torch_without_it(monkeypatch):
     """torch.compiler.is_exporting came with torch 2.7, above the package's torch floor: without it the
     model's export branches report False (eager paths) instead of failing with AttributeError; with it,
     the flag is torch's own."""
-    from monomvsnet.models import kernels
+    from monomvsnet.models import execution
     from monomvsnet.utils import tracing
 
     assert tracing.is_exporting() is False
     monkeypatch.setattr(torch.compiler, "is_exporting", lambda: True)
-    assert tracing.is_exporting() is True and kernels._tracing() is True
+    assert tracing.is_exporting() is True and execution.tracing() is True
     monkeypatch.delattr(torch.compiler, "is_exporting")
     assert tracing.is_exporting() is False
-    fpn = FPN4().eval()
-    with torch.no_grad():  # the FPN's export checks (row bands, in-place sums) run on such a torch
-        fpn.decode(fpn.encode(torch.rand(1, 3, 64, 64)), chunk=1)
+    net = MonoMVSNet(ModelConfig(use_mono_feature=False, mono_sampling=False, return_mono_depth=False)).eval()
+    with torch.no_grad():  # the policy's export check (row bands, in-place sums) runs on such a torch
+        images = torch.rand(1, 2, 3, 64, 64)
+        assert not net.execution_policy(images).export
+        fpn = net.feature
+        policy = net.execution_policy(images)
+        fpn.decode(fpn.encode(images[:, 0], policy), policy)
 
 
 @pytest.mark.parametrize("keepdim", [False, True])

@@ -1,8 +1,8 @@
 """Memory per source view at inference: the per-source path's outputs and its live tensor bytes.
 
-Without autograd, at the sizes where the FPN decodes one image at a time (``fpn_decode_chunk`` 1, the
-automatic choice from 256x256 pixels), the forward keeps each view's features apart and releases each
-source's FPN maps once its enhanced maps exist (``MonoMVSNet._per_source``,
+Without autograd, at the sizes where the FPN decodes one image at a time (``compute.fpn_decode_chunk`` 1,
+the automatic choice from 256x256 pixels), the forward keeps each view's features apart and releases each
+source's FPN maps once its enhanced maps exist (the execution policy's ``per_source``,
 :mod:`monomvsnet.models.per_source`). The memory claims are checked
 by counting live tensor bytes (:class:`monomvsnet.utils.live_memory.LiveTensorBytes`), not by timing or RSS.
 """
@@ -16,6 +16,7 @@ from test_model import make_inputs
 from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.models import monomvsnet as network_module
 from monomvsnet.models import per_source
+from monomvsnet.models.execution import RuntimeSettings
 from monomvsnet.utils.live_memory import LiveTensorBytes
 
 H, W = 128, 192
@@ -48,12 +49,14 @@ def models(one_torch_thread):
     """The per-source path (chunk 1) and the batched path (all images at once) with the same weights and
     non-trivial BatchNorm statistics."""
     torch.manual_seed(0)
-    per_source = MonoMVSNet(ModelConfig(fpn_decode_chunk=1)).eval()
+    per_source = MonoMVSNet(ModelConfig()).eval()
+    per_source.runtime = RuntimeSettings(fpn_decode_chunk=1)
     for m in per_source.modules():
         if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)):
             m.running_mean.uniform_(-0.1, 0.1)
             m.running_var.uniform_(0.5, 1.5)
-    batched = MonoMVSNet(ModelConfig(fpn_decode_chunk=1000)).eval()
+    batched = MonoMVSNet(ModelConfig()).eval()
+    batched.runtime = RuntimeSettings(fpn_decode_chunk=1000)
     batched.load_state_dict(per_source.state_dict())
     return per_source, batched
 
@@ -65,7 +68,8 @@ def test_per_source_path_equals_the_batched_path_bit_for_bit(models, B):
     per_source, batched = models
     inputs = make_inputs(B, 4, H, W, seed=4)
     with torch.no_grad():
-        assert per_source._per_source(inputs[0]) and not batched._per_source(inputs[0])
+        assert per_source.execution_policy(inputs[0]).per_source
+        assert not batched.execution_policy(inputs[0]).per_source
         a, b = per_source(*inputs), batched(*inputs)
     for key in ("depth", "confidence", "depth_expectation", "mono_depth", "edge"):
         assert torch.equal(a[key], b[key]), key

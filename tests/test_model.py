@@ -291,18 +291,18 @@ def test_training_recomputation_changes_no_number(monkeypatch):
     cost, the CVPE attention layers) and with all of them off: the same loss, the same gradient of every
     parameter and the same BatchNorm running statistics, bit for bit (no BatchNorm is inside a
     recomputed region, so none is updated twice)."""
-    import monomvsnet.models.cvpe as cvpe_module
-    import monomvsnet.models.fpn as fpn_module
-    import monomvsnet.models.stage as stage_module
+    from monomvsnet.models.execution import RuntimeSettings
 
     inputs = make_inputs(B=2, V=3, H=64, W=128)
 
     def step(threshold):
-        monkeypatch.setattr(fpn_module, "RECOMPUTE_MIN_PIXELS", threshold)
-        monkeypatch.setattr(stage_module, "RECOMPUTE_MIN_ELEMENTS", threshold)
-        monkeypatch.setattr(cvpe_module, "RECOMPUTE_MIN_TOKEN_ELEMENTS", threshold)
         torch.manual_seed(0)
         net = MonoMVSNet().train()
+        net.runtime = RuntimeSettings(
+            recompute_min_pixels=threshold,
+            recompute_min_elements=threshold,
+            recompute_min_token_elements=threshold,
+        )
         loss = _stage_loss(net(*inputs))
         loss.backward()
         grads = [p.grad for p in net.parameters() if p.requires_grad]

@@ -69,19 +69,6 @@ class ModelConfig:
     cvpe_layers: int = 4  # number of (self, cross) attention pairs
     cvpe_heads: int = 8
 
-    # --- Efficiency (results are identical) ------------------------------------------------
-    # Run the FPN decoder's two finest levels on this many images at a time. 0 = automatic: one image at
-    # a time without autograd for images of 256x256 pixels and more (inference: the full-resolution
-    # 64-channel maps of all views would otherwise dominate peak memory, more than twice as high), all
-    # images at once with autograd (training keeps every image's maps for backward anyway). N >= 1
-    # forces N images at a time (N >= B*V: all at once). Checkpoints that stored 0 (the former "all at
-    # once") get the automatic choice; the features are the same.
-    fpn_decode_chunk: int = 0
-    # CPU, float32: the cost regularisers' 3-D convolutions through oneDNN, the (1, 3, 3) ones as 2-D
-    # convolutions over the depth slices (same maths, summation order differs by about 1e-6
-    # relative; 6-9x faster than PyTorch's batch-1 conv3d kernel). False: PyTorch's own dispatch.
-    fast_kernels: bool = True
-
     # --- Training statistics ---------------------------------------------------------------
     # True: in train mode (BatchNorm in training) run the FPN once per view (reference first, then
     # the sources in order, batch B each) and the CVPE camera encoder once per source view and
@@ -163,8 +150,6 @@ class ModelConfig:
             raise ValueError(f"model.mono_align_top_p={self.mono_align_top_p} must be in (0, 1]")
         if self.use_cvpe and not self.use_attention:
             raise ValueError("model.use_cvpe=true needs model.use_attention=true (CVPE feeds the attention)")
-        if self.fpn_decode_chunk < 0:
-            raise ValueError(f"model.fpn_decode_chunk={self.fpn_decode_chunk} must be >= 0 (0 = automatic)")
         if self.cvpe_planes < 2:
             raise ValueError(f"model.cvpe_planes={self.cvpe_planes} must be >= 2")
 
@@ -176,13 +161,21 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ModelConfig:
-        """Build from a plain dict; unknown keys are an error naming them."""
+        """Build from a plain dict; unknown keys are an error naming them.
+
+        The keys of :data:`RUNTIME_KEYS`, which earlier versions stored here (and so in checkpoints), are
+        dropped: they say how the network runs, not what it computes, and live in ``compute`` now.
+        """
+        values = {k: v for k, v in values.items() if k not in RUNTIME_KEYS}
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"unknown model config key(s) {unknown}; known keys: {sorted(known)}")
         return cls(**values)
 
+
+# Former ModelConfig fields, now ComputeSection's (how the network runs): dropped from stored configs.
+RUNTIME_KEYS = ("fast_kernels", "fpn_decode_chunk")
 
 CE_TARGETS = ("depth", "inverse")
 

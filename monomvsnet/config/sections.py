@@ -2,7 +2,8 @@
 
     data.train / data.val (training), dataset (inference)   DatasetSection: a loader and its fields
     weights                                                 WeightsSection: checkpoint, mono, edge, random
-    compute                                                 ComputeSection: device, autocast, threads
+    compute                                                 ComputeSection: device, autocast, threads,
+                                                            and how the network runs
 
 A :class:`DatasetSection` is ``name`` plus the fields of that loader's config dataclass written flat
 beside it (``data.train.root=...``, ``dataset.num_views=5``). Which fields exist depends on the
@@ -74,13 +75,28 @@ class WeightsSection:
 
 @dataclass
 class ComputeSection:
-    """Where and how the network runs (``compute.*`` in training and inference)."""
+    """Where and how the network runs (``compute.*`` in training and inference).
+
+    ``fast_kernels`` and ``fpn_decode_chunk`` choose how the network is computed, not what: they reach the
+    model's execution policy (:mod:`monomvsnet.models.execution`) and are not stored in checkpoints.
+    """
 
     device: str = "auto"  # "auto" (CUDA when available, else CPU), "cpu" or "cuda"
     # Mixed precision on CUDA: "bf16" or "fp16" (training adds a GradScaler to fp16; inference writes
     # float32 outputs either way). On the CPU a request is logged as a warning and float32 is used.
     autocast: str = "none"
     threads: int = 0  # torch CPU threads (0 = torch's default)
+    # CPU, float32: the cost regularisers' 3-D convolutions through oneDNN, the (1, 3, 3) ones as 2-D
+    # convolutions over the depth slices, and the FPN in channels-last memory (same maths, summation order
+    # differs by about 1e-6 relative; 6-9x faster than PyTorch's batch-1 conv3d kernel). False: PyTorch's
+    # own dispatch.
+    fast_kernels: bool = True
+    # Run the FPN decoder's two finest levels on this many images at a time. 0 = automatic: one image at
+    # a time without autograd for images of 256x256 pixels and more (inference: the full-resolution
+    # 64-channel maps of all views would otherwise dominate peak memory, more than twice as high), all
+    # images at once with autograd (training keeps every image's maps for backward anyway). N >= 1
+    # forces N images at a time (N >= B*V: all at once). The features are the same either way.
+    fpn_decode_chunk: int = 0
 
     def validate(self, prefix: str = "compute") -> None:
         """Raise ConfigError naming the key of an impossible value."""
@@ -94,6 +110,11 @@ class ComputeSection:
             )
         if self.threads < 0:
             raise ConfigError(f"{prefix}.threads={self.threads} must be >= 0", f"{prefix}.threads")
+        if self.fpn_decode_chunk < 0:
+            raise ConfigError(
+                f"{prefix}.fpn_decode_chunk={self.fpn_decode_chunk} must be >= 0 (0 = automatic)",
+                f"{prefix}.fpn_decode_chunk",
+            )
         if self.device == "cuda":
             import torch
 

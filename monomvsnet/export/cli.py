@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from ..config.model import ModelConfig
+from ..config.model import RUNTIME_KEYS, ModelConfig
 from ..models.monomvsnet import MonoMVSNet
 from ..utils.atomic import ensure_writable_dir
 from ..utils.errors import UserError, run_cli
@@ -35,7 +35,7 @@ def _build_model(args: argparse.Namespace, overrides: list[str]) -> MonoMVSNet:
     unknown = sorted(set(model_fields) - {"model"})
     if unknown:
         raise ConfigError(f"unknown override(s) {unknown}: only model.KEY=VALUE is accepted here")
-    explicit = dict(model_fields.get("model") or {})
+    explicit = {k: v for k, v in (model_fields.get("model") or {}).items() if k not in RUNTIME_KEYS}
     try:
         model_cfg = ModelConfig.from_dict(explicit)
     except (TypeError, ValueError) as exc:

@@ -81,7 +81,8 @@ def export_onnx(
     The graph is traced under ``torch.no_grad()``, so it is the lean inference path that
     ``test.py`` runs (one FPN image at a time above 256x256 pixels), but with whole-map convolutions
     instead of row bands and one CVPE camera-encoder call per warped volume instead of a buffer
-    (``utils.tracing.is_exporting()``; the same values to float rounding): partial writes would be
+    (the execution policy's ``export``, decided from ``utils.tracing.is_exporting()``; the same values to
+    float rounding): partial writes would be
     scatters over the whole tensor in ONNX.
     ``torch.inverse`` is translated by :mod:`.onnx_ops`, and Depth Anything V2's attention into ONNX
     Runtime's contrib ``com.microsoft.MultiHeadAttention`` (``standard_ops=True``: ONNX's own

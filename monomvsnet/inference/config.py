@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import ClassVar
 
 from ..config.io import MISSING, ConfigError, check_required, load_config, parse_overrides, read_yaml
-from ..config.model import ModelConfig
+from ..config.model import RUNTIME_KEYS, ModelConfig
 from ..config.resources import preset_path
 from ..config.sections import ComputeSection, DatasetSection, WeightsSection
 from ..data.common import MVSDataConfig, MVSDataset
@@ -38,6 +38,8 @@ RENAMED = {
     "device": "compute.device",
     "autocast": "compute.autocast",
     "num_threads": "compute.threads",
+    "model.fast_kernels": "compute.fast_kernels",
+    "model.fpn_decode_chunk": "compute.fpn_decode_chunk",
     "dataset.options.*": "dataset.*",
 }
 
@@ -151,6 +153,7 @@ def load_inference_config(
     cfg = load_config(InferenceConfig, path, overrides)
     explicit = set(read_yaml(path).get("model") or {}) if path is not None else set()
     explicit |= set(parse_overrides(list(overrides or [])).get("model") or {})
+    explicit -= set(RUNTIME_KEYS)  # renamed to compute.* (RENAMED), not model fields
     if check:
         cfg.validate()
     elif cfg.dataset.name in DATASETS:  # the loader fields, as soon as the loader is known

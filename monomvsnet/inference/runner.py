@@ -65,7 +65,7 @@ def build_runner(cfg: InferenceConfig, explicit_model_keys: set[str] | None = No
         return OnnxNetwork(cfg.onnx_model, threads=cfg.compute.threads)
     keys = model_keys(cfg, explicit_model_keys)
     model = build_model(cfg.model, cfg.weights, seed=cfg.seed, model_keys=keys, need_checkpoint=True)
-    return model.eval()
+    return model.set_runtime(cfg.compute).eval()
 
 
 # ------------------------------------------------------------------------------------------ data

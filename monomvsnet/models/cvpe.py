@@ -25,11 +25,10 @@ import math
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from torch.utils.checkpoint import checkpoint
 
-from ..geometry import plane_sweep_warp, projection_matrix, relative_projection
+from ..geometry import projection_matrix, relative_projection
 from ..sampling import inverse_hypotheses
-from ..utils.tracing import is_exporting
+from .execution import PLAIN, ExecutionPolicy
 
 logger = logging.getLogger(__name__)
 
@@ -122,14 +121,15 @@ class LinearAttention(nn.Module):
         self.value_projection = nn.Linear(d_model, d_model)
         self.out_projection = nn.Linear(d_model, d_model)
 
-    def forward(self, x: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
-        """Args: x ``[N, L, C]`` queries; source ``[N, S, C]`` keys/values. Returns ``[N, L, C]``."""
+    def forward(self, x: torch.Tensor, source: torch.Tensor, exported: bool = False) -> torch.Tensor:
+        """Args: x ``[N, L, C]`` queries; source ``[N, S, C]`` keys/values; ``exported``: the form for
+        an exported graph (the execution policy's ``export``). Returns ``[N, L, C]``."""
         N, L, C = x.shape
         h = self.heads
         q = F.elu(self.query_projection(x).view(N, L, h, C // h)) + 1
         k = F.elu(self.key_projection(source).view(N, -1, h, C // h)) + 1
         v = self.value_projection(source).view(N, -1, h, C // h)
-        if is_exporting():
+        if exported:
             # ONNX Runtime's Einsum is a generic kernel (0.6 s of a 1152x832 forward at 2 threads, the 24
             # einsums of the 8 layers): the same products as batched matrix products, per head.
             qh = q.transpose(1, 2)  # N, h, L, d
@@ -154,8 +154,8 @@ class AttentionLayer(nn.Module):
         self.norm1 = nn.LayerNorm(d_model)
         self.norm2 = nn.LayerNorm(d_model)
 
-    def forward(self, x: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
-        x = self.norm1(x + self.attention(x, source))
+    def forward(self, x: torch.Tensor, source: torch.Tensor, exported: bool = False) -> torch.Tensor:
+        x = self.norm1(x + self.attention(x, source, exported))
         return self.norm2(x + self.linear2(F.relu(self.linear1(x))))
 
 
@@ -171,25 +171,19 @@ class CVPETransformer(nn.Module):
             if p.dim() > 1:
                 nn.init.xavier_uniform_(p)
 
-    def forward(self, src: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    def forward(self, src: torch.Tensor, ref: torch.Tensor, policy: ExecutionPolicy = PLAIN) -> torch.Tensor:
         """Args: src, ref ``[N, L, C]`` tokens (encodings already added). Returns new src tokens.
 
-        With autograd and from ``RECOMPUTE_MIN_TOKEN_ELEMENTS`` elements of ``src``, each layer is recomputed
-        in the backward instead of storing its dozen token-sized intermediates: the layers have LayerNorm
-        only (no BatchNorm) and no randomness, so the outputs and gradients are the same bit for bit.
+        With ``policy.recompute`` and from ``recompute_min_token_elements`` elements of ``src``, each layer
+        is recomputed in the backward instead of storing its dozen token-sized intermediates: the layers
+        have LayerNorm only (no BatchNorm) and no randomness, so the outputs and gradients are the same bit
+        for bit.
         """
-        recompute = (
-            torch.is_grad_enabled() and not is_exporting() and src.numel() >= RECOMPUTE_MIN_TOKEN_ELEMENTS
-        )
+        size, min_size = src.numel(), policy.settings.recompute_min_token_elements
         for name, layer in zip(self.layer_names, self.layers):
             source = src if name == "self" else ref
-            src = checkpoint(layer, src, source, use_reentrant=False) if recompute else layer(src, source)
+            src = policy.call(layer, src, source, policy.export, size=size, min_size=min_size)
         return src
-
-
-# Elements of the source tokens (N x L x C) from which a training step recomputes the attention layers in the
-# backward. Measured with it on and off, alternating in one process: docs/performance.md, "Training memory".
-RECOMPUTE_MIN_TOKEN_ELEMENTS = 1 << 18
 
 
 def image_to_world(K: torch.Tensor, E: torch.Tensor, size: tuple[int, int], mode: str) -> torch.Tensor:
@@ -253,8 +247,9 @@ class SourceEnhancer(nn.Module):
         K1: torch.Tensor,
         extrinsics: torch.Tensor,
         depth_range: torch.Tensor,
+        policy: ExecutionPolicy = PLAIN,
     ) -> list[torch.Tensor]:
-        """Enhance the source features of all stages.
+        """Enhance the source features of all stages, run as ``policy`` says.
 
         Args:
             ref: ``[B, 64, h, w]`` reference stage-1 feature.
@@ -273,9 +268,9 @@ class SourceEnhancer(nn.Module):
         ref_in, src_in = ref_rep + pe, src1 + pe
         encoder = self.FMT_with_CVPE.cam_encode
         if encoder is not None:
-            cvpe_ref, cvpe_src = self._cvpe(encoder, ref, src1, K1, extrinsics, depth_range, (h, w))
+            cvpe_ref, cvpe_src = self._cvpe(encoder, ref, src1, K1, extrinsics, depth_range, (h, w), policy)
             ref_in, src_in = ref_in + cvpe_src, src_in + cvpe_ref
-        tokens = self.FMT_with_CVPE(_tokens(src_in), _tokens(ref_in))
+        tokens = self.FMT_with_CVPE(_tokens(src_in), _tokens(ref_in), policy)
         out = [tokens.transpose(1, 2).reshape(B * S, C, h, w)]
         for k, finer in enumerate(src[1:], start=1):
             fine = finer.reshape(B * S, *finer.shape[2:])
@@ -293,6 +288,7 @@ class SourceEnhancer(nn.Module):
         extrinsics: torch.Tensor,
         depth_range: torch.Tensor,
         size: tuple[int, int],
+        policy: ExecutionPolicy,
     ):
         """CVPE of the reference (warped onto each source) and of each source (onto the reference).
 
@@ -317,7 +313,7 @@ class SourceEnhancer(nn.Module):
                     2 * S,
                 )
                 self._warned_batch1 = True
-            return self._cvpe_one_call(encoder, ref, src, P, i2w, depth_range, size)
+            return self._cvpe_one_call(encoder, ref, src, P, i2w, depth_range, size, policy)
         ones = torch.ones(B, *size, device=ref.device, dtype=ref.dtype)
         planes = 1.0 / inverse_hypotheses(
             ones / depth_range[:, 1, None, None], ones / depth_range[:, 0, None, None], self.planes
@@ -329,10 +325,10 @@ class SourceEnhancer(nn.Module):
             # the source seen from the reference grid (with the reference's camera).
             for n in range(S):
                 P_src = P[:, n + 1]
-                yield plane_sweep_warp(ref, relative_projection(P[:, 0], P_src), planes), i2w[:, n + 1]
-                yield plane_sweep_warp(src[:, n], relative_projection(P_src, P[:, 0]), planes), i2w[:, 0]
+                yield policy.warp(ref, relative_projection(P[:, 0], P_src), planes), i2w[:, n + 1]
+                yield policy.warp(src[:, n], relative_projection(P_src, P[:, 0]), planes), i2w[:, 0]
 
-        if encoder.training or is_exporting():
+        if encoder.training or policy.export:
             # Exported: one call per warp too, so that ONNX Runtime holds one warped volume at a time
             # instead of all 2 S of them and their concatenation (the buffer writes below would be
             # scatters in the graph); the same values to float rounding.
@@ -355,7 +351,7 @@ class SourceEnhancer(nn.Module):
         both = encoder(volumes.flatten(0, 2), cameras)
         return both[: B * S], both[B * S :]
 
-    def _cvpe_one_call(self, encoder, ref, src, P, i2w, depth_range, size):
+    def _cvpe_one_call(self, encoder, ref, src, P, i2w, depth_range, size, policy):
         """``bn_per_view=False`` in train mode: one encoder call over both directions of all sources."""
         B, V = P.shape[:2]
         S = V - 1
@@ -369,8 +365,8 @@ class SourceEnhancer(nn.Module):
         planes = 1.0 / inverse_hypotheses(
             ones / rng[:, 1, None, None], ones / rng[:, 0, None, None], self.planes
         )
-        ref_on_src = plane_sweep_warp(ref, relative_projection(P_ref, P_src), planes)
-        src_on_ref = plane_sweep_warp(src, relative_projection(P_src, P_ref), planes)
+        ref_on_src = policy.warp(ref, relative_projection(P_ref, P_src), planes)
+        src_on_ref = policy.warp(src, relative_projection(P_src, P_ref), planes)
         both = encoder(torch.cat([ref_on_src, src_on_ref]), torch.cat([i2w_src, i2w_ref]))
         return both[: B * S], both[B * S :]
 

@@ -40,10 +40,11 @@ def smish(x: torch.Tensor) -> torch.Tensor:
     Returns:
         Tensor of the same shape as ``x``.
     """
-    if torch.is_grad_enabled() and x.requires_grad:
+    if x.requires_grad:
         return x * torch.tanh(torch.log(1 + torch.sigmoid(x)))
-    # Without autograd, the same operations in the same order, in place: four fewer full-size
-    # temporaries (TEED runs at full resolution); values agree to float32 rounding.
+    # Where no gradient reaches x (the frozen TEED runs without autograd), the same operations in the
+    # same order, in place: four fewer full-size temporaries (TEED runs at full resolution); values agree to
+    # float32 rounding.
     return torch.sigmoid(x).add_(1).log_().tanh_().mul_(x)
 
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from torch.utils.checkpoint import checkpoint
 
-from ..utils.tracing import is_exporting, running_sum
+from ..utils.tracing import running_sum
+from .execution import PLAIN, ExecutionPolicy
 from .kernels import batch_norm, use_onednn
 
 
@@ -35,14 +35,14 @@ class FPN4(nn.Module):
     """Encoder 1 -> 1/2 -> 1/4 -> 1/8 and a top-down decoder with outputs of 64/32/16/8 channels.
 
     The forward is split in two so that the monocular feature can be added to the coarsest
-    encoder map of chosen views between :meth:`encode` and :meth:`decode`. ``fast``: on CPU in
-    float32 the maps between them are channels-last (:mod:`monomvsnet.models.kernels`); the decoded
-    features are returned in the standard layout either way.
+    encoder map of chosen views between :meth:`encode` and :meth:`decode`. Both take the call's execution
+    policy (:mod:`monomvsnet.models.execution`; the default is the plain path). With ``fast_kernels``, on
+    the CPU in float32, the maps between them are channels-last (:mod:`monomvsnet.models.kernels`); the
+    decoded features are returned in the standard layout either way.
     """
 
-    def __init__(self, base: int = 8, fast: bool = True) -> None:
+    def __init__(self, base: int = 8) -> None:
         super().__init__()
-        self.fast = fast
         self.conv0 = nn.Sequential(ConvBnReLU(3, base), ConvBnReLU(base, base))
         self.conv1 = _down_block(base, 2 * base)
         self.conv2 = _down_block(2 * base, 4 * base)
@@ -56,95 +56,90 @@ class FPN4(nn.Module):
         self.out3 = nn.Conv2d(width, 2 * base, 3, padding=1, bias=False)
         self.out4 = nn.Conv2d(width, base, 3, padding=1, bias=False)
 
-    def encode(self, images: torch.Tensor) -> list[torch.Tensor]:
+    def encode(self, images: torch.Tensor, policy: ExecutionPolicy = PLAIN) -> list[torch.Tensor]:
         """Encoder maps ``[conv0 (1/1), conv1 (1/2), conv2 (1/4), conv3 (1/8)]`` of ``[N, 3, H, W]``."""
-        if self.fast and use_onednn(images, self.conv0[0].conv.weight):
+        if policy.fast_kernels and use_onednn(images, self.conv0[0].conv.weight):
             images = images.contiguous(memory_format=torch.channels_last)
         c0 = self.conv0(images)
         c1 = self.conv1(c0)
         c2 = self.conv2(c1)
         return [c0, c1, c2, self.conv3(c2)]
 
-    def decode(self, enc: list[torch.Tensor], chunk: int = 0) -> list[torch.Tensor]:
+    def decode(self, enc: list[torch.Tensor], policy: ExecutionPolicy = PLAIN) -> list[torch.Tensor]:
         """Stage features coarse to fine: ``[N,64,H/8,W/8], [N,32,H/4,W/4], [N,16,H/2,W/2], [N,8,H,W]``.
 
         Args:
             enc: the maps of :meth:`encode`.
-            chunk: decode the two finest levels this many images at a time (0 = all at once). They
-                hold 64-channel maps at 1/2 and full resolution, the largest tensors of the network;
-                chunking bounds the peak memory by ``chunk`` images instead of N. The coarse levels
-                (1/16 of that memory) run on all N at once, as unchunked: convolutions over few
-                pixels can round differently for another batch size, and so the chunked features
-                equal the unchunked ones bit for bit. (:class:`MonoMVSNet` picks 1 without autograd,
-                see ``ModelConfig.fpn_decode_chunk``.)
+            policy: its ``fpn_chunk`` decodes the two finest levels this many images at a time (0 = all
+                at once). They hold 64-channel maps at 1/2 and full resolution, the largest tensors of
+                the network; chunking bounds the peak memory by ``chunk`` images instead of N. The coarse
+                levels (1/16 of that memory) run on all N at once, as unchunked: convolutions over few
+                pixels can round differently for another batch size, and so the chunked features equal
+                the unchunked ones bit for bit. (Automatic: one image at a time without autograd from
+                ``RuntimeSettings.chunk_min_pixels`` on.)
         """
+        chunk = policy.fpn_chunk
         c0, c1, c2, t3 = enc
         if _is_channels_last(c0):  # the monocular feature's sum may have left the coarsest map standard
             t3 = t3.contiguous(memory_format=torch.channels_last)
-        t2 = _lateral_add(self.inner1, c2, t3)
+        t2 = _lateral_add(self.inner1, c2, t3, policy)
         coarse = [self.out1(t3).contiguous(), self.out2(t2).contiguous()]
         n = c0.shape[0]
         if 0 < chunk < n:
             parts = [
-                self._decode_fine(c0[i : i + chunk], c1[i : i + chunk], t2[i : i + chunk])
+                self._decode_fine(c0[i : i + chunk], c1[i : i + chunk], t2[i : i + chunk], policy)
                 for i in range(0, n, chunk)
             ]
             return coarse + [torch.cat(level).contiguous() for level in zip(*parts)]
-        return coarse + [f.contiguous() for f in self._decode_fine(c0, c1, t2)]
+        return coarse + [f.contiguous() for f in self._decode_fine(c0, c1, t2, policy)]
 
-    def _decode_fine(self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor) -> list[torch.Tensor]:
-        """The two finest levels; with autograd and large maps, recomputed in the backward, not stored.
+    def _decode_fine(
+        self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor, policy: ExecutionPolicy
+    ) -> list[torch.Tensor]:
+        """The two finest levels; with ``policy.recompute`` and large maps, recomputed in the backward.
 
         Their 64-channel maps at 1/2 and full resolution are the largest activations of a training step.
         This part has no BatchNorm and no randomness, so the recomputation gives the same maps and the
-        same gradients, bit for bit; only the inputs are kept. From RECOMPUTE_MIN_PIXELS full-resolution
-        pixels per call (images x height x width; training calls the FPN once per view).
+        same gradients, bit for bit; only the inputs are kept. From ``recompute_min_pixels``
+        full-resolution pixels per call (images x height x width; training calls the FPN once per view).
         """
         n, _, h, w = c0.shape
-        if torch.is_grad_enabled() and not is_exporting() and n * h * w >= RECOMPUTE_MIN_PIXELS:
-            return checkpoint(self._decode_fine_levels, c0, c1, t2, use_reentrant=False)
-        return self._decode_fine_levels(c0, c1, t2)
+        size, min_size = n * h * w, policy.settings.recompute_min_pixels
+        return policy.call(self._decode_fine_levels, c0, c1, t2, policy, size=size, min_size=min_size)
 
-    def _decode_fine_levels(self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor) -> list[torch.Tensor]:
-        t1 = _lateral_add(self.inner2, c1, t2)
-        out3 = _conv3x3_rows(self.out3, t1)
-        if is_exporting():
+    def _decode_fine_levels(
+        self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor, policy: ExecutionPolicy
+    ) -> list[torch.Tensor]:
+        t1 = _lateral_add(self.inner2, c1, t2, policy)
+        out3 = _conv3x3_rows(self.out3, t1, policy)
+        if policy.export:
             return [out3, _lateral_conv3x3(self.inner3, self.out4, c0, t1)]
-        t0 = _lateral_add(self.inner3, c0, t1)
+        t0 = _lateral_add(self.inner3, c0, t1, policy)
         del t1
-        return [out3, _conv3x3_rows(self.out4, t0)]
+        return [out3, _conv3x3_rows(self.out4, t0, policy)]
 
 
-# Recomputing the two finest decoder levels saves time and memory on large maps (640x512: 0.84x the time,
-# 0.9x the peak RSS) but costs time on small ones (the demo's 256x192, 49k pixels per call: 1.07x), hence
-# the threshold (docs/performance.md, "Training memory").
-RECOMPUTE_MIN_PIXELS = 1 << 17
-
-# Size of a band without autograd: above glibc's largest automatic mmap threshold (32 MiB), so that the
-# band temporaries are mapped and unmapped rather than fragmenting the heap (RSS, not only live memory).
-BAND_BYTES = 48 << 20
-
-
-def _band_rows(channels: int, x: torch.Tensor) -> int:
-    """Rows per band so that a ``channels``-channel band of ``x``'s batch and width is ``BAND_BYTES``."""
+def _band_rows(channels: int, x: torch.Tensor, band_bytes: int) -> int:
+    """Rows per band so that a ``channels``-channel band of ``x``'s batch and width is ``band_bytes``."""
     row = channels * x.shape[0] * x.shape[-1] * x.element_size()
     # At least 16 rows: convolutions over very few pixels can round differently.
-    return max(16, -(-BAND_BYTES // row))
+    return max(16, -(-band_bytes // row))
 
 
-def _lateral_add(inner: nn.Conv2d, fine: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
+def _lateral_add(
+    inner: nn.Conv2d, fine: torch.Tensor, coarse: torch.Tensor, policy: ExecutionPolicy
+) -> torch.Tensor:
     """``inner(fine) + up2(coarse)``, the top-down step, without a third map of the output's size.
 
-    The 64-channel maps of this path are the largest tensors of the network. With autograd the sum
-    goes in place onto the lateral output. Without it the lateral 1x1 conv runs in row bands (of
-    ``BAND_BYTES``) added in place onto the upsampled map, so only one full-size map exists (a 1x1
-    conv is per pixel and float addition commutes: the same values).
+    The 64-channel maps of this path are the largest tensors of the network. The sum goes in place onto
+    the lateral output. With ``policy.banded`` (lean, not exported) the lateral 1x1 conv runs in row
+    bands (of ``band_bytes``) added in place onto the upsampled map, so only one full-size map exists (a
+    1x1 conv is per pixel and float addition commutes: the same values).
     """
-    if torch.is_grad_enabled() or is_exporting():
-        # Exported graphs: band writes would become scatters over the whole map (ONNX has no views).
+    if not policy.banded:
         return inner(fine).add_(_up2(coarse))
     out = _up2(coarse)
-    rows = _band_rows(inner.out_channels, fine)
+    rows = _band_rows(inner.out_channels, fine, policy.settings.band_bytes)
     for r in range(0, fine.shape[-2], rows):
         out[:, :, r : r + rows].add_(inner(fine[:, :, r : r + rows]))
     return out
@@ -184,8 +179,8 @@ def _lateral_conv3x3(
     return running_sum(terms())
 
 
-def _conv3x3_rows(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
-    """``conv(x)`` for a 3x3, stride-1, padding-1 conv; without autograd in row bands.
+def _conv3x3_rows(conv: nn.Conv2d, x: torch.Tensor, policy: ExecutionPolicy) -> torch.Tensor:
+    """``conv(x)`` for a 3x3, stride-1, padding-1 conv; with ``policy.banded`` in row bands.
 
     The convolution reorders a standard-layout input into a blocked copy; on a full-resolution
     64-channel map that copy is as large as the map. Each band of output rows is convolved from its
@@ -193,8 +188,8 @@ def _conv3x3_rows(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
     the output rows of the halo are dropped): the same values.
     """
     H = x.shape[-2]
-    rows = _band_rows(x.shape[1], x)
-    if torch.is_grad_enabled() or H <= rows or is_exporting():
+    rows = _band_rows(x.shape[1], x, policy.settings.band_bytes)
+    if not policy.banded or H <= rows:
         return conv(x)
     layout = torch.channels_last if _is_channels_last(x) else torch.contiguous_format
     out = torch.empty(

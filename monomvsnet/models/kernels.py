@@ -1,8 +1,9 @@
 """CPU kernel choices: the same maths as the plain PyTorch call, on faster oneDNN paths.
 
-``ModelConfig.fast_kernels`` (default True) turns these on; False keeps PyTorch's own dispatch. They
-apply to float32 CPU tensors in eager mode outside autocast; other devices and dtypes, and tracing
-(ONNX export, torch.compile), take the plain call.
+The execution policy's ``fast_kernels`` (:mod:`monomvsnet.models.execution`; ``compute.fast_kernels`` of a
+run config, default True) turns these on; False keeps PyTorch's own dispatch. The policy has them off
+under autocast and while tracing (ONNX export, torch.compile: the plain, portable ops); here they apply
+to float32 CPU tensors, and other devices and dtypes take the plain call.
 
 - 3-D convolutions (the cost regularisers). PyTorch sends a batch-1 3-D convolution with a 3x3x3
   kernel to a slow reference kernel (its dispatch heuristic, written for 2-D maps, counts only
@@ -28,31 +29,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..utils.tracing import compiler_flag, is_exporting
 
-
-def _cpu_autocast() -> bool:
-    try:
-        return torch.is_autocast_enabled("cpu")
-    except TypeError:  # torch < 2.4
-        return torch.is_autocast_cpu_enabled()
-
-
-def _tracing() -> bool:
-    """True under torch.onnx, torch.export or torch.compile: they trace the plain, portable ops."""
-    return is_exporting() or compiler_flag("is_compiling") or torch.onnx.is_in_onnx_export()
-
-
-def _eager_cpu_float32(x: torch.Tensor) -> bool:
-    """A float32 CPU tensor in eager mode outside autocast: where the CPU kernel choices of this module
-    apply (tracing, other devices and dtypes keep PyTorch's own calls)."""
-    return x.device.type == "cpu" and x.dtype == torch.float32 and not _cpu_autocast() and not _tracing()
+def _cpu_float32(x: torch.Tensor) -> bool:
+    return x.device.type == "cpu" and x.dtype == torch.float32
 
 
 def use_onednn(x: torch.Tensor, weight: torch.Tensor) -> bool:
-    """oneDNN serves float32 CPU tensors in eager mode; autocast, other devices and tracing (ONNX
-    export, torch.compile) keep PyTorch's dispatch."""
-    return _eager_cpu_float32(x) and weight.dtype == torch.float32 and torch.backends.mkldnn.is_available()
+    """oneDNN serves float32 CPU tensors (the callers ask only with the policy's ``fast_kernels`` on)."""
+    return _cpu_float32(x) and weight.dtype == torch.float32 and torch.backends.mkldnn.is_available()
 
 
 _REVERSED = (0, 1, 4, 3, 2)  # [B, C, D, H, W] -> [B, C, W, H, D]
@@ -94,18 +78,21 @@ def batch_norm(bn: nn.modules.batchnorm._BatchNorm, x: torch.Tensor, fast: bool 
         and not x.is_contiguous()
         and x.is_contiguous(memory_format=layout)
     )
-    if fast and bn.training and x.requires_grad and narrow_channels_last and _eager_cpu_float32(x):
+    if fast and bn.training and x.requires_grad and narrow_channels_last and _cpu_float32(x):
         return bn(x.contiguous()).contiguous(memory_format=layout)
     return bn(x)
 
 
-def conv3d(conv: nn.Conv3d | nn.ConvTranspose3d, x: torch.Tensor, fast: bool = True) -> torch.Tensor:
+def conv3d(
+    conv: nn.Conv3d | nn.ConvTranspose3d, x: torch.Tensor, fast: bool = True, lean: bool = False
+) -> torch.Tensor:
     """``conv(x)`` for the bias-free 3-D (transposed) convolutions of :class:`CostRegularizer`.
 
     Args:
         conv: the module (its weight is used; its kernel is (1, k, k) or k x k x k).
         x: ``[B, C, D, H, W]``.
         fast: take the oneDNN path of the module docstring where it applies (CPU, float32).
+        lean: the call runs without autograd (the execution policy's ``lean``), so no backward is prepared.
 
     Returns:
         ``[B, C', D, H', W']``, channels-last in memory on the fast path.
@@ -127,6 +114,6 @@ def conv3d(conv: nn.Conv3d | nn.ConvTranspose3d, x: torch.Tensor, fast: bool = T
         return conv(x)
     pad, stride, dil = list(conv.padding), list(conv.stride), list(conv.dilation)
     # Batch >= 2: PyTorch's own backward already takes oneDNN (measured slower through the reversal).
-    if x.shape[0] == 1 and torch.is_grad_enabled() and (x.requires_grad or conv.weight.requires_grad):
+    if x.shape[0] == 1 and not lean and (x.requires_grad or conv.weight.requires_grad):
         return _OneDNNConv3d.apply(x, conv.weight, stride, pad, dil, conv.groups)
     return torch.ops.aten.mkldnn_convolution(x, conv.weight, None, pad, stride, dil, conv.groups)

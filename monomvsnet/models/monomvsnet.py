@@ -9,11 +9,12 @@ import torch
 import torch.nn as nn
 
 from ..config.model import IMAGENET_MEAN, IMAGENET_STD, SIZE_MULTIPLE, ModelConfig
+from ..config.sections import ComputeSection
 from ..geometry import check_shape, projection_matrix, relative_projection, scale_intrinsics
 from ..sampling import initial_hypotheses, refined_hypotheses
-from ..utils.tracing import is_exporting
 from .cvpe import SourceEnhancer
 from .edge import TEED, load_teed_weights, prepare_edge_input
+from .execution import ExecutionPolicy, RuntimeSettings, decide
 from .fpn import FPN4, vit_down
 from .mono import DepthAnythingV2, load_depth_anything_weights, mono_prior
 from .per_source import enhance_per_source
@@ -21,9 +22,6 @@ from .regularizer import CostRegularizer
 from .stage import next_inverse_range, run_stage
 
 logger = logging.getLogger(__name__)
-
-# fpn_decode_chunk=0 (automatic) decodes one image at a time without autograd from this image size on.
-CHUNK_MIN_PIXELS = 256 * 256
 
 
 def check_depth_range(depth_range: torch.Tensor) -> None:
@@ -39,8 +37,13 @@ class MonoMVSNet(nn.Module):
     match the authors' checkpoint, so their state dict loads without renaming. ``mono``
     (Depth Anything V2) and ``edge`` (TEED) are frozen and stay in eval mode.
 
+    How the forward runs (never what it computes) is one execution policy per call
+    (:mod:`monomvsnet.models.execution`), decided at its start from ``self.runtime`` (``RuntimeSettings``,
+    set from a run config's ``compute`` section by :meth:`set_runtime`; not part of the checkpoint) and
+    torch's grad mode and tracing state, and passed to the blocks.
+
     Memory: without autograd (``torch.inference_mode()`` / ``torch.no_grad()``) the forward takes the lean
-    path by itself: the FPN decoder runs one image at a time (``ModelConfig.fpn_decode_chunk=0``,
+    path by itself: the FPN decoder runs one image at a time (``compute.fpn_decode_chunk=0``,
     automatic), large intermediates are freed as soon as they are used, and sums go in place; the outputs
     equal the autograd path's bit for bit. At those sizes on the CPU each view's FPN runs alone and the
     sources are enhanced one at a time (:mod:`monomvsnet.models.per_source`), so each extra source view
@@ -57,13 +60,14 @@ class MonoMVSNet(nn.Module):
     view and direction, so that BatchNorm sees the authors' per-view batches
     (``ModelConfig.train_bn_per_view``). With autograd, the largest activations (the FPN
     decoder's finest levels, each source's cost volume, the CVPE attention layers) are recomputed in the
-    backward instead of stored, above sizes set in their modules: the same numbers, less memory.
+    backward instead of stored, above sizes set in ``self.runtime``: the same numbers, less memory.
     """
 
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
         cfg = self.config = config or ModelConfig()
-        self.feature = FPN4(cfg.fpn_base_channels, cfg.fast_kernels)
+        self.runtime = RuntimeSettings()
+        self.feature = FPN4(cfg.fpn_base_channels)
         self.mono = DepthAnythingV2(cfg.mono_encoder) if cfg.needs_mono else None
         self.vit_down = vit_down(self.mono.embed_dim, cfg.stage_channels[0]) if cfg.use_mono_feature else None
         self.edge = TEED() if cfg.needs_edge else None
@@ -80,9 +84,7 @@ class MonoMVSNet(nn.Module):
             if cfg.use_attention
             else None
         )
-        self.reg = nn.ModuleList(
-            CostRegularizer(g, cfg.reg_base_channels, cfg.fast_kernels) for g in cfg.group_channels
-        )
+        self.reg = nn.ModuleList(CostRegularizer(g, cfg.reg_base_channels) for g in cfg.group_channels)
         for frozen in self.frozen_modules():
             frozen.requires_grad_(False)
             frozen.eval()
@@ -97,6 +99,7 @@ class MonoMVSNet(nn.Module):
         extrinsics: torch.Tensor,
         depth_range: torch.Tensor,
         edge_images: torch.Tensor | None = None,
+        policy: ExecutionPolicy | None = None,
     ) -> dict:
         """Predict the reference depth.
 
@@ -107,6 +110,8 @@ class MonoMVSNet(nn.Module):
             depth_range: ``[B, 2]`` (d_min, d_max) of the reference.
             edge_images: optional ``[B, 3, H, W]`` un-augmented reference image in [0, 1] for the edge
                 network (training feeds the colour-jittered image elsewhere); default ``images[:, 0]``.
+            policy: how to run it; default: :func:`~monomvsnet.models.execution.decide` from
+                ``self.runtime`` and torch's state (a given one must have ``lean`` only without autograd).
 
         Returns:
             dict with ``depth`` ``[B, H, W]`` (final WTA depth), ``confidence`` ``[B, H, W]`` (its
@@ -117,7 +122,11 @@ class MonoMVSNet(nn.Module):
             ``prob_volume`` ``[B, D, h, w]``, coarse to fine.
         """
         cfg = self.config
-        self._check_inputs(images, intrinsics, extrinsics, depth_range)
+        self._check_shapes(images, intrinsics, extrinsics, depth_range)
+        if policy is None:
+            policy = self.execution_policy(images)  # the one place this call's execution is decided
+        if not policy.export:  # a value check cannot be traced; the ONNX runner checks the range on the host
+            check_depth_range(depth_range)
         B, V, _, H, W = images.shape
         mono_depth = tokens = None
         if self.mono is not None:
@@ -128,11 +137,11 @@ class MonoMVSNet(nn.Module):
             mono_depth = mono_depth.view(B, -1, 1, H, W)[:, 0]  # B,1,H,W of the reference
 
         stage_K = [scale_intrinsics(intrinsics, 0.5 ** (3 - s)) for s in range(cfg.num_stages)]
-        if self._per_source(images):
+        if policy.per_source:
             # Without autograd at the sizes where the FPN decodes one image at a time: each view's features
             # are separate tensors, and each source's FPN maps are released as soon as its enhanced maps
             # exist (see many_views in the docs); the same values as the batched path below.
-            views = self._features_per_view(images, tokens)
+            views = self._features_per_view(images, tokens, policy)
             del tokens
             ref_feats = views[0]
             sources = views[1:]
@@ -146,14 +155,16 @@ class MonoMVSNet(nn.Module):
                 src_feats = [[v[s] for v in sources] for s in range(cfg.num_stages)]
             del sources
         else:
-            feats = self._features(images, tokens)  # per stage B,V,C,h,w
+            feats = self._features(images, tokens, policy)  # per stage B,V,C,h,w
             del tokens
             ref_feats = [f[:, 0] for f in feats]
             src_feats = [f[:, 1:] for f in feats]
             edge_prob = self._edge(images, edge_images)
             if self.transformer is not None:
-                src_feats = self.transformer(ref_feats[0], src_feats, stage_K[0], extrinsics, depth_range)
-                if not torch.is_grad_enabled():
+                src_feats = self.transformer(
+                    ref_feats[0], src_feats, stage_K[0], extrinsics, depth_range, policy
+                )
+                if policy.lean:
                     # Without autograd nothing else holds the FPN maps of the sources: a copy of the reference
                     # slices lets them go (4/5 of the feature memory with 5 views; same values).
                     ref_feats = [f.clone() for f in ref_feats]
@@ -190,7 +201,14 @@ class MonoMVSNet(nn.Module):
             P = projection_matrix(stage_K[s], extrinsics)
             src_P_ref = relative_projection(P[:, 1:], P[:, :1])
             out = run_stage(
-                self.reg[s], ref_feats[s], src_feats[s], src_P_ref, hyp, cfg.group_channels[s], cfg.attn_temp
+                self.reg[s],
+                ref_feats[s],
+                src_feats[s],
+                src_P_ref,
+                hyp,
+                cfg.group_channels[s],
+                cfg.attn_temp,
+                policy,
             )
             inv_near, inv_far = next_inverse_range(out["depth"], hyp, cfg.depth_interval_ratio[s])
             stages.append(out)
@@ -214,37 +232,21 @@ class MonoMVSNet(nn.Module):
             raw = images[:, 0] if edge_images is None else edge_images
             return torch.sigmoid(self.edge(prepare_edge_input(raw, self.config.edge_input)))
 
-    def _decode_chunk(self, images: torch.Tensor) -> int:
-        """``ModelConfig.fpn_decode_chunk`` with 0 (automatic) resolved for these images."""
-        chunk = self.config.fpn_decode_chunk
-        if chunk == 0:
-            # Automatic: without autograd one image at a time bounds the full-resolution decoder maps by
-            # one image; small images decode at once (their maps are small, and convolutions over very
-            # few pixels can round differently for another batch size).
-            big = images.shape[-2] * images.shape[-1] >= CHUNK_MIN_PIXELS
-            chunk = 1 if big and not torch.is_grad_enabled() else 0
-        return chunk
+    def set_runtime(self, compute: ComputeSection) -> MonoMVSNet:
+        """Take how to run (``fast_kernels``, ``fpn_decode_chunk``) from a run config's ``compute``
+        section; the size thresholds keep their defaults. Returns the model."""
+        self.runtime = RuntimeSettings.from_compute(compute)
+        return self
 
-    def _per_source(self, images: torch.Tensor) -> bool:
-        """Whether the forward keeps each view's features apart (:meth:`_features_per_view`).
-
-        On the CPU only: there its outputs are checked to equal the batched path's bit for bit (oneDNN and
-        MKL give an image the same values in any batch); cuDNN and cuBLAS may choose other algorithms for
-        another batch size, which has not been checked on a GPU.
-        """
-        return (
-            images.device.type == "cpu"
-            and not torch.is_grad_enabled()
-            and not is_exporting()
-            and not self.training
-            and self._decode_chunk(images) == 1
-        )
+    def execution_policy(self, images: torch.Tensor) -> ExecutionPolicy:
+        """The policy that :meth:`forward` takes for ``images`` in the current grad mode and tracing state."""
+        return decide(self.runtime, images, self.training)
 
     def _features_per_view(
-        self, images: torch.Tensor, tokens: torch.Tensor | None, chunk: int = 1
+        self, images: torch.Tensor, tokens: torch.Tensor | None, policy: ExecutionPolicy
     ) -> list[list[torch.Tensor]]:
         """The features of :meth:`_features`, one FPN call per view (reference first), each decoded in
-        chunks of ``chunk`` images.
+        chunks of ``policy.fpn_chunk`` images.
 
         Training uses it for the authors' per-view BatchNorm statistics; eval without autograd for its
         memory: only one view's encoder maps exist at once. The FPN's convolutions give each image the same
@@ -259,16 +261,18 @@ class MonoMVSNet(nn.Module):
         mono_feat = self.vit_down(tokens) if self.vit_down is not None else None
         views = []
         for v in range(V):
-            enc = self.feature.encode(self._normalise(images[:, v]))
+            enc = self.feature.encode(self._normalise(images[:, v]), policy)
             if mono_feat is not None and cfg.mono_feature_views == "all":
                 enc[3] = enc[3] + mono_feat.view(B, V, *mono_feat.shape[1:])[:, v]
             elif mono_feat is not None and v == 0:
                 enc[3] = enc[3] + mono_feat
-            views.append(self.feature.decode(enc, chunk))
+            views.append(self.feature.decode(enc, policy))
             del enc
         return views
 
-    def _features(self, images: torch.Tensor, tokens: torch.Tensor | None) -> list[torch.Tensor]:
+    def _features(
+        self, images: torch.Tensor, tokens: torch.Tensor | None, policy: ExecutionPolicy
+    ) -> list[torch.Tensor]:
         """FPN features of all views, with the monocular feature added to the coarsest encoder map.
 
         Args:
@@ -280,15 +284,14 @@ class MonoMVSNet(nn.Module):
         """
         cfg = self.config
         B, V = images.shape[:2]
-        chunk = self._decode_chunk(images)
         if self.feature.training and cfg.train_bn_per_view:
             # The authors' loop: one FPN call per view (reference first, then the sources in order) on
             # a batch of B images, so that each BatchNorm normalises with one view's batch statistics
             # and updates its running statistics once per view.
-            views = self._features_per_view(images, tokens, chunk)
+            views = self._features_per_view(images, tokens, policy)
             return [torch.stack(level, dim=1) for level in zip(*views)]
 
-        enc = self.feature.encode(self._normalise(images.flatten(0, 1)))
+        enc = self.feature.encode(self._normalise(images.flatten(0, 1)), policy)
         if self.vit_down is not None:
             mono_feat = self.vit_down(tokens)
             coarse = enc[3].view(B, V, *enc[3].shape[1:])
@@ -298,7 +301,7 @@ class MonoMVSNet(nn.Module):
                 coarse = torch.cat([coarse[:, :1] + mono_feat.unsqueeze(1), coarse[:, 1:]], dim=1)
             enc[3] = coarse.flatten(0, 1)
             del mono_feat, coarse
-        decoded = self.feature.decode(enc, chunk)
+        decoded = self.feature.decode(enc, policy)
         del enc  # the encoder maps are as large as the decoded ones (inference frees them here)
         return [f.view(B, V, *f.shape[1:]) for f in decoded]
 
@@ -308,7 +311,7 @@ class MonoMVSNet(nn.Module):
             return images
         return (images - self.pixel_mean.view(3, 1, 1)) / self.pixel_std.view(3, 1, 1)
 
-    def _check_inputs(self, images, intrinsics, extrinsics, depth_range) -> None:
+    def _check_shapes(self, images, intrinsics, extrinsics, depth_range) -> None:
         check_shape(images, ["B", "V", 3, "H", "W"], "images")
         B, V, _, H, W = images.shape
         if V < 2:
@@ -322,9 +325,6 @@ class MonoMVSNet(nn.Module):
         check_shape(intrinsics, [B, V, 3, 3], "intrinsics")
         check_shape(extrinsics, [B, V, 4, 4], "extrinsics")
         check_shape(depth_range, [B, 2], "depth_range")
-        if is_exporting():
-            return  # a value check cannot be traced; the ONNX runner checks the range on the host
-        check_depth_range(depth_range)
 
     # ------------------------------------------------------------------ freezing
     def frozen_modules(self) -> list[nn.Module]:

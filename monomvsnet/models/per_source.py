@@ -1,11 +1,15 @@
 """The source enhancer (CVPE, attention, pathway) one source view at a time: inference without autograd.
 
 :func:`enhance_per_source` gives the values of :meth:`SourceEnhancer.forward` in eval mode bit for bit,
-holding per source only its features (docs/many-views.md). Two steps have numbers that depend on the
-batch size and stay batched over all sources: the small matrix products of the CVPE camera MLP, and the
-normaliser einsum of the linear attention (``nlhd,nhd->nlh``). Everything else (the CVPE warps and
-convolutions, the attention's projections, key-value products, LayerNorms and feed-forward layers, the
-pathway's convolutions) gives an item the same values in a batch of one, so it runs one source at a time.
+holding per source only its features (docs/many-views.md). The forward takes it where the execution
+policy says ``per_source`` (:func:`monomvsnet.models.execution.decide`: CPU, eval, no autograd, no
+export, the FPN decoded one image at a time), so its warps are the eager ones.
+
+Two steps have numbers that depend on the batch size and stay batched over all sources: the small matrix
+products of the CVPE camera MLP, and the normaliser einsum of the linear attention (``nlhd,nhd->nlh``).
+Everything else (the CVPE warps and convolutions, the attention's projections, key-value products,
+LayerNorms and feed-forward layers, the pathway's convolutions) gives an item the same values in a batch
+of one, so it runs one source at a time.
 """
 
 from __future__ import annotations

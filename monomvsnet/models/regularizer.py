@@ -1,6 +1,7 @@
 """The per-stage cost regulariser: a small 3-D UNet that never downsamples the depth axis.
 
-Its convolutions go through :func:`monomvsnet.models.kernels.conv3d` (oneDNN on CPU).
+Its convolutions go through :func:`monomvsnet.models.kernels.conv3d` (oneDNN on the CPU with the execution
+policy's ``fast_kernels``); without autograd (``lean``) the skip sums go in place.
 """
 
 from __future__ import annotations
@@ -9,20 +10,21 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .execution import PLAIN, ExecutionPolicy
 from .kernels import batch_norm, conv3d
 
 
 class ConvBnReLU3D(nn.Module):
     """Conv3d (no bias) -> BatchNorm3d -> ReLU; names match the released checkpoint."""
 
-    def __init__(self, cin: int, cout: int, kernel, stride=1, padding=0, fast: bool = True) -> None:
+    def __init__(self, cin: int, cout: int, kernel, stride=1, padding=0) -> None:
         super().__init__()
         self.conv = nn.Conv3d(cin, cout, kernel, stride=stride, padding=padding, bias=False)
         self.bn = nn.BatchNorm3d(cout)
-        self.fast = fast
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.relu(batch_norm(self.bn, conv3d(self.conv, x, self.fast), self.fast), inplace=True)
+    def forward(self, x: torch.Tensor, policy: ExecutionPolicy = PLAIN) -> torch.Tensor:
+        y = conv3d(self.conv, x, policy.fast_kernels, policy.lean)
+        return F.relu(batch_norm(self.bn, y, policy.fast_kernels), inplace=True)
 
 
 class UpBnReLU3D(nn.Sequential):
@@ -31,7 +33,7 @@ class UpBnReLU3D(nn.Sequential):
     A Sequential, so that the parameter names are the released checkpoint's (``conv7.0.weight``, ...).
     """
 
-    def __init__(self, cin: int, cout: int, fast: bool = True) -> None:
+    def __init__(self, cin: int, cout: int) -> None:
         super().__init__(
             nn.ConvTranspose3d(
                 cin,
@@ -45,48 +47,48 @@ class UpBnReLU3D(nn.Sequential):
             nn.BatchNorm3d(cout),
             nn.ReLU(inplace=True),
         )
-        self.fast = fast
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self[2](batch_norm(self[1], conv3d(self[0], x, self.fast), self.fast))
+    def forward(self, x: torch.Tensor, policy: ExecutionPolicy = PLAIN) -> torch.Tensor:
+        y = conv3d(self[0], x, policy.fast_kernels, policy.lean)
+        return self[2](batch_norm(self[1], y, policy.fast_kernels))
 
 
-def _skip(skip: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
-    """``skip + up``; without autograd in place into ``up`` (no third full-size map at stage 4)."""
-    return up + skip if torch.is_grad_enabled() else up.add_(skip)
+def _skip(skip: torch.Tensor, up: torch.Tensor, in_place: bool) -> torch.Tensor:
+    """``skip + up``; ``in_place`` (without autograd) into ``up``: no third full-size map at stage 4."""
+    return up.add_(skip) if in_place else up + skip
 
 
 class CostRegularizer(nn.Module):
     """``[B, G, D, H, W]`` correlation volume -> ``[B, D, H, W]`` cost (logits over depth).
 
     Spatial strides are (1, 2, 2) and depth is mixed only by the full 3x3x3 convs, so H and W
-    must be divisible by 8. The reference calls this ``reg2d``. ``fast_kernels``: the CPU kernels of
-    the module docstring (False: PyTorch's own dispatch).
+    must be divisible by 8. The reference calls this ``reg2d``. ``policy``: how it runs (module
+    docstring; the default is the plain path).
     """
 
-    def __init__(self, in_channels: int, base: int = 8, fast_kernels: bool = True) -> None:
+    def __init__(self, in_channels: int, base: int = 8) -> None:
         super().__init__()
         flat, flat_pad, down = (1, 3, 3), (0, 1, 1), (1, 2, 2)
-        f = fast_kernels
-        self.conv0 = ConvBnReLU3D(in_channels, base, flat, padding=flat_pad, fast=f)
-        self.conv1 = ConvBnReLU3D(base, 2 * base, flat, stride=down, padding=flat_pad, fast=f)
-        self.conv2 = ConvBnReLU3D(2 * base, 2 * base, 3, padding=1, fast=f)
-        self.conv3 = ConvBnReLU3D(2 * base, 4 * base, flat, stride=down, padding=flat_pad, fast=f)
-        self.conv4 = ConvBnReLU3D(4 * base, 4 * base, 3, padding=1, fast=f)
-        self.conv5 = ConvBnReLU3D(4 * base, 8 * base, flat, stride=down, padding=flat_pad, fast=f)
-        self.conv6 = ConvBnReLU3D(8 * base, 8 * base, 3, padding=1, fast=f)
-        self.conv7 = UpBnReLU3D(8 * base, 4 * base, fast=f)
-        self.conv9 = UpBnReLU3D(4 * base, 2 * base, fast=f)
-        self.conv11 = UpBnReLU3D(2 * base, base, fast=f)
+        self.conv0 = ConvBnReLU3D(in_channels, base, flat, padding=flat_pad)
+        self.conv1 = ConvBnReLU3D(base, 2 * base, flat, stride=down, padding=flat_pad)
+        self.conv2 = ConvBnReLU3D(2 * base, 2 * base, 3, padding=1)
+        self.conv3 = ConvBnReLU3D(2 * base, 4 * base, flat, stride=down, padding=flat_pad)
+        self.conv4 = ConvBnReLU3D(4 * base, 4 * base, 3, padding=1)
+        self.conv5 = ConvBnReLU3D(4 * base, 8 * base, flat, stride=down, padding=flat_pad)
+        self.conv6 = ConvBnReLU3D(8 * base, 8 * base, 3, padding=1)
+        self.conv7 = UpBnReLU3D(8 * base, 4 * base)
+        self.conv9 = UpBnReLU3D(4 * base, 2 * base)
+        self.conv11 = UpBnReLU3D(2 * base, base)
         self.prob_conv = nn.Conv3d(base, 1, 1, bias=False)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        c0 = self.conv0(x)
-        c2 = self.conv2(self.conv1(c0))
-        c4 = self.conv4(self.conv3(c2))
-        x = _skip(c4, self.conv7(self.conv6(self.conv5(c4))))
-        x = _skip(c2, self.conv9(x))
-        x = _skip(c0, self.conv11(x))
+    def forward(self, x: torch.Tensor, policy: ExecutionPolicy = PLAIN) -> torch.Tensor:
+        p = policy
+        c0 = self.conv0(x, p)
+        c2 = self.conv2(self.conv1(c0, p), p)
+        c4 = self.conv4(self.conv3(c2, p), p)
+        x = _skip(c4, self.conv7(self.conv6(self.conv5(c4, p), p), p), p.lean)
+        x = _skip(c2, self.conv9(x, p), p.lean)
+        x = _skip(c0, self.conv11(x, p), p.lean)
         # prob_conv is a 1x1x1 conv to one channel: a weighted channel sum, which tensordot computes
         # without the slow CPU conv3d path (same maths; the module stays for the checkpoint).
         return torch.tensordot(self.prob_conv.weight.flatten().to(x.dtype), x, dims=([0], [1]))

@@ -7,10 +7,8 @@ from collections.abc import Sequence
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from torch.utils.checkpoint import checkpoint
 
-from ..geometry import plane_sweep_warp
-from ..utils.tracing import is_exporting
+from .execution import PLAIN, ExecutionPolicy
 
 
 def group_correlation(
@@ -41,6 +39,7 @@ def fused_cost_volume(
     hypotheses: torch.Tensor,
     groups: int,
     temperature: float,
+    policy: ExecutionPolicy = PLAIN,
 ) -> torch.Tensor:
     """Visibility-weighted average over sources of the group-wise correlation.
 
@@ -55,52 +54,57 @@ def fused_cost_volume(
         hypotheses: ``[B, D, H, W]`` depths.
         groups: G.
         temperature: T of the weighting softmax.
+        policy: how it runs. ``lean``: :func:`_fused_cost_volume_in_place`. ``recompute``: each source's
+            warp, correlation and weight are recomputed in the backward instead of stored, from
+            ``recompute_min_elements`` elements of its warped volume (the largest activations of a
+            stage; no BatchNorm, no randomness, a grid without gradient: the same values and gradients).
 
     Returns:
         ``[B, G, D, H, W]`` fused correlation volume.
     """
+    sources = src if not isinstance(src, torch.Tensor) else [src[:, n] for n in range(src.shape[1])]
+    if policy.lean:
+        return _fused_cost_volume_in_place(ref, sources, src_P_ref, hypotheses, groups, temperature, policy)
+    B, C, H, W = ref.shape
+    size, min_size = B * C * hypotheses.shape[1] * H * W, policy.settings.recompute_min_elements
     weight_sum: torch.Tensor | float = 1e-8
     fused: torch.Tensor | float = 0.0
-    lean = not torch.is_grad_enabled()  # then accumulate in place (same values, fewer full-size maps)
-    B, C, H, W = ref.shape
-    # With autograd, each source's warp, correlation and weight are recomputed in the backward instead of
-    # stored: the warped volume and its products are the largest activations of a stage (see
-    # RECOMPUTE_MIN_ELEMENTS). No BatchNorm, no randomness, a grid without gradient: the same values
-    # and gradients, bit for bit.
-    recompute = (
-        torch.is_grad_enabled()
-        and not is_exporting()
-        and B * C * hypotheses.shape[1] * H * W >= RECOMPUTE_MIN_ELEMENTS
-    )
-    sources = src if not isinstance(src, torch.Tensor) else [src[:, n] for n in range(src.shape[1])]
     for n, src_n in enumerate(sources):
-        if lean:
-            warped = plane_sweep_warp(src_n, src_P_ref[:, n], hypotheses)
-            corr = group_correlation(ref, warped, groups, in_place=True)
-            del warped
-            weight = _visibility_weight(corr, temperature, C)
-            weight_sum = weight_sum + weight
-            if n > 0:
-                fused.add_(corr.mul_(weight.unsqueeze(1)))
-            else:
-                fused = fused + weight.unsqueeze(1) * corr
-            del corr, weight
-            continue
-        args = (ref, src_n, src_P_ref[:, n], hypotheses, groups, temperature)
-        if recompute:
-            weighted, weight = checkpoint(_weighted_source_cost, *args, use_reentrant=False)
-        else:
-            weighted, weight = _weighted_source_cost(*args)
+        args = (ref, src_n, src_P_ref[:, n], hypotheses, groups, temperature, policy)
+        weighted, weight = policy.call(_weighted_source_cost, *args, size=size, min_size=min_size)
         weight_sum = weight_sum + weight
         fused = fused + weighted
         del weighted, weight
-    return fused.div_(weight_sum.unsqueeze(1)) if lean else fused / weight_sum.unsqueeze(1)
+    return fused / weight_sum.unsqueeze(1)
 
 
-# Elements of one source's warped volume (B x C x D x H x W) from which a training step recomputes it in
-# the backward (fused_cost_volume). Measured with it on and off, alternating in one process: see the
-# docs/performance.md, "Training memory".
-RECOMPUTE_MIN_ELEMENTS = 1 << 21
+def _fused_cost_volume_in_place(
+    ref: torch.Tensor,
+    sources: Sequence[torch.Tensor],
+    src_P_ref: torch.Tensor,
+    hypotheses: torch.Tensor,
+    groups: int,
+    temperature: float,
+    policy: ExecutionPolicy,
+) -> torch.Tensor:
+    """:func:`fused_cost_volume` without autograd: the products and sums go in place into the warped
+    volume and the running sum, and each source's volume is freed once added (the same float operations
+    in the same order: the same values)."""
+    weight_sum: torch.Tensor | float = 1e-8
+    fused: torch.Tensor | float = 0.0
+    C = ref.shape[1]
+    for n, src_n in enumerate(sources):
+        warped = policy.warp(src_n, src_P_ref[:, n], hypotheses)
+        corr = group_correlation(ref, warped, groups, in_place=True)
+        del warped
+        weight = _visibility_weight(corr, temperature, C)
+        weight_sum = weight_sum + weight
+        if n > 0:
+            fused.add_(corr.mul_(weight.unsqueeze(1)))
+        else:
+            fused = fused + weight.unsqueeze(1) * corr
+        del corr, weight
+    return fused.div_(weight_sum.unsqueeze(1))
 
 
 def _visibility_weight(corr: torch.Tensor, temperature: float, channels: int) -> torch.Tensor:
@@ -115,9 +119,10 @@ def _weighted_source_cost(
     hypotheses: torch.Tensor,
     groups: int,
     temperature: float,
+    policy: ExecutionPolicy,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One source's ``(w * corr, w)`` of :func:`fused_cost_volume` (with autograd)."""
-    corr = group_correlation(ref, plane_sweep_warp(src, src_P_ref, hypotheses), groups)
+    """One source's ``(w * corr, w)`` of :func:`fused_cost_volume`."""
+    corr = group_correlation(ref, policy.warp(src, src_P_ref, hypotheses), groups)
     weight = _visibility_weight(corr, temperature, ref.shape[1])
     return weight.unsqueeze(1) * corr, weight
 
@@ -161,14 +166,15 @@ def run_stage(
     hypotheses: torch.Tensor,
     groups: int,
     temperature: float,
+    policy: ExecutionPolicy = PLAIN,
 ) -> dict[str, torch.Tensor]:
-    """Cost volume -> regulariser -> softmax -> depth for one stage.
+    """Cost volume -> regulariser -> softmax -> depth for one stage, run as ``policy`` says.
 
     Returns the keys of :func:`depth_readout` plus ``hypotheses`` and ``prob_volume``
     (``[B, D, H, W]``).
     """
-    volume = fused_cost_volume(ref, src, src_P_ref, hypotheses, groups, temperature)
-    prob = torch.softmax(regularizer(volume), dim=1)
+    volume = fused_cost_volume(ref, src, src_P_ref, hypotheses, groups, temperature, policy)
+    prob = torch.softmax(regularizer(volume, policy), dim=1)
     out = depth_readout(prob, hypotheses)
     out.update(hypotheses=hypotheses, prob_volume=prob)
     return out

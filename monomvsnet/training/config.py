@@ -38,6 +38,8 @@ RENAMED = {
     "train.mono_weights": "weights.mono",
     "train.edge_weights": "weights.edge",
     "train.random_backbones": "weights.random",
+    "model.fast_kernels": "compute.fast_kernels",
+    "model.fpn_decode_chunk": "compute.fpn_decode_chunk",
 }
 
 

@@ -74,6 +74,7 @@ def build_trainer(
     # Initialised from train.seed (the same on every rank) and the weights; a resumed run's checkpoint
     # loads every weight below.
     model = build_model(cfg.model, None if checkpoint is not None else cfg.weights, seed=cfg.train.seed)
+    model.set_runtime(cfg.compute)  # how it runs (fast kernels, FPN chunks): not part of the model config
     loss = MonoMVSLoss(cfg.loss, generator=torch.Generator(device=dist.device))
     visuals = partial(mvs_visuals, error_max=cfg.log.error_vis_max)
     trainer = Trainer(cfg, model, loss, train_set, val_set, mvs_metrics, visuals, MODEL_INPUTS, dist)
