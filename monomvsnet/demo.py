@@ -32,12 +32,12 @@ import numpy as np
 from .config.resources import shipped_preset
 from .config.sections import DatasetSection
 from .data.io import read_pfm
+from .data.outputs import ScanOutputs, copy_cams_and_images, write_maps
 from .eval.depth import evaluate_folder
 from .eval.dtu import evaluate_scan
 from .fusion.config import load_fusion_config
 from .fusion.scan import fuse_scan
 from .inference.config import load_inference_config
-from .inference.layout import ScanOutputs, copy_cams_and_images, write_maps
 from .inference.runner import run_inference
 from .synthetic.layouts import render_scene
 from .utils.atomic import (

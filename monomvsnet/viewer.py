@@ -28,8 +28,8 @@ import numpy as np
 
 from .data.cams import read_cam_file
 from .data.io import read_image, read_pfm
-from .eval.pointcloud import read_ply_points
-from .inference.layout import ScanOutputs, is_scan_dir, read_cam, read_confidence, read_depth, read_view_image
+from .data.outputs import ScanOutputs, is_scan_dir, read_cam, read_confidence, read_depth, read_view_image
+from .data.ply import read_ply_points
 from .utils.errors import UserError, run_cli
 
 THUMBNAIL_WIDTH = 160  # pixels of a frustum's image

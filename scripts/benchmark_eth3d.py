@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from monomvsnet.data.ply import write_ply
 from monomvsnet.eval.eth3d import write_mlp
-from monomvsnet.eval.pointcloud import write_ply
 
 ROOM = np.array([[-5.0, -4.0, -1.0], [5.0, 4.0, 2.0]])  # min, max corner (m)
 SCANNERS = [np.array([-2.0, -1.0, 0.0]), np.array([2.5, 1.5, 0.2])]

@@ -321,7 +321,7 @@ def compare_points(a, b) -> float:
 
 
 def check_test_and_fusion(device: torch.device, sizes: dict, out_dir: Path) -> dict:
-    from monomvsnet.eval.pointcloud import read_ply_points
+    from monomvsnet.data.ply import read_ply_points
 
     W, H, V = sizes["scene"]
     scene = render(out_dir / "test_scene", W, H, V, "generic")

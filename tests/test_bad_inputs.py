@@ -25,12 +25,12 @@ from monomvsnet.config.io import ConfigError
 from monomvsnet.data.cams import read_cam_file, write_cam_file
 from monomvsnet.data.io import MVSFormatError, read_image, read_pfm, write_image, write_pfm
 from monomvsnet.data.pairs import read_pair_file, write_pair_file
+from monomvsnet.data.ply import ply_vertex_count, read_ply_points, write_ply
 from monomvsnet.data.registry import build_dataset
 from monomvsnet.demo import score_cloud, summary
 from monomvsnet.eval import depth as eval_depth
 from monomvsnet.eval import dtu as eval_dtu
 from monomvsnet.eval.metrics import depth_error_metrics
-from monomvsnet.eval.pointcloud import ply_vertex_count, read_ply_points, write_ply
 from monomvsnet.eval.tanks.evaluate import (
     evaluate_scene,
     read_crop_volume,

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from monomvsnet.data.io import MVSFormatError, read_pfm, write_pfm
-from monomvsnet.eval.pointcloud import write_ply
+from monomvsnet.data.ply import write_ply
 from monomvsnet.eval.tanks.evaluate import write_trajectory
 from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.utils.errors import UserError, one_line, run_cli

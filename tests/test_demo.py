@@ -17,6 +17,7 @@ import pytest
 
 from monomvsnet.data.cams import read_cam_file, write_cam_file
 from monomvsnet.data.io import read_image, read_pfm, write_image
+from monomvsnet.data.outputs import ScanOutputs, write_maps
 from monomvsnet.demo import (
     AFTER_TRAINING_IN_STEPS,
     SCENE_SIZE,
@@ -30,7 +31,6 @@ from monomvsnet.demo import (
     write_plane_baseline,
 )
 from monomvsnet.fusion.scan import fuse_scan
-from monomvsnet.inference.layout import ScanOutputs, write_maps
 from monomvsnet.synthetic.layouts import render_scene
 
 pytestmark = (

@@ -6,10 +6,10 @@ import pytest
 
 from monomvsnet.data.colmap_text import quaternion_to_rotation, read_text_model, rotation_to_quaternion
 from monomvsnet.data.eth3d import ETH3DConfig, ETH3DDataset
+from monomvsnet.data.ply import write_ply
 from monomvsnet.data.registry import build_dataset
 from monomvsnet.data.views import read_scan_list
 from monomvsnet.eval.eth3d import evaluate, read_mlp, read_xyz_float32
-from monomvsnet.eval.pointcloud import write_ply
 from monomvsnet.sfm.colmap import ColmapError
 from monomvsnet.synthetic.eth3d import SCENE, write_eth3d_scene
 

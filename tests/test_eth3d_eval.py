@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
+from monomvsnet.data.ply import write_ply
 from monomvsnet.eval.eth3d import ETH3DEvalConfig, evaluate, read_mlp, write_mlp
 from monomvsnet.eval.eth3d.cli import main
 from monomvsnet.eval.eth3d.evaluate import _classify_in_scan, accuracy, completeness
-from monomvsnet.eval.pointcloud import write_ply
 
 WALL = 2.0  # metres from each scanner, on the scan frame's plane x = WALL
 HALF_ANGLE, STEP = 0.12, 8e-4  # radians: the beam grid (1.6 mm apart on the wall, inside every beam cone)

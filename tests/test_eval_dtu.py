@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import scipy.io
 
+from monomvsnet.data.ply import read_ply_points, write_ply
 from monomvsnet.eval import dtu
 from monomvsnet.eval.depth import depth_metrics, mean_metrics
-from monomvsnet.eval.pointcloud import capped_nn_distance, read_ply_points, reduce_points, write_ply
+from monomvsnet.eval.pointcloud import capped_nn_distance, reduce_points
 
 
 def sequential_reduce(points: np.ndarray, radius: float, order: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ from monomvsnet import synthetic
 from monomvsnet.config.io import ConfigError
 from monomvsnet.data.cams import read_cam_file
 from monomvsnet.data.io import read_image, read_pfm, write_image
+from monomvsnet.data.outputs import ScanOutputs, write_maps
 from monomvsnet.eval.dtu import evaluate_scan
 from monomvsnet.fusion.cli import cli_main
 from monomvsnet.fusion.config import (
@@ -35,7 +36,6 @@ from monomvsnet.fusion.config import (
 from monomvsnet.fusion.kernel import LevelCounter, LevelIndex, fuse_view
 from monomvsnet.fusion.scan import fuse_scan, run_fusion
 from monomvsnet.geometry import projection_matrix
-from monomvsnet.inference.layout import ScanOutputs, write_maps
 
 REPO = Path(__file__).resolve().parents[1]
 W, H, V = 160, 128, 16

@@ -21,8 +21,7 @@ LAYERS = [
     ["monomvsnet.sfm.colmap_model"],  # the sparse-model type and its pycolmap reader (loaders read it too)
     ["monomvsnet.geometry", "monomvsnet.sampling"],  # camera maths and depth hypotheses
     ["monomvsnet.models"],  # the network and its builder
-    ["monomvsnet.data"],  # file formats and loaders
-    ["monomvsnet.inference.layout"],  # the inference-to-fusion file layout (fusion and eval read it)
+    ["monomvsnet.data"],  # file formats (PLY, the inference output files) and loaders
     ["monomvsnet.eval"],  # metrics and benchmarks' evaluation
     ["monomvsnet.synthetic"],  # the synthetic scene renderer
     ["monomvsnet.training", "monomvsnet.fusion"],
@@ -129,7 +128,7 @@ def test_files_stay_short():
 # A module, the modules importing it must not load with it, and names it must still give on first use.
 LIGHT_IMPORTS = [
     (
-        "monomvsnet.inference.layout",  # fusion and eval, below the runner, import it
+        "monomvsnet.data.outputs",  # the inference output files: fusion and eval, below the runner, read them
         ["torch", "monomvsnet.inference.config", "monomvsnet.inference.runner", "monomvsnet.inference.cli"],
         "from monomvsnet.inference import InferenceConfig, build_runner, cli_main, load_inference_config, "
         "run_inference",

@@ -1,12 +1,11 @@
-"""The inference-to-fusion file layout (monomvsnet.inference.layout): paths; one view written, read back."""
+"""The inference-to-fusion file layout (monomvsnet.data.outputs): paths; one view written, read back."""
 
 import numpy as np
 import pytest
 
 from monomvsnet.data.cams import CAM_NUM_DEPTH
 from monomvsnet.data.io import MVSFormatError, write_pfm
-from monomvsnet.data.pairs import write_pair_file
-from monomvsnet.inference.layout import (
+from monomvsnet.data.outputs import (
     ScanOutputs,
     copy_cams_and_images,
     is_scan_dir,
@@ -15,6 +14,7 @@ from monomvsnet.inference.layout import (
     write_maps,
     write_view,
 )
+from monomvsnet.data.pairs import write_pair_file
 
 H, W = 12, 16
 

@@ -39,8 +39,8 @@ import yaml
 from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.data.cams import read_cam_file, write_cam_file
 from monomvsnet.data.io import read_image, read_pfm, write_image, write_pfm
+from monomvsnet.data.outputs import ScanOutputs
 from monomvsnet.eval.tanks.evaluate import write_trajectory
-from monomvsnet.inference.layout import ScanOutputs
 from monomvsnet.models.checkpoint import save_model_checkpoint
 from monomvsnet.synthetic.eth3d import MM_TO_M, write_eth3d_scene
 from monomvsnet.synthetic.layouts import render_scene

@@ -17,9 +17,9 @@ import pytest
 from monomvsnet.config.resources import shipped_preset
 from monomvsnet.data.cams import read_cam_file
 from monomvsnet.data.io import read_image, read_pfm, write_image
+from monomvsnet.data.outputs import ScanOutputs, write_maps
 from monomvsnet.fusion.config import load_fusion_config
 from monomvsnet.fusion.scan import fuse_scan
-from monomvsnet.inference.layout import ScanOutputs, write_maps
 from monomvsnet.report.cli import main
 from monomvsnet.report.inputs import find_run, load_view, scan_depth_range
 from monomvsnet.report.panels import draw_row

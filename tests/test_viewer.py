@@ -16,10 +16,10 @@ import pytest
 
 from monomvsnet.config.resources import shipped_preset
 from monomvsnet.data.io import read_image, read_pfm, write_image
-from monomvsnet.eval.pointcloud import write_ply
+from monomvsnet.data.outputs import ScanOutputs, write_maps
+from monomvsnet.data.ply import write_ply
 from monomvsnet.fusion.config import load_fusion_config
 from monomvsnet.fusion.scan import fuse_scan
-from monomvsnet.inference.layout import ScanOutputs, write_maps
 from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.viewer import CameraView, backproject_view, cameras_from_outputs, main
 

@@ -1,1 +1,1 @@
-"""Dataset IO, loaders and the synthetic scene renderer."""
+"""File formats (PFM and images, cams, pairs, PLY, the per-scan inference outputs) and the dataset loaders."""

@@ -41,9 +41,10 @@ import numpy as np
 import scipy.io
 
 from ..data.io import MVSFormatError
+from ..data.ply import read_ply_points, write_ply
 from ..utils.atomic import atomic_open, atomic_write_json
 from ..utils.errors import run_cli
-from .pointcloud import capped_nn_distance, error_colours, read_ply_points, reduce_points, write_ply
+from .pointcloud import capped_nn_distance, error_colours, reduce_points
 
 logger = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 from ..config.io import ConfigError, check_required, load_config, merge, parse_overrides
 from ..config.resources import preset_path
-from ..inference.layout import (
+from ..data.outputs import (
     PAIR_NAME,
 )
 from ..utils.errors import UserError

@@ -18,10 +18,7 @@ from tqdm import tqdm
 
 from ..config.io import check_required
 from ..data.io import imwrite_atomic
-from ..data.pairs import read_pair_file
-from ..eval.pointcloud import write_ply
-from ..geometry import backproject, projection_matrix
-from ..inference.layout import (
+from ..data.outputs import (
     ScanOutputs,
     is_scan_dir,
     read_cam,
@@ -29,6 +26,9 @@ from ..inference.layout import (
     read_depth,
     read_view_image,
 )
+from ..data.pairs import read_pair_file
+from ..data.ply import write_ply
+from ..geometry import backproject, projection_matrix
 from ..utils.atomic import (
     atomic_open,
     atomic_write_json,

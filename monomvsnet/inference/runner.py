@@ -22,6 +22,7 @@ from tqdm import tqdm
 from ..config.io import MISSING, ConfigError
 from ..config.io import save_yaml as save_config_yaml
 from ..data.common import MVSDataset
+from ..data.outputs import ScanOutputs, write_view
 from ..data.pairs import write_pair_file
 from ..models.checkpoint import build_model
 from ..models.monomvsnet import MonoMVSNet
@@ -40,7 +41,6 @@ from ..utils.distributed import DistInfo, init_distributed
 from ..utils.malloc import peak_memory_gb
 from ..utils.run_dir import check_output_folder, claim_staging, mark_folder, release_lock
 from .config import PAIR_FILES, InferenceConfig, build_test_dataset, confidence_mode, model_keys
-from .layout import ScanOutputs, write_view
 
 logger = logging.getLogger(__name__)
 

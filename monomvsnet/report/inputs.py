@@ -1,7 +1,7 @@
 """What a report shows, found and read: the scans and views of a test.py output folder (or of the demo's
 folder), their ground truth and the fusion records (:func:`find_run`, :func:`load_view`).
 
-A *test.py output folder* holds scan folders (:func:`monomvsnet.inference.layout.is_scan_dir`) and, once
+A *test.py output folder* holds scan folders (:func:`monomvsnet.data.outputs.is_scan_dir`) and, once
 the run has completed, ``config.yaml``. The *demo's folder* (``python -m monomvsnet.demo --out DIR``)
 holds ``metrics.json``, the test.py output folder ``depth/``, the rendered scene (its GT depth in
 ``scene/generic/depths``) and the fusion records next to ``points.ply``. A fusion record
@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from ..data.io import check_depth_values, read_pfm
+from ..data.outputs import ScanOutputs, ViewOutput, is_scan_dir, read_view
 from ..eval.depth import depth_metrics
-from ..inference.layout import ScanOutputs, ViewOutput, is_scan_dir, read_view
 from ..utils.errors import UserError
 
 PathLike = str | os.PathLike
@@ -280,7 +280,7 @@ def scan_depth_range(scan: ScanInputs) -> tuple[float, float]:
     Raises:
         ReportError: a camera file without a depth range.
     """
-    from ..inference.layout import read_cam
+    from ..data.outputs import read_cam
 
     lo, hi = [], []
     for v in scan.views:

@@ -35,9 +35,9 @@ from ..data.cams import write_cam_file
 from ..data.colmap_text import write_text_model
 from ..data.io import write_image
 from ..data.pairs import write_pair_file
+from ..data.ply import write_ply
 from ..data.sparse import SparseViewConfig, depth_ranges, select_sources, view_selection_scores
 from ..eval.eth3d.mlp import write_mlp
-from ..eval.pointcloud import write_ply
 from ..sfm.colmap_model import SparseScene
 from ..utils.atomic import atomic_copy
 from .render import backproject, render_view, to_uint8

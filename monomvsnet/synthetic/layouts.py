@@ -19,8 +19,8 @@ from scipy import ndimage
 from ..data.cams import CAM_NUM_DEPTH, write_cam_file
 from ..data.io import imwrite_atomic, write_image, write_pfm
 from ..data.pairs import write_pair_file
+from ..data.ply import write_ply
 from ..data.views import view_selection_score
-from ..eval.pointcloud import write_ply
 from ..utils.atomic import atomic_write_bytes, atomic_write_json
 from .render import backproject, crop_margins, raw_camera, render_view, to_uint8
 from .scene import affine, make_cameras, make_scene, scene_mesh

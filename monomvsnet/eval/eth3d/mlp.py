@@ -12,8 +12,8 @@ import numpy as np
 import plyfile
 
 from ...data.io import MVSFormatError
+from ...data.ply import ply_vertex_count
 from ...utils.atomic import atomic_write_text
-from ..pointcloud import ply_vertex_count
 
 PathLike = str | os.PathLike
 

@@ -13,8 +13,8 @@ import open3d as o3d
 
 from ...config.io import ConfigError
 from ...data.io import MVSFormatError
+from ...data.ply import read_ply_points
 from ...utils.atomic import atomic_open, atomic_path, atomic_write_json
-from ..pointcloud import read_ply_points
 
 # Distance threshold tau per training scene (toolbox config.py; GT units, metres).
 TRAINING_TAU = {

@@ -12,10 +12,10 @@ from pathlib import Path
 from ...config.io import ConfigError
 from ...config.resources import shipped_split_list
 from ...data.io import MVSFormatError
+from ...data.ply import ply_vertex_count
 from ...data.views import read_scan_list
 from ...utils.atomic import atomic_copy, atomic_write_text
 from ...utils.errors import UserError
-from ..pointcloud import ply_vertex_count
 from .evaluate import read_trajectory
 
 logger = logging.getLogger(__name__)
