@@ -16,10 +16,9 @@ import torch.nn as nn
 from test_model import make_inputs
 
 from monomvsnet import ModelConfig, MonoMVSNet
-from monomvsnet.config.model import LossConfig
 from monomvsnet.models.fpn import FPN4
 from monomvsnet.models.mono import mono_prior
-from monomvsnet.training.losses import MonoMVSLoss
+from monomvsnet.training.losses import LossConfig, MonoMVSLoss
 
 B, V, H, W = 2, 3, 64, 64
 TOL = dict(rtol=1e-4, atol=1e-5)  # float rounding (per-view calls sum the statistics in another order)

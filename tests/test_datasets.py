@@ -14,7 +14,6 @@ import torch
 from torch.utils.data import DataLoader
 
 from monomvsnet import ModelConfig, MonoMVSNet
-from monomvsnet.config.model import LossConfig
 from monomvsnet.data.augment import (
     JitterParams,
     adjust_hue,
@@ -30,7 +29,7 @@ from monomvsnet.data.sizes import fit_size, nearest_resize
 from monomvsnet.data.tanks import center_crop_to_multiple
 from monomvsnet.data.views import read_scan_list
 from monomvsnet.synthetic.layouts import render_scene
-from monomvsnet.training.losses import MonoMVSLoss
+from monomvsnet.training.losses import LossConfig, MonoMVSLoss
 
 W, H, NUM_VIEWS = 320, 256, 6  # multiples of 64: the DTU-training and BlendedMVS loaders do not resize
 TNT_W, TNT_H = 1920, 1080

@@ -6,8 +6,8 @@ import math
 import pytest
 import torch
 
-from monomvsnet.config.model import LossConfig
 from monomvsnet.training.losses import (
+    LossConfig,
     MonoMVSLoss,
     _random_valid_pixels,
     cross_entropy_loss,

@@ -1,2 +1,2 @@
-"""Configuration: model and loss dataclasses, the sections shared by training and inference, YAML I/O,
-the shipped presets."""
+"""Configuration: the model dataclass, the sections shared by training and inference, YAML I/O, the shipped
+presets."""

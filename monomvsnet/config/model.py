@@ -182,32 +182,3 @@ class ModelConfig:
         if unknown:
             raise ValueError(f"unknown model config key(s) {unknown}; known keys: {sorted(known)}")
         return cls(**values)
-
-
-CE_TARGETS = ("depth", "inverse")
-
-
-@dataclass
-class LossConfig:
-    """Configuration of :class:`monomvsnet.training.losses.MonoMVSLoss` (defaults = the paper's DTU loss)."""
-
-    stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
-    # CE target = the hypothesis nearest to GT in "depth" (reference) or in "inverse" depth.
-    ce_target: str = "depth"
-    use_rc: bool = True  # RCL ablation switch (paper Table 3)
-    rc_weight: float = 0.01  # gamma of the relative-consistency term (reference value)
-    rc_num_pairs: int = 32768  # M = 512 * 4^3 pairs per image
-    # Pixels entering the RC loss: GT mask OR final confidence above this (reference: 0.3).
-    rc_confidence_threshold: float = 0.3
-    # Reference behaviour: draw pairs from the pixels of the whole batch, so a pair can join two
-    # different images. Default: pairs within each image.
-    rc_pairs_across_batch: bool = False
-
-    def __post_init__(self) -> None:
-        self.stage_weights = tuple(float(w) for w in self.stage_weights)
-        if self.ce_target not in CE_TARGETS:
-            raise ValueError(f"loss.ce_target={self.ce_target!r}; expected one of {CE_TARGETS}")
-        if self.rc_num_pairs < 1:
-            raise ValueError(f"loss.rc_num_pairs={self.rc_num_pairs} must be >= 1")
-        if self.rc_weight < 0:
-            raise ValueError(f"loss.rc_weight={self.rc_weight} must be >= 0")

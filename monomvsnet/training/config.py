@@ -4,11 +4,12 @@
     check_run_config(cfg)               # required keys, choices, files and folders, by dotted key
 
 A run is ``RunConfig{model, loss, data, weights, compute, train, log}``: ``model``/``loss`` are the
-network's and the objective's own dataclasses (:mod:`monomvsnet.config.model`), ``data.train``/``data.val``,
-``weights`` and ``compute`` the sections that inference shares (:mod:`monomvsnet.config.sections`), the rest
-lives here. YAML files in ``configs/`` hold overrides of these defaults only; :mod:`monomvsnet.config.io`
-does the merging and rejects unknown keys and wrong types, naming the dotted key. The keys renamed when
-the sections were shared (:data:`RENAMED`) are still read, with a warning naming the new key.
+network's and the objective's own dataclasses (:mod:`monomvsnet.config.model`, :mod:`.losses`),
+``data.train``/``data.val``, ``weights`` and ``compute`` the sections that inference shares
+(:mod:`monomvsnet.config.sections`), the rest lives here. YAML files in ``configs/`` hold overrides of
+these defaults only; :mod:`monomvsnet.config.io` does the merging and rejects unknown keys and wrong
+types, naming the dotted key. The keys renamed when the sections were shared (:data:`RENAMED`) are still
+read, with a warning naming the new key.
 """
 
 from __future__ import annotations
@@ -19,12 +20,13 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from ..config.io import MISSING, ConfigError, load_config, missing_keys
-from ..config.model import LossConfig, ModelConfig
+from ..config.model import ModelConfig
 from ..config.resources import preset_path, split_list
 from ..config.sections import ComputeSection, DatasetSection, WeightsSection
 from ..data.common import MVSDataConfig
 from ..data.registry import dataset_config as section_config
 from ..utils.run_dir import MARKER, check_inputs_apart, check_not_protected, read_marker
+from .losses import LossConfig
 
 BEST_MODES = ("min", "max")
 RUN_PARTS = ("config.yaml", "checkpoints", "tb")  # what a run writes into log.run_dir, nothing else
