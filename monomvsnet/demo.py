@@ -39,7 +39,7 @@ from .fusion.config import load_fusion_config
 from .fusion.scan import fuse_scan
 from .inference.config import load_inference_config
 from .inference.runner import run_inference
-from .synthetic.layouts import render_scene
+from .synthetic.dataset_folders import render_scene
 from .utils.atomic import (
     atomic_write_json,
     recover_interrupted_swap,

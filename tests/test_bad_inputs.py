@@ -44,7 +44,7 @@ from monomvsnet.fusion.scan import run_fusion
 from monomvsnet.sfm.colmap import ConvertConfig, write_scene
 from monomvsnet.sfm.colmap_model import ColmapError, SparseScene
 from monomvsnet.sfm.steps import ReconstructError, list_images
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.utils.errors import UserError, one_line
 
 W = H = 128

@@ -21,7 +21,7 @@ import pytest
 from monomvsnet.data.io import MVSFormatError, read_pfm, write_pfm
 from monomvsnet.data.ply import write_ply
 from monomvsnet.eval.tanks.evaluate import write_trajectory
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.utils.errors import UserError, one_line, run_cli
 
 REPO = Path(__file__).resolve().parents[1]

@@ -19,7 +19,7 @@ from monomvsnet.inference import config as inference_config
 from monomvsnet.inference import runner as inference_runner
 from monomvsnet.inference.config import InferenceConfig, load_inference_config
 from monomvsnet.models import checkpoint
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.training import run
 from monomvsnet.training.config import RunConfig, check_run_config, load_run_config
 

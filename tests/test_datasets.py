@@ -28,7 +28,7 @@ from monomvsnet.data.registry import DATASETS, build_dataset
 from monomvsnet.data.sizes import fit_size, nearest_resize
 from monomvsnet.data.tanks import center_crop_to_multiple
 from monomvsnet.data.views import read_scan_list
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.training.losses import LossConfig, MonoMVSLoss
 
 W, H, NUM_VIEWS = 320, 256, 6  # multiples of 64: the DTU-training and BlendedMVS loaders do not resize

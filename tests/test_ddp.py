@@ -20,7 +20,7 @@ from torch.utils.data import Dataset, default_collate
 from monomvsnet.eval.metrics import mvs_metrics
 from monomvsnet.models.checkpoint import build_model
 from monomvsnet.models.weights import load_torch_file
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.training.config import check_run_config, load_run_config
 from monomvsnet.training.losses import MonoMVSLoss
 from monomvsnet.training.run import build_datasets

@@ -31,7 +31,7 @@ from monomvsnet.demo import (
     write_plane_baseline,
 )
 from monomvsnet.fusion.scan import fuse_scan
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 
 pytestmark = (
     pytest.mark.slow

@@ -62,7 +62,7 @@ from monomvsnet.eval.metrics import mvs_metrics
 from monomvsnet.fusion.config import FusionConfig, rule_for_scan
 from monomvsnet.inference.config import load_inference_config
 from monomvsnet.models.checkpoint import build_model
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.training.config import load_run_config
 from monomvsnet.training.losses import MonoMVSLoss
 from monomvsnet.training.run import build_datasets

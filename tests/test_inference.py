@@ -35,7 +35,7 @@ from monomvsnet.inference.config import (
 from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.checkpoint import build_model, save_model_checkpoint
 from monomvsnet.models.stage import final_confidence
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.synthetic.scene import build_scene, scene_mesh
 
 REPO = Path(__file__).resolve().parents[1]

@@ -17,7 +17,7 @@ from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.models.fpn import FPN4
 from monomvsnet.models.kernels import batch_norm, conv3d
 from monomvsnet.models.regularizer import CostRegularizer
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.training.run import main as train_main
 from monomvsnet.utils.ops import argmin_dim1
 

@@ -42,8 +42,8 @@ from monomvsnet.data.io import read_image, read_pfm, write_image, write_pfm
 from monomvsnet.data.outputs import ScanOutputs
 from monomvsnet.eval.tanks.evaluate import write_trajectory
 from monomvsnet.models.checkpoint import save_model_checkpoint
+from monomvsnet.synthetic import render_scene
 from monomvsnet.synthetic.eth3d import MM_TO_M, write_eth3d_scene
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.synthetic.render import render_view
 from monomvsnet.synthetic.scene import make_scene
 

@@ -23,7 +23,7 @@ from monomvsnet.fusion.scan import fuse_scan
 from monomvsnet.report.cli import main
 from monomvsnet.report.inputs import find_run, load_view, scan_depth_range
 from monomvsnet.report.panels import draw_row
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.utils.run_dir import MARKER
 
 VIEWS = 6

@@ -16,7 +16,7 @@ from monomvsnet.config.io import ConfigError
 from monomvsnet.eval.metrics import depth_error_metrics, mvs_metrics
 from monomvsnet.models.checkpoint import build_model
 from monomvsnet.models.weights import load_torch_file
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.training.checkpoints import list_checkpoints
 from monomvsnet.training.config import RunConfig, check_run_config, load_run_config
 from monomvsnet.training.losses import MonoMVSLoss

@@ -33,7 +33,7 @@ from monomvsnet.sfm.colmap_model import ColmapError
 from monomvsnet.sfm.previous_run import OUTPUT_PARTS
 from monomvsnet.sfm.reconstruct import reconstruct
 from monomvsnet.sfm.steps import ReconstructConfig, ReconstructError
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.training.checkpoints import list_checkpoints
 from monomvsnet.training.run import main as train_main
 from monomvsnet.training.run import prepare

@@ -20,7 +20,7 @@ from monomvsnet.data.outputs import ScanOutputs, write_maps
 from monomvsnet.data.ply import write_ply
 from monomvsnet.fusion.config import load_fusion_config
 from monomvsnet.fusion.scan import fuse_scan
-from monomvsnet.synthetic.layouts import render_scene
+from monomvsnet.synthetic import render_scene
 from monomvsnet.viewer import CameraView, backproject_view, cameras_from_outputs, main
 
 CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")

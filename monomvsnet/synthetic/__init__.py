@@ -89,7 +89,7 @@ depth_interval = (depth_max - depth_min) / (N - 1), so the N hypotheses d_min + 
 """
 
 from .cli import main
-from .layouts import DEFAULT_SIZE, LAYOUTS, render_scene
+from .dataset_folders import DEFAULT_SIZE, LAYOUTS, render_scene
 from .render import backproject, cast_depth, render_view
 from .scene import Scene, build_scene, make_cameras, make_scene, scene_mesh
 

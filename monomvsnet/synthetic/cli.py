@@ -7,7 +7,7 @@ import inspect
 import logging
 
 from ..utils.errors import run_cli
-from .layouts import LAYOUTS, check_layouts, check_lights, check_size, render_scene
+from .dataset_folders import LAYOUTS, check_layouts, check_lights, check_size, render_scene
 
 DESCRIPTION = (
     "Synthetic DTU-scale multi-view-stereo scene, ray cast with Open3D on the CPU, deterministic per seed."

@@ -1,4 +1,5 @@
-"""Write the rendered scene in the layouts of the loaders and evaluators: :func:`render_scene`."""
+"""Write the rendered scene as the dataset folders that the loaders and evaluators read (one per name of
+:data:`LAYOUTS`): :func:`render_scene`."""
 
 from __future__ import annotations
 

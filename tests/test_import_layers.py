@@ -1,6 +1,6 @@
-"""The package layout follows the pipeline: every module imports only from its own subpackage or from a
-layer below it, a low module of a subpackage loads none of its higher ones, every ``monomvsnet`` import
-in the project names a module that exists, and files stay short enough to read in one sitting."""
+"""The package's import layers follow the pipeline: every module imports only from its own subpackage or
+from a layer below it, a low module of a subpackage loads none of its higher ones, every ``monomvsnet``
+import in the project names a module that exists, and files stay short enough to read in one sitting."""
 
 import ast
 import os
