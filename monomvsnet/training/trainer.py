@@ -44,14 +44,13 @@ Failure behaviour (see also :mod:`monomvsnet.utils.atomic`):
 
 from __future__ import annotations
 
-import bisect
 import logging
 import math
-import time
 import warnings
 from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
+from typing import NoReturn
 
 import torch
 import torch.distributed as tdist
@@ -61,20 +60,26 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
-from ..config.io import ConfigError
+from ..config.io import ConfigError, to_dict
+from ..models.weights import check_and_load_state_dict
 from ..utils.distributed import (
     STREAM_LOADER,
     STREAM_LOSS,
+    STREAM_VAL,
     DistInfo,
     ShardSampler,
+    capture_rng_state,
+    derive_seed,
+    gather_objects,
     mean_over_ranks,
+    restore_rng_state,
     seed_process,
 )
-from ..utils.run_dir import release_lock
-from .checkpoints import CheckpointMixin
+from .checkpoints import RunFolder
 from .config import RunConfig
-from .signals import StopSignalMixin
-from .validation import ValidationMixin, scalars, to_device
+from .optim import pack_gradients, warmup_multistep
+from .signals import StopSignals
+from .validation import Summaries, Validator, autocast, forward, scalars, to_device
 
 logger = logging.getLogger(__name__)
 
@@ -82,55 +87,14 @@ logger = logging.getLogger(__name__)
 MODEL_INPUTS = ("images", "intrinsics", "extrinsics", "depth_range", "edge_images")
 
 
-def pack_gradients(params: Sequence[torch.Tensor]) -> bool:
-    """Move the parameters' gradients into one flat buffer per device and dtype, values kept.
-
-    Autograd allocates each gradient in the backward, among that step's activations. The few hundred
-    small gradients then live on through the next step and split the freed heap into pieces that its
-    large activations do not fit, so the heap grows past what one step needs. In one block, and zeroed in
-    place from then on (``zero_grad(set_to_none=False)``), they leave the heap whole. The steps stay the
-    same bit for bit: the backward adds each gradient to a zeroed one (``0 + g == g``). A gradient of a
-    layout other than the parameter's contiguous one stays where it is.
-
-    Returns:
-        Whether any gradient was moved (False before the first backward).
-    """
-    groups: dict[tuple, list[torch.Tensor]] = {}
-    for p in params:
-        if p.grad is not None and p.grad.is_contiguous() and p.is_contiguous() and not p.grad.is_sparse:
-            groups.setdefault((p.grad.device, p.grad.dtype), []).append(p)
-    for (device, dtype), members in groups.items():
-        flat = torch.empty(sum(p.numel() for p in members), device=device, dtype=dtype)
-        offset = 0
-        for p in members:
-            view = flat[offset : offset + p.numel()].view_as(p)
-            view.copy_(p.grad)
-            p.grad = view
-            offset += p.numel()
-    return bool(groups)
-
-
-def warmup_multistep(
-    steps_per_epoch: int, milestones: Sequence[int], gamma: float, warmup_iters: int, warmup_factor: float
-) -> Callable[[int], float]:
-    """LR factor of iteration ``it`` (the authors' WarmupMultiStepLR, stepped every iteration): linear
-    warm-up from ``warmup_factor`` to 1 over ``warmup_iters`` iterations, times ``gamma`` per milestone
-    epoch reached (``it >= epoch x steps``)."""
-    steps = [m * steps_per_epoch for m in milestones]
-
-    def factor(it: int) -> float:
-        alpha = it / warmup_iters if it < warmup_iters else 1.0
-        return (warmup_factor * (1.0 - alpha) + alpha) * gamma ** bisect.bisect_right(steps, it)
-
-    return factor
-
-
-class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
+class Trainer:
     """Epoch/step loop with DDP, AMP, gradient clipping, a NaN guard, TensorBoard and checkpoints.
 
-    The loop is this class; the run folder and checkpoints (:class:`~.checkpoints.CheckpointMixin`), the
-    stop on SIGINT/SIGTERM (:class:`~.signals.StopSignalMixin`) and validation with the TensorBoard
-    logging (:class:`~.validation.ValidationMixin`) are methods of their own modules.
+    The loop and the training state are this class. It constructs its collaborators, each given only what
+    it uses: the run folder and its checkpoints (:class:`~.checkpoints.RunFolder`), the stop on
+    SIGINT/SIGTERM (:class:`~.signals.StopSignals`), the TensorBoard writer
+    (:class:`~.validation.Summaries`) and the validation pass with the best value so far
+    (:class:`~.validation.Validator`).
 
     Args:
         cfg: the run configuration (``train``, ``log`` and ``data.num_workers`` are used here).
@@ -200,28 +164,38 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
         self.train_loader = loader(
             train_set, bs, sampler=self.sampler, drop_last=True, generator=self.loader_generator
         )
-        self.val_loader = None
+        val_loader = None
         if val_set is not None:
             shard = list(range(dist.rank, len(val_set), dist.world_size))  # no padding: exact means
-            self.val_loader = loader(val_set, bs, sampler=shard, generator=self.loader_generator)
+            val_loader = loader(val_set, bs, sampler=shard, generator=self.loader_generator)
         factor = warmup_multistep(
             self.steps_per_epoch, t.milestones, t.lr_gamma, t.warmup_iters, t.warmup_factor
         )
         self.scheduler = LambdaLR(self.optimizer, factor)
 
         self.epoch = self.step = self.step_in_epoch = self.nonfinite_run = 0
-        self.best: float | None = None
         self.history: list[dict[str, float]] = []  # one record per step of this process
         self._grads_checked = False
         self._grads_packed = False  # pack_gradients() after the first step of this process
-        self._tic, self._tic_step = time.perf_counter(), 0
         self.run_dir = Path(cfg.log.run_dir)
         # The run folder is written from fit() on (after a resume's checkpoint has loaded), not here.
-        self.writer = None
+        self.run_folder = RunFolder(cfg, dist.is_main)
+        self.summaries = Summaries(bs * dist.world_size, visuals_fn)
+        self.stops = StopSignals(dist)
+        self.validator = Validator(
+            self.model,
+            val_loader,
+            loss_fn,
+            metrics_fn,
+            self.summaries,
+            dist,
+            self.model_inputs,
+            amp_dtype=self.amp_dtype,
+            seed=derive_seed(t.seed, dist.rank, STREAM_VAL),
+            best_metric=cfg.log.best_metric,
+            best_mode=cfg.log.best_mode,
+        )
         self.resumed = False  # load_state_dict() was called
-        self._opened = False
-        self._previous: Path | None = None  # the earlier run, moved aside until our first checkpoint
-        self._stop_signal: int | None = None
         self._saved_step: int | None = None
         self._seed()
 
@@ -237,6 +211,66 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
         gens = {k: (g, streams[k]) for k, g in self._generators().items()}
         seed_process(self.cfg.train.seed, self.dist.rank, gens)
 
+    # ------------------------------------------------------------------ state and checkpoints
+    def state_dict(self) -> dict:
+        """The full training state (a collective call under DDP: every rank's RNG states are gathered)."""
+        rngs = gather_objects(capture_rng_state(self._generators(), self.device), self.dist)
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "epoch": self.epoch,
+            "step": self.step,
+            "step_in_epoch": self.step_in_epoch,
+            "best": self.validator.best,
+            "world_size": self.dist.world_size,
+            "rng": rngs,
+            "config": to_dict(self.cfg),
+        }
+
+    def load_state_dict(self, state: dict, source: str = "checkpoint") -> None:
+        """Continue from :meth:`state_dict` (RNG states last, so nothing after this draws before training)."""
+        check_and_load_state_dict(self.model, state["model"], source)
+        self.optimizer.load_state_dict(state["optimizer"])
+        for group in self.optimizer.param_groups:  # a checkpoint's group settings replace ours; keep this one
+            group["foreach"] = self.optimizer.defaults["foreach"]
+        self.scheduler.load_state_dict(state["scheduler"])
+        if state["scaler"]:
+            self.scaler.load_state_dict(state["scaler"])
+        self.epoch, self.step, self.step_in_epoch = state["epoch"], state["step"], state["step_in_epoch"]
+        self.validator.best = state["best"]
+        self.resumed = True
+        if state["world_size"] == self.dist.world_size:
+            restore_rng_state(state["rng"][self.dist.rank], self._generators(), self.device)
+        else:
+            logger.warning(
+                "%s was written by %d processes, this run has %d: the data order and random streams "
+                "continue differently from the original run",
+                *(source, state["world_size"], self.dist.world_size),
+            )
+        logger.info("resumed from %s at epoch %d, step %d", source, self.epoch, self.step)
+
+    def open_run_dir(self) -> None:
+        """Rank 0, before the first step: the run folder opened (:meth:`RunFolder.open`), TensorBoard on."""
+        self.summaries.writer = self.run_folder.open(self.resumed)
+
+    def save_checkpoint(self, best: bool = False) -> Path:
+        """The training state as the checkpoint of this step (and ``best.pt``), written by rank 0."""
+        state = self.state_dict()
+        if self.dist.is_main and not self.run_folder.opened:
+            self.open_run_dir()
+        path = self.run_folder.save(state, self.step, best)
+        self._saved_step = self.step
+        return path
+
+    def _interrupt(self, improved: bool = False) -> NoReturn:
+        """Save a checkpoint of the last finished step (unless just saved) and raise TrainingInterrupted."""
+        path = self.run_folder.step_path(self.step)
+        if self._saved_step != self.step:
+            path = self.save_checkpoint(improved)
+        raise self.stops.interrupted(self.step, path, self.run_dir)
+
     # ------------------------------------------------------------------ loop
     def fit(self) -> list[dict[str, float]]:
         """Train until ``train.epochs`` (or ``train.max_steps``); returns this process's step records.
@@ -244,15 +278,16 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
         Raises:
             TrainingInterrupted: SIGINT/SIGTERM; a checkpoint of the last finished step was saved first.
         """
-        if self.dist.is_main and not self._opened:
+        if self.dist.is_main and not self.run_folder.opened:
             self.open_run_dir()
         try:
-            with self._stop_on_signals():
+            with self.stops.handled():
                 self._fit()
         except BaseException:
-            if self._previous is not None:
+            if self.run_folder.previous is not None:
                 logger.warning(
-                    "this run saved no checkpoint: the earlier run it replaces is still in %s", self._previous
+                    "this run saved no checkpoint: the earlier run it replaces is still in %s",
+                    self.run_folder.previous,
                 )
             raise
         return self.history
@@ -275,8 +310,7 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
         with bar, logging_redirect_tqdm():  # log lines above the bar; closed before an error propagates
             while self.epoch < t.epochs and self.step < max_steps:
                 self._run_epoch(bar, max_steps)
-        if self.writer is not None:
-            self.writer.flush()
+        self.summaries.flush()
 
     def _run_epoch(self, bar: tqdm, max_steps: float) -> None:
         cfg, bs = self.cfg, self.cfg.train.batch_size
@@ -289,7 +323,7 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
 
     def _run_steps(self, bar: tqdm, max_steps: float) -> None:
         cfg = self.cfg
-        for batch in self._batches():
+        for batch in self.stops.batches(self.train_loader, self._interrupt):
             record = self.train_step(batch)
             bar.update(1)
             bar.set_postfix(loss=f"{record['total']:.4f}", lr=f"{record['lr']:.2e}")
@@ -297,22 +331,19 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
             improved = False
             if epoch_done:
                 self.epoch, self.step_in_epoch = self.epoch + 1, 0
-                improved = self._update_best(self.validate())
+                improved = self.validator.improves(self.validator.validate(self.step, self.epoch))
             stop = self.step >= max_steps
             every = cfg.log.checkpoint_every
             at_epoch_end = epoch_done and (cfg.log.epoch_checkpoints or improved)
             if at_epoch_end or stop or (every and self.step % every == 0):
                 self.save_checkpoint(improved)
-            if self._stop_requested():  # SIGINT/SIGTERM on any rank
+            if self.stops.requested():  # SIGINT/SIGTERM on any rank
                 self._interrupt(improved)
             if epoch_done or stop:
                 break
 
     def _autocast(self):
-        return torch.autocast(self.device.type, self.amp_dtype, enabled=self.amp_dtype is not None)
-
-    def _forward(self, net: torch.nn.Module, batch: dict) -> dict:
-        return net(**{k: batch[k] for k in self.model_inputs if k in batch})
+        return autocast(self.device, self.amp_dtype)
 
     def train_step(self, batch: dict) -> dict[str, float]:
         """One optimiser step (skipped when the loss or gradient is not finite); returns its record."""
@@ -320,7 +351,7 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
         batch = to_device(batch, self.device)
         lr = self.optimizer.param_groups[0]["lr"]
         with self._autocast():
-            pred = self._forward(self.net, batch)
+            pred = forward(self.net, batch, self.model_inputs)
             losses = self.loss_fn(pred, batch)
         # In place once the gradients are packed (after this process's first step); until then there are none.
         self.optimizer.zero_grad(set_to_none=not self._grads_packed)
@@ -353,10 +384,11 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
         if self.step % self.cfg.log.summary_every == 0:
             with torch.no_grad():
                 values.update(scalars(self.metrics_fn(pred, batch)) if self.metrics_fn else {})
-            self._log_scalars("train", mean_over_ranks(values, self.dist), lr=lr, grad_norm=float(norm))
+            means = mean_over_ranks(values, self.dist)
+            self.summaries.scalars("train", means, self.step, lr=lr, grad_norm=float(norm))
         every = self.cfg.log.image_every
         if every and self.step % every == 0:
-            self._log_images("train", pred, batch)
+            self.summaries.images("train", pred, batch, self.step)
         return record
 
     def _check_every_parameter_has_grad(self) -> None:
@@ -379,8 +411,7 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
             "step %d: non-finite loss %s or gradient norm %s; step skipped (%d in a row, limit %d)",
             *(self.step, record["total"], record["grad_norm"], self.nonfinite_run, limit),
         )
-        if self.writer is not None:
-            self.writer.add_scalar("train/skipped_step", 1.0, self.step)
+        self.summaries.scalar("train/skipped_step", 1.0, self.step)
         if self.nonfinite_run >= limit:
             raise FloatingPointError(
                 f"{limit} consecutive steps with a non-finite loss or gradient (last: step {self.step}); "
@@ -389,8 +420,5 @@ class Trainer(CheckpointMixin, StopSignalMixin, ValidationMixin):
 
     def close(self) -> None:
         """The TensorBoard writer closed and the run folder's lock released."""
-        if self.writer is not None:
-            self.writer.close()
-        lock, self._run_lock = getattr(self, "_run_lock", None), None
-        if lock is not None:
-            release_lock(lock)
+        self.summaries.close()
+        self.run_folder.close()
