@@ -47,7 +47,7 @@ from .utils.atomic import (
     replace_dir,
 )
 from .utils.errors import UserError, run_cli
-from .utils.malloc import fixed_mmap_threshold
+from .utils.process import setup_inference_process
 from .utils.run_dir import check_output_folder, claim_staging, mark_folder, release_lock
 
 logger = logging.getLogger("monomvsnet.demo")
@@ -345,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     memory lower than fusion's :func:`~monomvsnet.utils.malloc.keep_freed_memory` (the fusion of this small
     scene hardly depends on it).
     """
-    fixed_mmap_threshold()
+    setup_inference_process(huge_pages=False)  # it trains too: no huge pages
     return run_cli(_main, argv, prog="monomvsnet.demo")
 
 

@@ -63,12 +63,8 @@ from monomvsnet.models import cvpe as cvpe_module  # noqa: E402
 from monomvsnet.models import fpn as fpn_module  # noqa: E402
 from monomvsnet.models import stage as stage_module  # noqa: E402
 from monomvsnet.models.checkpoint import build_model  # noqa: E402
-from monomvsnet.utils.malloc import (  # noqa: E402
-    fixed_mmap_threshold,
-    huge_pages,
-    keep_freed_memory,
-    peak_memory_gb,
-)
+from monomvsnet.utils.malloc import peak_memory_gb  # noqa: E402
+from monomvsnet.utils.process import setup_fusion_process, setup_inference_process  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -207,8 +203,7 @@ def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namesp
         parser.error(
             "--runtime onnxruntime: CPU float32 forward only (no --breakdown/--train-step/--fusion/--ab)"
         )
-    fixed_mmap_threshold()  # as for the PyTorch runs
-    on_huge_pages = not args.no_huge_pages and huge_pages()
+    on_huge_pages = setup_inference_process(huge_pages=not args.no_huge_pages)  # as for the PyTorch runs
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device("cpu")
@@ -376,8 +371,8 @@ def main(argv=None) -> dict:
         return benchmark_onnxruntime(p, args)
     if args.threads:
         torch.set_num_threads(args.threads)
-    fixed_mmap_threshold()  # as test.py does
-    on_huge_pages = not args.no_huge_pages and huge_pages()  # as test.py does, before the model is built
+    # As test.py does, before the model is built.
+    on_huge_pages = setup_inference_process(huge_pages=not args.no_huge_pages)
     device = torch.device(args.device)
     cfg = ModelConfig(
         ndepths=tuple(int(d) for d in args.ndepths.split(",")),
@@ -490,7 +485,7 @@ def main(argv=None) -> dict:
     if args.fusion:
         from benchmark_fusion import benchmark_fusion  # this folder
 
-        keep_freed_memory()  # fusion.py's malloc policy from here on: the inference figures are taken
+        setup_fusion_process()  # fusion.py's malloc policy from here on: the inference figures are taken
         fusion = benchmark_fusion(
             args.height,
             args.width,

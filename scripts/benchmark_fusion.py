@@ -34,7 +34,7 @@ from monomvsnet.fusion.config import (
 from monomvsnet.fusion.kernel import fuse_view  # noqa: E402
 from monomvsnet.fusion.scan import resolve_device  # noqa: E402
 from monomvsnet.geometry import backproject, pixel_grid, projection_matrix  # noqa: E402
-from monomvsnet.utils.malloc import keep_freed_memory  # noqa: E402
+from monomvsnet.utils.process import setup_fusion_process  # noqa: E402
 
 # The authors' fusion of one such view (10 sources, 1152x832) on the 2-core development machine.
 REFERENCE_SECONDS = 2.4
@@ -133,7 +133,7 @@ def main() -> None:
     parser.add_argument("--photo-fraction", type=float, default=0.45)
     parser.add_argument("--json", help="also write the result here")
     args = parser.parse_args()
-    keep_freed_memory()  # as fusion.py does
+    setup_fusion_process()  # as fusion.py does
     if args.threads:
         torch.set_num_threads(args.threads)
     result = benchmark_fusion(

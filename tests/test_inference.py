@@ -23,7 +23,6 @@ from monomvsnet.config.io import ConfigError, load_config
 from monomvsnet.data.cams import read_cam_file
 from monomvsnet.data.io import read_image, read_pfm
 from monomvsnet.data.pairs import read_pair_file
-from monomvsnet.inference import cli as inference_cli
 from monomvsnet.inference.cli import cli_main
 from monomvsnet.inference.config import (
     InferenceConfig,
@@ -37,6 +36,7 @@ from monomvsnet.models.checkpoint import build_model, save_model_checkpoint
 from monomvsnet.models.stage import final_confidence
 from monomvsnet.synthetic import render_scene
 from monomvsnet.synthetic.scene import build_scene, scene_mesh
+from monomvsnet.utils import malloc
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
@@ -373,7 +373,7 @@ def test_malloc_policy_is_the_entry_points(base_run, tmp_path, monkeypatch):
     entry (test.py, monomvsnet-test) fixes the mmap threshold and asks for huge pages, even before it
     reads its arguments (so before any model is built)."""
     calls = record_mallopt(monkeypatch)
-    monkeypatch.setattr(inference_cli, "huge_pages", lambda: calls.append("huge_pages") or True)
+    monkeypatch.setattr(malloc, "huge_pages", lambda: calls.append("huge_pages") or True)
     assert cli_main(["--config", str(tmp_path / "missing.yaml")]) == 2
     # M_MMAP_THRESHOLD (monomvsnet.utils.malloc.fixed_mmap_threshold), then monomvsnet.utils.malloc.huge_pages
     assert calls == [(-3, 16 << 20), "huge_pages"]

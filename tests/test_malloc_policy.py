@@ -47,7 +47,7 @@ def test_train_cli_keeps_freed_memory(monkeypatch, tmp_path):
 def test_reconstruct_main_fixes_the_mmap_threshold_and_asks_for_huge_pages(monkeypatch, tmp_path):
     """monomvsnet-reconstruct infers and fuses under inference's policy, on huge pages (no training)."""
     calls = record_mallopt(monkeypatch)
-    monkeypatch.setattr(reconstruct, "huge_pages", lambda: calls.append("huge_pages") or True)
+    monkeypatch.setattr(malloc, "huge_pages", lambda: calls.append("huge_pages") or True)
     assert reconstruct.main([str(tmp_path / "no_photos"), str(tmp_path / "out")]) == 2
     assert calls == [*FIXED_MMAP_THRESHOLD, "huge_pages"]
 

@@ -20,7 +20,7 @@ import os
 import sys
 
 from ..utils.errors import run_cli
-from ..utils.malloc import keep_freed_memory
+from ..utils.process import setup_fusion_process
 from .config import load_fusion_config
 from .scan import run_fusion
 
@@ -53,5 +53,5 @@ def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-fuse") -> in
     ``OMP_WAIT_POLICY=PASSIVE`` before torch is imported. It sets glibc's malloc policy for fusion for
     the whole process first (:func:`monomvsnet.utils.malloc.keep_freed_memory`).
     """
-    keep_freed_memory()
+    setup_fusion_process()
     return run_cli(main, argv, prog=prog)

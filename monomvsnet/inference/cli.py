@@ -7,7 +7,7 @@ import logging
 import os
 
 from ..utils.errors import run_cli
-from ..utils.malloc import fixed_mmap_threshold, huge_pages
+from ..utils.process import setup_inference_process
 from .config import load_inference_config
 from .runner import run_inference
 
@@ -38,6 +38,5 @@ def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-test") -> in
     (:func:`monomvsnet.utils.malloc.fixed_mmap_threshold`) and, before the model is built, puts PyTorch's
     large tensors on transparent huge pages (:func:`monomvsnet.utils.malloc.huge_pages`).
     """
-    fixed_mmap_threshold()
-    huge_pages()
+    setup_inference_process()
     return run_cli(main, argv, prog=prog)

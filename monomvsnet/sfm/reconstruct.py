@@ -50,7 +50,7 @@ from ..config.resources import preset_path, shipped_preset
 from ..config.sections import WeightsSection
 from ..utils.atomic import atomic_write_json, remove_dir
 from ..utils.errors import run_cli
-from ..utils.malloc import fixed_mmap_threshold, huge_pages
+from ..utils.process import setup_inference_process
 from ..utils.run_dir import mark_folder
 from .colmap import convert_model
 from .colmap_model import import_pycolmap, undistort_model
@@ -224,8 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     the fusion's per-view temporaries are fresh memory, and on huge pages the dynamic fusion of a
     1152x832 view with 10 sources took 0.15-0.17 s instead of 0.36-0.39 s (inference: as test.py).
     """
-    fixed_mmap_threshold()
-    huge_pages()
+    setup_inference_process()
     return run_cli(_main, argv, prog="monomvsnet-reconstruct")
 
 

@@ -26,7 +26,7 @@ from ..utils.distributed import (
     init_distributed,
 )
 from ..utils.errors import CheckpointError, UserError, one_line, run_cli
-from ..utils.malloc import keep_freed_memory
+from ..utils.process import setup_training_process
 from .checkpoints import STEP_CHECKPOINT, list_checkpoints
 from .config import (
     RunConfig,
@@ -174,14 +174,14 @@ def cli_main(argv: Sequence[str] | None = None, prog: str = "monomvsnet-train") 
     """``train.py`` under the CLI error contract (:func:`~monomvsnet.utils.errors.run_cli`): the exit
     status.
 
-    The process keeps freed memory for reuse (:func:`monomvsnet.utils.malloc.keep_freed_memory`): every
+    The process keeps freed memory for reuse (:func:`monomvsnet.utils.process.setup_training_process`): every
     step allocates the same large activations again, which glibc's default policy hands back to the
     system and page-faults afresh (320x256, 3 views, batch 2: about 0.93x the step time at the same
     peak RSS; docs/performance.md, "Memory policy"). Each torchrun worker runs this too.
     """
 
     def run(args: list[str]) -> int:
-        keep_freed_memory()
+        setup_training_process()
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
         main(args)
         return 0

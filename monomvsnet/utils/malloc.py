@@ -6,12 +6,13 @@ threshold starts at 128 KiB and rises to the size of each freed mmapped block, u
 a few forward passes every temporary below 32 MiB lives in a growing, fragmented heap, and the peak RSS
 of inference creeps up from view to view (figures in docs/performance.md, "Memory policy").
 
-The settings hold for the whole process, so the library never calls these functions itself: the entry
-points do (train.py, test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks), one policy per
-process. :func:`release_free_memory` sets nothing: it hands the heap's free pages back once, so the library
-may call it after a load that frees much (an ONNX Runtime session). All three are no-ops without glibc
-(other platforms, musl). :func:`huge_pages`
-puts inference's large tensors on transparent huge pages (PyTorch's own switch, Linux only).
+The settings hold for the whole process, so the library never calls these functions itself: each entry
+point (train.py, test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks) calls the set-up
+function of its kind of process in :mod:`monomvsnet.utils.process`, one policy per process.
+:func:`release_free_memory` sets nothing: it hands the heap's free pages back once, so the library may
+call it after a load that frees much (an ONNX Runtime session). All three are no-ops without glibc (other
+platforms, musl). :func:`huge_pages` puts inference's large tensors on transparent huge pages (PyTorch's
+own switch, Linux only).
 
 :func:`peak_memory_gb` is the one peak-memory measure that inference's timing.json and the benchmarks
 report.
