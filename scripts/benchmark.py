@@ -62,12 +62,8 @@ from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
 from monomvsnet.config.sections import WeightsSection  # noqa: E402
 from monomvsnet.models.checkpoint import build_model  # noqa: E402
 from monomvsnet.models.execution import RuntimeSettings  # noqa: E402
-from monomvsnet.utils.malloc import (  # noqa: E402
-    fixed_mmap_threshold,
-    huge_pages,
-    keep_freed_memory,
-    peak_memory_gb,
-)
+from monomvsnet.utils.malloc import peak_memory_gb  # noqa: E402
+from monomvsnet.utils.process import setup_fusion_process, setup_inference_process  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -206,8 +202,7 @@ def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namesp
         parser.error(
             "--runtime onnxruntime: CPU float32 forward only (no --breakdown/--train-step/--fusion/--ab)"
         )
-    fixed_mmap_threshold()  # as for the PyTorch runs
-    on_huge_pages = not args.no_huge_pages and huge_pages()
+    on_huge_pages = setup_inference_process(huge_pages=not args.no_huge_pages)  # as for the PyTorch runs
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device("cpu")
@@ -369,8 +364,8 @@ def main(argv=None) -> dict:
         return benchmark_onnxruntime(p, args)
     if args.threads:
         torch.set_num_threads(args.threads)
-    fixed_mmap_threshold()  # as test.py does
-    on_huge_pages = not args.no_huge_pages and huge_pages()  # as test.py does, before the model is built
+    # As test.py does, before the model is built.
+    on_huge_pages = setup_inference_process(huge_pages=not args.no_huge_pages)
     device = torch.device(args.device)
     cfg = ModelConfig(ndepths=tuple(int(d) for d in args.ndepths.split(",")))
     # A checkpoint builds the model config it stores (ours) or the released one (the authors').
@@ -479,7 +474,7 @@ def main(argv=None) -> dict:
     if args.fusion:
         from benchmark_fusion import benchmark_fusion  # this folder
 
-        keep_freed_memory()  # fusion.py's malloc policy from here on: the inference figures are taken
+        setup_fusion_process()  # fusion.py's malloc policy from here on: the inference figures are taken
         fusion = benchmark_fusion(
             args.height,
             args.width,
