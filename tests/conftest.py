@@ -1,45 +1,26 @@
-import math
+"""Fixtures shared by the whole suite (see tests/README.md); plain helper functions live in helpers.py."""
+
+import hashlib
+import inspect
+import json
 from pathlib import Path
 
 import pytest
 import torch
 
-from monomvsnet.geometry import projection_matrix
-from monomvsnet.utils import malloc
-
-REPO = Path(__file__).resolve().parents[1]
-# Key names and shapes of the authors' checkpoint and the two backbone checkpoints (interfaces).
-TSV_DIR = Path(__file__).resolve().parent / "data"
-
-
-def read_tsv(name: str) -> dict[str, list[int]]:
-    """Read a `key<TAB>[shape]` state-dict listing into {key: shape}."""
-    out = {}
-    for line in (TSV_DIR / name).read_text().splitlines():
-        if not line.strip():
-            continue
-        key, shape = line.split("\t")
-        shape = shape.strip().strip("[]")
-        out[key] = [int(s) for s in shape.split(",")] if shape else []
-    return out
+from monomvsnet.synthetic.layouts import render_scene
 
 
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """torch on one thread for a module: on a shared 2-core machine two OpenMP threads are many times
-    slower than one for these small runs."""
+    slower than one for these small runs (per-op overhead dominates, and two spinning threads on two busy
+    cores stall at OpenMP barriers: fusion ran 20x slower). A module takes it for all of its tests with
+    ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``, a fixture by naming it."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
-
-
-def record_mallopt(mp: pytest.MonkeyPatch) -> list[tuple[int, int]]:
-    """Replace glibc's mallopt (:mod:`monomvsnet.utils.malloc`) by a recorder: the (param, value) of each
-    call."""
-    calls: list[tuple[int, int]] = []
-    mp.setattr(malloc, "_mallopt", lambda param, value: calls.append((param, value)) or True)
-    return calls
 
 
 @pytest.fixture(autouse=True)
@@ -55,45 +36,62 @@ def _no_huge_page_switch_leaks(monkeypatch):
     monkeypatch.delenv("THP_MEM_ALLOC_ENABLE", raising=False)
 
 
-def random_views(num_sources: int = 6, width: int = 48, height: int = 40, seed: int = 0):
-    """Float64 views of a slanted plane with 0.5 mm noise, cameras on an arc 600 mm away."""
-    g = torch.Generator().manual_seed(seed)
-    f = 50.0
-    K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]], dtype=torch.float64)
-    E = torch.eye(4, dtype=torch.float64).repeat(num_sources + 1, 1, 1)
-    for i in range(num_sources + 1):
-        a = 0.04 * (i - num_sources / 2)
-        E[i, :3, :3] = torch.tensor(
-            [[math.cos(a), 0, -math.sin(a)], [0, 1, 0], [math.sin(a), 0, math.cos(a)]], dtype=torch.float64
-        )
-        E[i, :3, 3] = torch.tensor([0.0, 0.0, 600.0], dtype=torch.float64)
-    # Plane z_world = 0.2 x; depth along the pixel rays (camera z of each ray is 1).
-    v, u = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
-    rays = torch.stack([(u - K[0, 2]) / f, (v - K[1, 2]) / f, torch.ones_like(u, dtype=torch.float64)], 0)
-    depths = []
-    for i in range(num_sources + 1):
-        R, t = E[i, :3, :3], E[i, :3, 3]
-        c, d = -R.T @ t, torch.einsum("ij,jhw->ihw", R.T, rays)
-        depth = (0.2 * c[0] - c[2]) / (d[2] - 0.2 * d[0])
-        depths.append(depth + 0.5 * torch.randn(depth.shape, generator=g, dtype=torch.float64))
-    depths = torch.stack(depths)
-    depths[0, :3, :5] = 0.0  # a few invalid reference pixels
-    P = projection_matrix(K.expand(num_sources + 1, 3, 3), E)
-    conf = torch.rand(height, width, generator=g, dtype=torch.float64)
-    return depths[0], conf, P[0], depths[1:], P[1:]
+_RENDER_SIGNATURE = inspect.signature(render_scene)
 
 
-def cpu_run_overrides(scene, run_dir, *extra: str) -> list[str]:
-    """A CPU-sized run: 3 views, lights [0] (4 samples), random backbones, no workers or progress bar."""
-    return [
-        f"data.train={{name: dtu_train, root: '{scene}', scans: [scan1], num_views: 3, lights: [0], "
-        "mode: train}",
-        "data.val={mode: val}",
-        "data.num_workers=0",
-        f"log.run_dir='{run_dir}'",
-        "log.progress=false",
-        "weights.random=true",
-        "train.batch_size=1",
-        "train.warmup_iters=2",
-        *extra,
-    ]
+def _render_key(args: dict) -> tuple:
+    """render_scene's arguments with its defaults filled in, hashable: equal keys render equal scenes."""
+    bound = _RENDER_SIGNATURE.bind(None, **args)
+    bound.apply_defaults()
+    del bound.arguments["out_dir"]
+    return tuple((k, tuple(v) if isinstance(v, list | tuple) else v) for k, v in bound.arguments.items())
+
+
+def _changed_files(root: Path) -> list[str]:
+    """Files under a rendered folder that differ from the listing in its scene.json (changed, added or
+    removed), as "path (how)"."""
+    listed = json.loads((root / "scene.json").read_text())["files"]
+    present = {p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file()} - {"scene.json"}
+    changed = [f"{name} (added)" for name in sorted(present - set(listed))]
+    for name, digest in sorted(listed.items()):
+        if name not in present:
+            changed.append(f"{name} (removed)")
+        elif hashlib.sha256((root / name).read_bytes()).hexdigest() != digest:
+            changed.append(f"{name} (changed)")
+    return changed
+
+
+@pytest.fixture(scope="session")
+def synthetic_scene(tmp_path_factory):
+    """The synthetic scene factory: ``synthetic_scene(**args)`` is the folder that
+    :func:`monomvsnet.synthetic.render_scene` wrote with those keyword arguments (seed, num_views, width,
+    height, layouts, lights, gt_voxel_mm; its defaults for the rest): one layout per sub-folder and
+    scene.json, whose contents are render_scene's return value.
+
+    Each set of arguments is rendered once per session and the folder is shared, so tests only read it; a
+    test that writes into a scene copies it first (``shutil.copytree(synthetic_scene(...), tmp_path / "s")``).
+    Each reuse and the end of the session check that the folder still holds exactly the files scene.json
+    lists, and fail naming the files a test changed."""
+    cache: dict[tuple, Path] = {}
+
+    def check(root: Path, when: str) -> None:
+        changed = _changed_files(root)
+        if changed:
+            pytest.fail(
+                f"the shared synthetic scene {root} was written to ({when}): {', '.join(changed[:10])}; "
+                "a test that writes must copy it first",
+                pytrace=False,
+            )
+
+    def make(**args) -> Path:
+        key = _render_key(args)
+        if key in cache:
+            check(cache[key], "found on reuse")
+        else:
+            cache[key] = tmp_path_factory.mktemp("synthetic_scene")
+            render_scene(cache[key], **args)
+        return cache[key]
+
+    yield make
+    for root in cache.values():
+        check(root, "found at the end of the session")

@@ -1,6 +1,6 @@
 """Bad input gets a one-line error, and metrics never hide failure.
 
-Each case builds a small valid input (the synthetic renderer's scene, rendered once per module, or a
+Each case builds a small valid input (the synthetic renderer's scene, rendered once per session, or a
 hand-made file), corrupts one thing and checks that the reader, loader or evaluator raises a
 :class:`~monomvsnet.utils.errors.UserError` whose one-line message names the file (or key) and the fault, or,
 for the metrics, that the result reports the failure instead of a good score.
@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from test_eval_dtu import make_gt
+from helpers import make_gt
 from torch.utils.data import DataLoader
 
 from monomvsnet.config.io import ConfigError
@@ -44,7 +44,6 @@ from monomvsnet.fusion.scan import run_fusion
 from monomvsnet.sfm.colmap import ConvertConfig, write_scene
 from monomvsnet.sfm.colmap_model import ColmapError, SparseScene
 from monomvsnet.sfm.steps import ReconstructError, list_images
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.utils.errors import UserError, one_line
 
 W = H = 128
@@ -52,13 +51,11 @@ V = 4
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
+def scene(synthetic_scene):
     """A 4-view 128x128 synthetic scene in the generic, DTU-test and DTU-training layouts (3 sources
     per view)."""
-    root = tmp_path_factory.mktemp("bad_inputs")
     layouts = ("generic", "dtu_test", "dtu_training")
-    render_scene(root, seed=0, num_views=V, width=W, height=H, layouts=layouts, lights=1)
-    return root
+    return synthetic_scene(seed=0, num_views=V, width=W, height=H, layouts=layouts, lights=1)
 
 
 @pytest.fixture()

@@ -13,7 +13,7 @@ import dataclasses
 import pytest
 import torch
 import torch.nn as nn
-from test_model import make_inputs
+from helpers import make_inputs
 
 from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.config.model import LossConfig

@@ -21,30 +21,27 @@ import pytest
 from monomvsnet.data.io import MVSFormatError, read_pfm, write_pfm
 from monomvsnet.eval.pointcloud import write_ply
 from monomvsnet.eval.tanks.evaluate import write_trajectory
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.utils.errors import UserError, one_line, run_cli
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def files(tmp_path_factory):
+def files(tmp_path_factory, synthetic_scene):
     """A small scene in the generic and DTU-training layouts, a garbage checkpoint and a copy of the
     generic scene with one image that does not decode."""
     root = tmp_path_factory.mktemp("cli")
-    render_scene(
-        root / "scene", seed=0, num_views=4, width=64, height=64, layouts=("generic", "dtu_training")
-    )
+    scene = synthetic_scene(seed=0, num_views=4, width=64, height=64, layouts=("generic", "dtu_training"))
     garbage = root / "garbage.ckpt"
     garbage.write_bytes(b"this is not a checkpoint\n" * 10)
     broken = root / "broken"
-    shutil.copytree(root / "scene" / "generic", broken)
+    shutil.copytree(scene / "generic", broken)
     (broken / "images" / "00000002.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
     (root / "alias.yaml").write_text("dataset: &d {num_views: 3}\nother: *d\n")
     return {
         "root": root,
-        "generic": root / "scene" / "generic",
-        "dtu": root / "scene" / "dtu_training",
+        "generic": scene / "generic",
+        "dtu": scene / "dtu_training",
         "garbage": garbage,
         "broken": broken,
     }

@@ -37,10 +37,8 @@ W, H, V = 320, 256, 16  # 320x256 gives ~1250 SfM points and registers all views
 
 
 @pytest.fixture(scope="module")
-def gt_dir(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("scene")
-    synthetic.render_scene(root, seed=0, num_views=V, width=W, height=H, layouts=("generic",))
-    return root / "generic"
+def gt_dir(synthetic_scene) -> Path:
+    return synthetic_scene(seed=0, num_views=V, width=W, height=H, layouts=("generic",)) / "generic"
 
 
 def _gt_view(gt_dir: Path, vid: int):

@@ -19,7 +19,6 @@ from monomvsnet.inference import config as inference_config
 from monomvsnet.inference import runner as inference_runner
 from monomvsnet.inference.config import InferenceConfig, load_inference_config
 from monomvsnet.models import checkpoint
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training import run
 from monomvsnet.training.config import RunConfig, check_run_config, load_run_config
 
@@ -240,17 +239,16 @@ def test_a_mapping_value_replaces_the_loader_fields_and_keeps_the_name():
     assert cfg.data.train.fields["lights"] == [0, 1, 2] and cfg.data.train.fields["root"] == "/r"
 
 
-def test_loader_errors_carry_their_field_as_data(tmp_path):
+def test_loader_errors_carry_their_field_as_data(synthetic_scene):
     """Loaders raise errors whose ``key`` names the field at fault; the trainer places it under its section
     (no message matching), and the key survives a DataLoader worker's pickling."""
     exc = pickle.loads(pickle.dumps(ConfigError("x", "num_views")))
     assert exc.key == "num_views" and str(exc) == "x"
     exc = pickle.loads(pickle.dumps(MVSFormatError("/p", "too few", key="num_views")))
     assert exc.key == "num_views" and exc.path == "/p"
-    render_scene(tmp_path / "s", seed=0, num_views=4, width=64, height=64, layouts=("dtu_training",))
+    scene = synthetic_scene(seed=0, num_views=4, width=64, height=64, layouts=("dtu_training",))
     cfg = load_run_config(
-        "synthetic",
-        [f"data.train.root={tmp_path / 's' / 'dtu_training'}", "data.train.num_views=5", "data.val=null"],
+        "synthetic", [f"data.train.root={scene / 'dtu_training'}", "data.train.num_views=5", "data.val=null"]
     )
     with pytest.raises(ConfigError, match=r"^data\.train\.num_views \(dtu_train\): ") as err:
         run.build_datasets(cfg)

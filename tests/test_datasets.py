@@ -4,6 +4,7 @@ The renderer writes the generic, DTU-test and DTU-training layouts; the BlendedM
 layouts are built here from the generic one.
 """
 
+import json
 import shutil
 from pathlib import Path
 
@@ -29,7 +30,6 @@ from monomvsnet.data.registry import DATASETS, build_dataset
 from monomvsnet.data.sizes import fit_size, nearest_resize
 from monomvsnet.data.tanks import center_crop_to_multiple
 from monomvsnet.data.views import read_scan_list
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training.losses import MonoMVSLoss
 
 W, H, NUM_VIEWS = 320, 256, 6  # multiples of 64: the DTU-training and BlendedMVS loaders do not resize
@@ -37,11 +37,14 @@ TNT_W, TNT_H = 1920, 1080
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    """The rendered scene plus BlendedMVS (scan "bmvs1") and TnT (Family: crop, Panther: resize) layouts."""
+def scene(tmp_path_factory, synthetic_scene):
+    """The rendered scene (a copy, beside which this fixture writes) plus BlendedMVS (scan "bmvs1") and TnT
+    (Family: crop, Panther: resize) layouts."""
     root = tmp_path_factory.mktemp("synthetic")
     layouts = ("generic", "dtu_test", "dtu_training")
-    info = render_scene(root, seed=0, num_views=NUM_VIEWS, width=W, height=H, layouts=layouts)
+    rendered = synthetic_scene(seed=0, num_views=NUM_VIEWS, width=W, height=H, layouts=layouts)
+    shutil.copytree(rendered, root, dirs_exist_ok=True)
+    info = json.loads((root / "scene.json").read_text())
     gen = root / "generic"
     bmvs = root / "blendedmvs" / "bmvs1"
     for sub in ("blended_images", "rendered_depth_maps", "cams"):

@@ -13,14 +13,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import cpu_run_overrides
+from helpers import cpu_run_overrides
 from torch.optim.lr_scheduler import LambdaLR
 from torch.utils.data import Dataset, default_collate
 
 from monomvsnet.eval.metrics import mvs_metrics
 from monomvsnet.models.checkpoint import build_model
 from monomvsnet.models.weights import load_torch_file
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training.config import check_run_config, load_run_config
 from monomvsnet.training.losses import MonoMVSLoss
 from monomvsnet.training.run import build_datasets
@@ -115,9 +114,8 @@ def reference(cfg, train_set, indices: list[list[int]], steps_per_epoch: int, wo
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene")
-    render_scene(root, seed=0, num_views=4, width=64, height=64, layouts=("dtu_training",), lights=1)
+def scene(synthetic_scene):
+    root = synthetic_scene(seed=0, num_views=4, width=64, height=64, layouts=("dtu_training",), lights=1)
     return root / "dtu_training"
 
 

@@ -31,7 +31,6 @@ from monomvsnet.demo import (
 )
 from monomvsnet.fusion.scan import fuse_scan
 from monomvsnet.inference.layout import ScanOutputs, write_maps
-from monomvsnet.synthetic.layouts import render_scene
 
 pytestmark = (
     pytest.mark.slow
@@ -47,21 +46,17 @@ def beats_baseline(net: dict, baseline: dict) -> bool:
 
 
 @pytest.fixture(scope="module")
-def demo_scene(tmp_path_factory, one_torch_thread):
+def demo_scene(tmp_path_factory, synthetic_scene, one_torch_thread):
     """The demo's scene (its size and views), with the GT-depth outputs in the inference layout and the
     median-plane baseline fused and scored from them, as the demo does."""
     root = tmp_path_factory.mktemp("demo_scene")
-    render_scene(
-        root / "scene",
-        num_views=SCENE_VIEWS,
-        width=SCENE_SIZE[0],
-        height=SCENE_SIZE[1],
-        layouts=("generic", "dtu_eval"),
+    rendered = synthetic_scene(
+        num_views=SCENE_VIEWS, width=SCENE_SIZE[0], height=SCENE_SIZE[1], layouts=("generic", "dtu_eval")
     )
-    scene = root / "scene" / "generic"
+    scene = rendered / "generic"
     oracle = write_gt_outputs(scene, ScanOutputs(root / "oracle" / scene.name))
     write_plane_baseline(scene, oracle.root, root / "baseline" / scene.name)
-    baseline = fuse_and_score(root / "baseline", root / "out", "baseline", root / "scene" / "dtu_eval")
+    baseline = fuse_and_score(root / "baseline", root / "out", "baseline", rendered / "dtu_eval")
     return scene, root, oracle, baseline
 
 
@@ -87,7 +82,7 @@ def fuse_and_score(input_dir, out_dir, name, gt_dir) -> dict:
 def test_gt_depth_beats_the_baseline_by_a_clear_margin(demo_scene):
     """Exact depths through the demo's fusion and scoring: overall under MARGIN x the median planes'."""
     scene, root, oracle, baseline = demo_scene
-    net = fuse_and_score(oracle.root.parent, root / "out", "oracle", root / "scene" / "dtu_eval")
+    net = fuse_and_score(oracle.root.parent, root / "out", "oracle", scene.parent / "dtu_eval")
     assert baseline["points"] > 0 and baseline["overall"] > 0
     assert beats_baseline(net, baseline), (net, baseline)
 
@@ -104,7 +99,7 @@ def test_a_wrong_camera_fails_the_check(demo_scene, tmp_path):
         write_cam_file(
             broken.cam(v), E, cam.intrinsic, cam.depth_min, cam.depth_interval, cam.num_depth, cam.depth_max
         )
-    net = fuse_and_score(broken.root.parent, tmp_path / "out", "wrong_cam", root / "scene" / "dtu_eval")
+    net = fuse_and_score(broken.root.parent, tmp_path / "out", "wrong_cam", scene.parent / "dtu_eval")
     assert not beats_baseline(net, baseline), (net, baseline)
 
 
@@ -116,7 +111,7 @@ def test_depth_maps_of_the_wrong_views_fail_the_check(demo_scene, tmp_path):
     shutil.copytree(oracle.root, broken.root)
     for v in range(SCENE_VIEWS):
         shutil.copy(oracle.depth((v + SCENE_VIEWS // 2) % SCENE_VIEWS), broken.depth(v))
-    net = fuse_and_score(broken.root.parent, tmp_path / "out", "shuffled", root / "scene" / "dtu_eval")
+    net = fuse_and_score(broken.root.parent, tmp_path / "out", "shuffled", scene.parent / "dtu_eval")
     assert not beats_baseline(net, baseline), (net, baseline)
 
 

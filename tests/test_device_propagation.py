@@ -46,9 +46,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import cpu_run_overrides, random_views
 from device_probe import PROBE, DeviceMismatch, ProbeDevice, on_probe, to_probe
-from test_model import make_inputs
+from helpers import cpu_run_overrides, make_inputs, random_views
 
 import monomvsnet.fusion.kernel as fusion_kernel
 import monomvsnet.inference.runner as runner
@@ -62,7 +61,6 @@ from monomvsnet.eval.metrics import mvs_metrics
 from monomvsnet.fusion.config import FusionConfig, rule_for_scan
 from monomvsnet.inference.config import load_inference_config
 from monomvsnet.models.checkpoint import build_model
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training.config import load_run_config
 from monomvsnet.training.losses import MonoMVSLoss
 from monomvsnet.training.run import build_datasets
@@ -88,9 +86,7 @@ VARIANTS = {
 }
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread(one_torch_thread):
-    """One torch thread for every test of this module (see conftest.one_torch_thread)."""
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest.one_torch_thread
 
 
 # ------------------------------------------------------------------------------------------ the probe
@@ -213,11 +209,9 @@ def test_loss_and_backward_stay_on_the_device(generator):
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene")
+def scene(synthetic_scene):
     layouts = ("dtu_training", "generic")
-    render_scene(root, seed=0, num_views=4, width=SIZE, height=SIZE, layouts=layouts, lights=1)
-    return root
+    return synthetic_scene(seed=0, num_views=4, width=SIZE, height=SIZE, layouts=layouts, lights=1)
 
 
 def trainer_steps(scene, run_dir) -> list[dict]:

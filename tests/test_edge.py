@@ -4,7 +4,7 @@ import math
 
 import pytest
 import torch
-from conftest import read_tsv
+from helpers import read_tsv
 from torch import nn
 
 from monomvsnet.models.edge import (

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-import scipy.io
+from helpers import make_gt
 
 from monomvsnet.eval import dtu
 from monomvsnet.eval.depth import depth_metrics, mean_metrics
@@ -63,31 +63,6 @@ def test_capped_distance_outside_the_tiles():
     target = np.array([[5.0, 5, 5], [119.0, 5, 5]])
     query = np.array([[6.0, 5, 5], [119.5, 5, 5], [121.0, 5, 5], [5.0, 5, -0.1], [5.0, 5, 55]])
     assert np.allclose(capped_nn_distance(query, target, bb), [1.0, 0.5, 60.0, 60.0, 50.0])
-
-
-def make_gt(tmp_path, scan: int = 1):
-    """A hand-made SampleSet layout: 4 STL points above the plane z = 0.5, one below, one far away."""
-    root = tmp_path / "gt"
-    (root / "Points" / "stl").mkdir(parents=True)
-    (root / "ObsMask").mkdir()
-    stl = np.array(
-        [
-            [0.0, 0, 10],  # A
-            [5.0, 0, 10],  # B
-            [10.0, 0, 10],  # C
-            [0.0, 0, 0.2],  # D: under the plane (completeness ignores it)
-            [90.0, 0, 10],  # E: 50 mm from every data point (beyond 20 mm: not counted)
-        ]
-    )
-    write_ply(root / "Points" / "stl" / f"stl{scan:03d}_total.ply", stl)
-    bb = np.array([[-5.0, -5, -5], [95, 5, 15]])
-    mask = np.ones((101, 11, 21), bool)  # Res 1: index round(x + 5), 0-based
-    mask[17:40] = False  # x in [12, 34] is not observed
-    scipy.io.savemat(
-        root / "ObsMask" / f"ObsMask{scan}_10.mat", {"ObsMask": mask, "BB": bb, "Res": np.array([[1.0]])}
-    )
-    scipy.io.savemat(root / "ObsMask" / f"Plane{scan}.mat", {"P": np.array([[0.0], [0], [1], [-0.5]])})
-    return root
 
 
 DATA = np.array(

@@ -26,7 +26,6 @@ from monomvsnet.export.runtime import OnnxNetwork
 from monomvsnet.inference.config import load_inference_config
 from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.checkpoint import save_model_checkpoint
-from monomvsnet.synthetic import render_scene
 from monomvsnet.utils.tracing import running_sum
 
 REPO = Path(__file__).resolve().parents[1]
@@ -60,10 +59,8 @@ def run_export(model: MonoMVSNet, path: Path, inputs: tuple[torch.Tensor, ...]) 
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene")
-    render_scene(root, seed=0, num_views=3, width=64, height=64, layouts=("generic",))
-    return root / "generic"
+def scene(synthetic_scene):
+    return synthetic_scene(seed=0, num_views=3, width=64, height=64, layouts=("generic",)) / "generic"
 
 
 @needs_onnx

@@ -3,7 +3,6 @@ batched kernel against an explicit per-level evaluation, and fusion of the synth
 evaluated with the DTU protocol."""
 
 import logging
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,12 +13,11 @@ import plyfile
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import random_views, record_mallopt
+from helpers import random_views, record_mallopt, write_inputs
 
-from monomvsnet import synthetic
 from monomvsnet.config.io import ConfigError
 from monomvsnet.data.cams import read_cam_file
-from monomvsnet.data.io import read_image, read_pfm, write_image
+from monomvsnet.data.io import read_image, read_pfm
 from monomvsnet.eval.dtu import evaluate_scan
 from monomvsnet.fusion.cli import cli_main
 from monomvsnet.fusion.config import (
@@ -35,39 +33,16 @@ from monomvsnet.fusion.config import (
 from monomvsnet.fusion.kernel import LevelCounter, LevelIndex, fuse_view
 from monomvsnet.fusion.scan import fuse_scan, run_fusion
 from monomvsnet.geometry import projection_matrix
-from monomvsnet.inference.layout import ScanOutputs, write_maps
 
 REPO = Path(__file__).resolve().parents[1]
 W, H, V = 160, 128, 16
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """The scenes are small, so per-op overhead dominates; one thread also avoids OpenMP barrier stalls on a
-    shared CI machine (20x slower fusion with 2 spinning threads on 2 busy cores)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest.one_torch_thread
 
 
 # ----------------------------------------------------------------------------------------------------
 # Helpers
-
-
-def write_inputs(scene: Path, out: Path, scan: str = "scan1", sigma: float = 0.0, views=range(V)) -> Path:
-    """The test.py output layout from the renderer's generic GT: depth (+ N(0, sigma) mm), confidence 1."""
-    rng = np.random.default_rng(0)
-    layout = ScanOutputs(out / scan)
-    layout.make_dirs()
-    for v in views:
-        depth = read_pfm(scene / "generic" / "depths" / f"{v:08d}.pfm")
-        noisy = np.where(depth > 0, depth + sigma * rng.standard_normal(depth.shape), 0).astype(np.float32)
-        write_maps(layout, v, noisy, np.ones_like(depth))
-        shutil.copy(scene / "generic" / "cams" / f"{v:08d}_cam.txt", layout.cam(v))
-        write_image(layout.image(v), read_image(scene / "generic" / "images" / f"{v:08d}.png"))
-    shutil.copy(scene / "generic" / "pair.txt", layout.pair)
-    return layout.root
 
 
 def plane_views(eps: float, conf: float, width: int = 64, height: int = 48):
@@ -280,13 +255,11 @@ def test_configs_load_and_tnt_scene_table():
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("fusion_scene")
+def scene(synthetic_scene) -> Path:
     # A 0.2 mm GT voxel keeps (nearly) every back-projected GT pixel, so exact depth can score ~0.
-    synthetic.render_scene(
-        root, seed=0, num_views=V, width=W, height=H, layouts=("generic", "dtu_eval"), gt_voxel_mm=0.2
+    return synthetic_scene(
+        seed=0, num_views=V, width=W, height=H, layouts=("generic", "dtu_eval"), gt_voxel_mm=0.2
     )
-    return root
 
 
 @pytest.fixture(scope="module")

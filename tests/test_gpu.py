@@ -3,8 +3,7 @@ computes, and the autocast paths run and stay close to float32."""
 
 import pytest
 import torch
-from conftest import random_views
-from test_model import make_inputs
+from helpers import make_inputs, random_views
 
 from monomvsnet import MonoMVSNet
 from monomvsnet.fusion.config import FusionConfig, rule_for_scan

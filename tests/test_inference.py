@@ -15,7 +15,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 import torch
-from conftest import record_mallopt
+from helpers import record_mallopt
 from torch.utils.data import default_collate
 
 from monomvsnet import ModelConfig, MonoMVSNet
@@ -35,7 +35,6 @@ from monomvsnet.inference.config import (
 from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.checkpoint import build_model, save_model_checkpoint
 from monomvsnet.models.stage import final_confidence
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.synthetic.scene import build_scene, scene_mesh
 
 REPO = Path(__file__).resolve().parents[1]
@@ -46,10 +45,8 @@ COMMON = ["weights.random=true", "num_workers=0", "compute.threads=1"]
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene")
-    render_scene(root, seed=0, num_views=NUM_VIEWS, width=W, height=H, layouts=("generic", "dtu_test"))
-    return root
+def scene(synthetic_scene):
+    return synthetic_scene(seed=0, num_views=NUM_VIEWS, width=W, height=H, layouts=("generic", "dtu_test"))
 
 
 def generic_run(scene: Path, out: Path, *extra: str) -> tuple[InferenceConfig, set[str]]:

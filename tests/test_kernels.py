@@ -10,14 +10,13 @@ synthetic config follow the plain path's loss curve.
 import pytest
 import torch
 import torch.nn as nn
-from conftest import cpu_run_overrides
+from helpers import cpu_run_overrides, make_inputs
 from torch.profiler import ProfilerActivity, profile
 
 from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.models.fpn import FPN4
 from monomvsnet.models.kernels import batch_norm, conv3d
 from monomvsnet.models.regularizer import CostRegularizer
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training.run import main as train_main
 from monomvsnet.utils.ops import argmin_dim1
 
@@ -31,9 +30,7 @@ LAYERS = {
 }
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread(one_torch_thread):
-    """One torch thread (see conftest.one_torch_thread)."""
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest.one_torch_thread
 
 
 def _close(a: torch.Tensor, b: torch.Tensor, rtol: float = 1e-5) -> bool:
@@ -181,8 +178,6 @@ def test_fast_network_inference_matches_plain():
     fast = MonoMVSNet(ModelConfig(fast_kernels=True)).eval()
     plain = MonoMVSNet(ModelConfig(fast_kernels=False)).eval()
     plain.load_state_dict(fast.state_dict())
-    from test_model import make_inputs
-
     inputs = make_inputs(1, 4, 128, 192, seed=3)
     with torch.inference_mode():
         a, b = fast(*inputs), plain(*inputs)
@@ -197,7 +192,7 @@ def _deviation(curve: list[float], ref: list[float]) -> float:
 
 
 @pytest.mark.slow
-def test_twenty_training_steps_follow_the_plain_loss_curve(tmp_path):
+def test_twenty_training_steps_follow_the_plain_loss_curve(tmp_path, synthetic_scene):
     """The synthetic config's training, 20 steps of batch 2: the fast kernels' loss curve stays as close
     to the plain path's as the plain path's own curve does under a rounding-level change (the learning
     rate times 1 + 1e-7).
@@ -207,8 +202,9 @@ def test_twenty_training_steps_follow_the_plain_loss_curve(tmp_path):
     (measured: fast vs plain at most 2.5 % per step, plain vs the perturbed plain 3.3 %). A kernel that
     computed something else (a wrong padding, a dropped slice) moves the curve far more.
     """
-    render_scene(tmp_path / "scene", seed=0, num_views=4, width=64, height=64, layouts=("dtu_training",))
-    scene = tmp_path / "scene" / "dtu_training"
+    scene = (
+        synthetic_scene(seed=0, num_views=4, width=64, height=64, layouts=("dtu_training",)) / "dtu_training"
+    )
     runs = {
         "fast": ["model.fast_kernels=true"],
         "plain": ["model.fast_kernels=false"],

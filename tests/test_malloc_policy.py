@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import record_mallopt
+from helpers import record_mallopt
 
 from monomvsnet import demo
 from monomvsnet.sfm import reconstruct

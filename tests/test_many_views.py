@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_model import make_inputs
+from helpers import make_inputs
 
 from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.models import monomvsnet as network_module

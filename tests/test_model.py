@@ -2,27 +2,11 @@
 
 import pytest
 import torch
-from conftest import read_tsv
+from helpers import make_inputs, read_tsv
 
 from monomvsnet import ModelConfig, MonoMVSNet
 from monomvsnet.config.sections import WeightsSection
 from monomvsnet.models.checkpoint import build_model, save_model_checkpoint
-
-
-def make_cameras(B: int, V: int, H: int, W: int, baseline: float = 40.0):
-    """Fronto-parallel cameras on a line along x, full-resolution K."""
-    K = torch.tensor([[0.9 * W, 0, (W - 1) / 2], [0, 0.9 * W, (H - 1) / 2], [0, 0, 1.0]])
-    K = K.expand(B, V, 3, 3).clone()
-    E = torch.eye(4).expand(B, V, 4, 4).clone()
-    E[:, :, 0, 3] = -baseline * torch.arange(V, dtype=torch.float32)
-    depth_range = torch.tensor([425.0, 933.8]).expand(B, 2).clone()
-    return K, E, depth_range
-
-
-def make_inputs(B=1, V=3, H=64, W=64, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    images = torch.rand(B, V, 3, H, W, generator=g)
-    return (images, *make_cameras(B, V, H, W))
 
 
 def _stage_loss(out):

@@ -7,7 +7,7 @@ import re
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import read_tsv
+from helpers import read_tsv
 
 from monomvsnet.models.dinov2 import Attention, Block, interpolate_pos_embed
 from monomvsnet.models.mono import (

@@ -176,7 +176,7 @@ def scan_list(name: str) -> list[str]:
     return [s.split("#")[0].strip() for s in lines if s.split("#")[0].strip()]
 
 
-def build_workspace(root: Path) -> Workspace:
+def build_workspace(root: Path, synthetic_scene) -> Workspace:
     ws = Workspace(root)
     link_checkout(root)
     synth, data = ws.data / "synth", ws.data
@@ -245,7 +245,7 @@ def build_workspace(root: Path) -> Workspace:
         )
 
     # Tanks and Temples training scene Barn (GT files) and a reconstruction of it.
-    from test_tanks import make_gt_scene, reconstruction
+    from tanks_helpers import make_gt_scene, reconstruction
 
     barn, gt_points, poses = make_gt_scene(data / "trainingdata" / "Barn")
     ply, log = reconstruction(data, gt_points, poses, noise=0.001)
@@ -285,8 +285,7 @@ def build_workspace(root: Path) -> Workspace:
     shutil.copy(gen / "pair.txt", oracle / "pair.txt")
 
     # Photos for structure from motion: 8 views at 320x256 (128x128 is too small for SIFT + mapping).
-    photos_scene = data / "photos_scene"
-    render_scene(photos_scene, seed=0, num_views=16, width=320, height=256, layouts=("generic",))
+    photos_scene = synthetic_scene(seed=0, num_views=16, width=320, height=256, layouts=("generic",))
     (root / "photos").mkdir()
     for vid in range(0, 16, 2):
         shutil.copy(
@@ -315,8 +314,8 @@ def build_workspace(root: Path) -> Workspace:
 
 
 @pytest.fixture(scope="module")
-def ws(tmp_path_factory) -> Workspace:
-    return build_workspace(tmp_path_factory.mktemp("readme"))
+def ws(tmp_path_factory, synthetic_scene) -> Workspace:
+    return build_workspace(tmp_path_factory.mktemp("readme"), synthetic_scene)
 
 
 # ------------------------------------------------------------------------------------- handlers

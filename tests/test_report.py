@@ -23,7 +23,6 @@ from monomvsnet.inference.layout import ScanOutputs, write_maps
 from monomvsnet.report.cli import main
 from monomvsnet.report.inputs import find_run, load_view, scan_depth_range
 from monomvsnet.report.panels import draw_row
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.utils.run_dir import MARKER
 
 VIEWS = 6
@@ -31,11 +30,10 @@ EXACT_COLUMNS = 40  # columns 0..39 of every view: the prediction is the GT
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, one_torch_thread):
+def run_dir(tmp_path_factory, synthetic_scene, one_torch_thread):
     """A test.py output folder (with its config.yaml) of the scene, fused (record next to the PLY)."""
     root = tmp_path_factory.mktemp("report")
-    render_scene(root / "scene", seed=0, num_views=VIEWS, width=160, height=128, layouts=("generic",))
-    scene = root / "scene" / "generic"
+    scene = synthetic_scene(seed=0, num_views=VIEWS, width=160, height=128, layouts=("generic",)) / "generic"
     out = root / "outputs"
     layout = ScanOutputs(out / "scan1")
     layout.make_dirs()

@@ -19,10 +19,8 @@ W, H, V, SEED = 160, 128, 16, 0
 
 
 @pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("synthetic")
-    synthetic.render_scene(root, seed=SEED, num_views=V, width=W, height=H)
-    return root
+def scene_dir(synthetic_scene) -> Path:
+    return synthetic_scene(seed=SEED, num_views=V, width=W, height=H)
 
 
 @pytest.fixture(scope="module")

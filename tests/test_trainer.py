@@ -9,14 +9,13 @@ import math
 
 import pytest
 import torch
-from conftest import cpu_run_overrides as overrides
+from helpers import cpu_run_overrides as overrides
 from torch.utils.data import ConcatDataset, Subset, default_collate
 
 from monomvsnet.config.io import ConfigError
 from monomvsnet.eval.metrics import depth_error_metrics, mvs_metrics
 from monomvsnet.models.checkpoint import build_model
 from monomvsnet.models.weights import load_torch_file
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training.checkpoints import list_checkpoints
 from monomvsnet.training.config import RunConfig, check_run_config, load_run_config
 from monomvsnet.training.losses import MonoMVSLoss
@@ -27,15 +26,12 @@ from monomvsnet.training.trainer import MODEL_INPUTS, Trainer, warmup_multistep
 SIZE = 64
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread(one_torch_thread):
-    """One torch thread for every test of this module (see conftest.one_torch_thread)."""
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest.one_torch_thread
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene")
-    render_scene(root, seed=0, num_views=4, width=SIZE, height=SIZE, layouts=("dtu_training",), lights=1)
+def scene(synthetic_scene):
+    root = synthetic_scene(seed=0, num_views=4, width=SIZE, height=SIZE, layouts=("dtu_training",), lights=1)
     return root / "dtu_training"
 
 

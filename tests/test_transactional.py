@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import cpu_run_overrides
+from helpers import cpu_run_overrides, write_inputs
 
 from monomvsnet.config.io import ConfigError
 from monomvsnet.fusion.config import load_fusion_config
@@ -33,7 +33,6 @@ from monomvsnet.sfm.colmap_model import ColmapError
 from monomvsnet.sfm.previous_run import OUTPUT_PARTS
 from monomvsnet.sfm.reconstruct import reconstruct
 from monomvsnet.sfm.steps import ReconstructConfig, ReconstructError
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.training.checkpoints import list_checkpoints
 from monomvsnet.training.run import main as train_main
 from monomvsnet.training.run import prepare
@@ -53,9 +52,7 @@ LIGHT = [
 STEPS = 6  # 4 steps per epoch (validation and best.pt at step 4), stop at 6
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread(one_torch_thread):
-    """One torch thread for every test of this module (see conftest.one_torch_thread)."""
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest.one_torch_thread
 
 
 def snapshot(folder: Path) -> dict[str, bytes]:
@@ -159,9 +156,8 @@ def test_json_outputs_are_strict_json_and_stale_temporaries_are_recognised(tmp_p
 
 
 @pytest.fixture(scope="module")
-def train_scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train_scene")
-    render_scene(root, seed=0, num_views=4, width=64, height=64, layouts=("dtu_training",), lights=1)
+def train_scene(synthetic_scene):
+    root = synthetic_scene(seed=0, num_views=4, width=64, height=64, layouts=("dtu_training",), lights=1)
     return root / "dtu_training"
 
 
@@ -342,10 +338,8 @@ def test_overwrite_run_never_deletes_its_own_inputs(train_scene, reference_run, 
 
 
 @pytest.fixture(scope="module")
-def infer_scene(tmp_path_factory):
-    root = tmp_path_factory.mktemp("infer_scene")
-    render_scene(root, seed=0, num_views=3, width=64, height=64, layouts=("generic",))
-    return root / "generic"
+def infer_scene(synthetic_scene):
+    return synthetic_scene(seed=0, num_views=3, width=64, height=64, layouts=("generic",)) / "generic"
 
 
 def infer_overrides(scene: Path, out: Path, *extra: str) -> list[str]:
@@ -508,13 +502,11 @@ def test_sigterm_of_test_py_cleans_up_and_says_interrupted(infer_scene, tmp_path
 
 
 @pytest.fixture(scope="module")
-def fusion_inputs(tmp_path_factory):
-    """The test.py layout of a 6-view 160x128 scene's GT depth (tests/test_fusion.write_inputs)."""
-    from test_fusion import write_inputs
-
+def fusion_inputs(tmp_path_factory, synthetic_scene):
+    """The test.py layout of a 6-view 160x128 scene's GT depth (helpers.write_inputs)."""
     root = tmp_path_factory.mktemp("fusion_scene")
-    render_scene(root / "scene", seed=0, num_views=6, width=160, height=128, layouts=("generic",))
-    write_inputs(root / "scene", root / "inputs", views=range(6))
+    scene = synthetic_scene(seed=0, num_views=6, width=160, height=128, layouts=("generic",))
+    write_inputs(scene, root / "inputs", views=range(6))
     return root / "inputs"
 
 

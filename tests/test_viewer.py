@@ -20,7 +20,6 @@ from monomvsnet.eval.pointcloud import write_ply
 from monomvsnet.fusion.config import load_fusion_config
 from monomvsnet.fusion.scan import fuse_scan
 from monomvsnet.inference.layout import ScanOutputs, write_maps
-from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.viewer import CameraView, backproject_view, cameras_from_outputs, main
 
 CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
@@ -97,16 +96,16 @@ def test_backprojection_of_a_plane_is_the_plane():
 
 
 @pytest.fixture(scope="module")
-def demo_cloud(tmp_path_factory, one_torch_thread):
+def demo_cloud(tmp_path_factory, synthetic_scene, one_torch_thread):
     """The demo's scene (size and views) in test.py's layout from its GT depth, confidence a left-to-right
     ramp, fused: (output folder, PLY)."""
     from monomvsnet.demo import SCENE_SIZE, SCENE_VIEWS
 
     root = tmp_path_factory.mktemp("viewer")
-    render_scene(
-        root / "scene", num_views=SCENE_VIEWS, width=SCENE_SIZE[0], height=SCENE_SIZE[1], layouts=("generic",)
+    rendered = synthetic_scene(
+        num_views=SCENE_VIEWS, width=SCENE_SIZE[0], height=SCENE_SIZE[1], layouts=("generic",)
     )
-    scene = root / "scene" / "generic"
+    scene = rendered / "generic"
     out = ScanOutputs(root / "outputs" / "generic")
     out.make_dirs()
     for v in range(SCENE_VIEWS):
