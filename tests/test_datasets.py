@@ -1,4 +1,4 @@
-"""Tests for the MVS loaders of monomvsnet.data on one small synthetic scene (rendered once per module).
+"""Tests for the MVS loaders of monomvsnet.data on one small synthetic scene (rendered once per session).
 
 The renderer writes the generic, DTU-test and DTU-training layouts; the BlendedMVS and Tanks and Temples
 layouts are built here from the generic one.

@@ -1,4 +1,4 @@
-"""Tests for monomvsnet.inference / test.py on one tiny synthetic scene (rendered once per module).
+"""Tests for monomvsnet.inference / test.py on one tiny synthetic scene (rendered once per session).
 
 The scene is rendered at 160x128 in the generic and DTU-test layouts; both loaders resize it to 128x128
 (the network needs multiples of 64), so the written cams must carry the rescaled intrinsics. The network

@@ -93,16 +93,20 @@ def imported_modules(path: Path) -> list[tuple[int, str]]:
 PACKAGE_FILES = sorted(PACKAGE.rglob("*.py"))
 
 
-@pytest.mark.parametrize("path", PACKAGE_FILES, ids=lambda p: str(p.relative_to(REPO)))
-def test_no_module_imports_from_a_layer_above_it(path):
-    """Every import inside the package goes to the module's own entry of LAYERS or to a lower layer."""
-    rank, own = entry(module_name(path))
-    for line, module in imported_modules(path):
-        target_rank, target = entry(module)
-        assert target == own or target_rank < rank, (
-            f"{path.relative_to(REPO)}:{line} imports {module} ({target}, layer {target_rank}) "
-            f"from {own} (layer {rank})"
-        )
+def test_no_module_imports_from_a_layer_above_it():
+    """Every import inside the package goes to the module's own entry of LAYERS or to a lower layer; the
+    message lists every import that does not, in every file."""
+    upward = []
+    for path in PACKAGE_FILES:
+        rank, own = entry(module_name(path))
+        for line, module in imported_modules(path):
+            target_rank, target = entry(module)
+            if not (target == own or target_rank < rank):
+                upward.append(
+                    f"{path.relative_to(REPO)}:{line} imports {module} ({target}, layer {target_rank}) "
+                    f"from {own} (layer {rank})"
+                )
+    assert not upward, "\n".join(upward)
 
 
 def test_every_project_import_names_a_module_of_this_tree():

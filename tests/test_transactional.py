@@ -809,7 +809,12 @@ def test_pair_lists_without_a_multi_view_check_are_refused(fusion_inputs, infer_
     assert not out.exists()
 
 
-@pytest.mark.parametrize("writer", ["test.py", "fusion.py", "monomvsnet-export", "train.py"])
+# The export case is slow: exporting the whole network to ONNX costs more than the rest of this module's
+# inner-loop tests together.
+WRITERS = ["test.py", "fusion.py", pytest.param("monomvsnet-export", marks=pytest.mark.slow), "train.py"]
+
+
+@pytest.mark.parametrize("writer", WRITERS)
 def test_a_full_disk_during_each_writer_is_one_line_and_leaves_no_partial_file(
     writer, infer_scene, fusion_inputs, train_scene, tmp_path
 ):
