@@ -245,7 +245,7 @@ def _run_demo(out: Path, final: Path, seed: int, steps: int) -> dict:
 
     logger.info("[3/5] inferring depth for all %d views (%s)", SCENE_VIEWS, progress.line("inference"))
     t = time.perf_counter()
-    cfg, explicit = load_inference_config(shipped_preset("generic_test"), check=False)
+    cfg = load_inference_config(shipped_preset("generic_test"), check=False)
     cfg = replace(
         cfg,
         dataset=cfg.dataset.replace(root=str(scene), num_views=INFER_VIEWS),
@@ -253,7 +253,7 @@ def _run_demo(out: Path, final: Path, seed: int, steps: int) -> dict:
         output_dir=str(out / "depth"),
         overwrite=True,  # the demo's own folder: a rerun replaces it
     )
-    run_inference(cfg, explicit)
+    run_inference(cfg)
     timings["inference"] = time.perf_counter() - t
 
     logger.info("[4/5] fusing the depth maps (%s)", progress.line("fusion"))

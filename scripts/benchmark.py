@@ -192,7 +192,7 @@ def report(result: dict, json_path: Path | None) -> dict:
 
 def benchmark_onnxruntime(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict:
     """``--runtime onnxruntime``: seconds per view and peak RSS of an exported model (module docstring)."""
-    from monomvsnet.export.runtime import RUN_CONFIG, OnnxNetwork
+    from monomvsnet.inference.onnx_network import RUN_CONFIG, OnnxNetwork
 
     if args.onnx_model is None:
         parser.error("--runtime onnxruntime needs --onnx-model (export one with monomvsnet-export)")

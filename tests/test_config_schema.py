@@ -16,7 +16,7 @@ from monomvsnet.config.io import ConfigError, load_config, merge_dicts, parse_ov
 from monomvsnet.config.sections import ComputeSection, DatasetSection, WeightsSection
 from monomvsnet.data.io import MVSFormatError
 from monomvsnet.inference import config as inference_config
-from monomvsnet.inference import runner as inference_runner
+from monomvsnet.inference import runtime as inference_runtime
 from monomvsnet.inference.config import InferenceConfig, load_inference_config
 from monomvsnet.models import checkpoint
 from monomvsnet.synthetic.layouts import render_scene
@@ -66,7 +66,7 @@ def test_the_same_keys_set_the_same_values_in_training_and_inference():
     run = load_run_config(
         None, [*shared, "data.train.name=generic", "data.train.root=/r", "weights.random=false"]
     )
-    test, _ = load_inference_config(
+    test = load_inference_config(
         None, [*shared, *INFER, "dataset.name=generic", "weights.checkpoint=/c.ckpt", "compute.autocast=bf16"]
     )
     assert (
@@ -194,7 +194,7 @@ def test_old_inference_yaml_with_null_loader_fields_loads(tmp_path):
     }  # fmt: skip
     path = tmp_path / "old.yaml"
     path.write_text(yaml.safe_dump(old))
-    cfg, _ = load_inference_config(path)
+    cfg = load_inference_config(path)
     name, ds_cfg = inference_config.inference_dataset_config(cfg.dataset)
     assert name == "tanks" and ds_cfg.max_h == 896 and ds_cfg.split == "intermediate"
     assert ds_cfg.pad_sources is True and ds_cfg.mode == "test" and cfg.compute.threads == 1
@@ -264,7 +264,7 @@ def test_every_caller_builds_the_network_with_the_one_builder():
     """trainer, inference and the benchmark script use checkpoint.build_model; the model package imports
     nothing above it and MonoMVSNet has no loader of its own."""
     assert run.build_model is checkpoint.build_model
-    assert inference_runner.build_model is checkpoint.build_model
+    assert inference_runtime.build_model is checkpoint.build_model
     assert not hasattr(MonoMVSNet, "from_checkpoint")
     for path in (PACKAGE / "models").glob("*.py"):
         if path.name != "checkpoint.py":  # the builder itself, on top of the network
@@ -288,6 +288,61 @@ def test_builder_warns_once_for_an_authors_checkpoint_in_training_and_inference(
             model = checkpoint.build_model(light, WeightsSection(str(path)), need_checkpoint=need)
         assert len([r for r in caplog.records if "cvpe_camera=legacy" in r.getMessage()]) == 1
         assert model.config == light
+
+
+def test_model_section_is_what_was_set_applied_over_the_stored_config(tmp_path):
+    """The inference config's model section holds only the keys the YAML and the command line set; over
+    our checkpoint, a set key overrides the stored value and an unset key keeps the stored value (not
+    ModelConfig's default)."""
+    stored = ModelConfig(
+        use_mono_feature=False, mono_sampling=False, return_mono_depth=False, cvpe_camera="legacy"
+    )
+    torch.manual_seed(0)
+    path = tmp_path / "ours.ckpt"
+    checkpoint.save_model_checkpoint(MonoMVSNet(stored), path)
+    preset = tmp_path / "run.yaml"
+    preset.write_text("dataset:\n  name: generic\nmodel:\n  attn_temp: 1.5\n")
+    overrides = [*INFER, f"weights.checkpoint={path}", "model.ndepths=[16,8,4,4]"]
+    cfg = load_inference_config(preset, overrides, check=False)
+    assert cfg.model == {"attn_temp": 1.5, "ndepths": (16, 8, 4, 4)}
+    built = inference_runtime.build_runner(cfg).config
+    assert (built.attn_temp, built.ndepths) == (1.5, (16, 8, 4, 4))  # set: over the stored values
+    assert built.cvpe_camera == "legacy" != ModelConfig().cvpe_camera  # unset: the stored value
+    assert built == dataclasses.replace(stored, attn_temp=1.5, ndepths=(16, 8, 4, 4))
+
+
+def test_a_bad_model_key_or_value_names_model_key(tmp_path):
+    """An unknown model key or a wrongly typed value, in the YAML or on the command line, is a ConfigError
+    naming ``model.KEY`` (and the file, for the YAML), raised while the config is read."""
+    random = [*INFER, "weights.random=true"]
+    with pytest.raises(ConfigError, match=r"model\.ndepth\b") as err:
+        load_inference_config("generic_test", [*random, "model.ndepth=[8,8,4,4]"])
+    assert err.value.key == "model.ndepth"
+    with pytest.raises(ConfigError, match=r"^model\.attn_temp: expected a number") as err:
+        load_inference_config("generic_test", [*random, "model.attn_temp=warm"])
+    assert err.value.key == "model.attn_temp"
+    preset = tmp_path / "bad.yaml"
+    preset.write_text("model:\n  use_cvpee: false\n")
+    with pytest.raises(ConfigError, match=rf"^{preset}: .*model\.use_cvpee") as err:
+        load_inference_config(preset, random)
+    assert err.value.key == "model.use_cvpee"
+
+
+def test_the_no_weights_error_is_one_check(tmp_path):
+    """The "no weights" message is written in one place (WeightsSection.check_trained_network); the
+    inference config, the builder and load_model raise it with the same text and key."""
+    sources = [p for p in PACKAGE.rglob("*.py") if "no weights: set" in p.read_text()]
+    assert sources == [PACKAGE / "config" / "sections.py"]
+    errors = []
+    for build in (
+        lambda: load_inference_config("generic_test", INFER),
+        lambda: checkpoint.build_model(weights=WeightsSection(), need_checkpoint=True),
+        lambda: checkpoint.load_model(),
+    ):
+        with pytest.raises(ConfigError) as err:
+            build()
+        errors.append((str(err.value), err.value.key))
+    assert len(set(errors)) == 1 and errors[0][1] == "weights.checkpoint", errors
 
 
 def test_builder_refuses_missing_weights_naming_the_key(tmp_path):

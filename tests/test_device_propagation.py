@@ -254,7 +254,7 @@ def test_optimizer_steps_with_packed_gradients_and_grad_scaler(scene, tmp_path):
 
 def inference_on_probe(scene, out_dir) -> dict:
     """The inference runner's loop (``runner._run``) with the probe device as the device."""
-    cfg, keys = load_inference_config(
+    cfg = load_inference_config(
         REPO / "configs" / "generic_test.yaml",
         [f"dataset.root={scene / 'generic'}", f"output_dir={out_dir}", "weights.random=true"]
         + ["num_workers=0", "batch_size=2"],
@@ -262,7 +262,7 @@ def inference_on_probe(scene, out_dir) -> dict:
     staging = out_dir.parent / (out_dir.name + ".staging")
     staging.mkdir()
     with ProbeDevice():
-        summary = runner._run(cfg, keys, staging, DistInfo(device=PROBE), PROBE, out_dir)
+        summary = runner._run(cfg, staging, DistInfo(device=PROBE), PROBE, out_dir)
     return summary
 
 

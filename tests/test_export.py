@@ -22,8 +22,8 @@ from monomvsnet.data.io import read_pfm
 from monomvsnet.export.check import agreement, scene_inputs, sharpen_untrained, torch_outputs
 from monomvsnet.export.cli import cli_main as export_cli
 from monomvsnet.export.exporter import export_onnx, onnx_proto
-from monomvsnet.export.runtime import OnnxNetwork
 from monomvsnet.inference.config import load_inference_config
+from monomvsnet.inference.onnx_network import OnnxNetwork
 from monomvsnet.inference.runner import run_inference
 from monomvsnet.models.checkpoint import save_model_checkpoint
 from monomvsnet.synthetic import render_scene
@@ -87,10 +87,10 @@ def test_small_export_agrees_and_test_py_writes_the_same_layout(scene, tmp_path,
         ("onnx", ["runtime=onnxruntime", f"onnx_model={onnx_path}"]),
     ):
         out = tmp_path / name
-        cfg, keys = load_inference_config(
+        cfg = load_inference_config(
             REPO / "configs" / "generic_test.yaml", [*common, f"output_dir={out}", *extra]
         )
-        run_inference(cfg, keys)
+        run_inference(cfg)
         runs[name] = out
     files = sorted(p.relative_to(runs["torch"]) for p in runs["torch"].rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(runs["onnx"]) for p in runs["onnx"].rglob("*") if p.is_file())
@@ -213,7 +213,7 @@ def test_running_sum_makes_onnx_runtime_add_term_by_term(running, most_alive, tm
     both give the left-to-right sum."""
     import onnxruntime as ort
 
-    from monomvsnet.export.runtime import session_options
+    from monomvsnet.inference.onnx_network import session_options
 
     module = _FourTerms(running)
     x = torch.randn(1, 8, 16, 16)
@@ -275,10 +275,10 @@ def test_runner_session_memory_settings(tmp_path, monkeypatch):
     path = tmp_path / "m.onnx"
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]), path)
     atomic_write_json(path.with_suffix(".json"), sidecar(ModelConfig(), 2, 64, 64, ["depth"]))
-    from monomvsnet.export import runtime
+    from monomvsnet.inference import onnx_network
 
     released = []
-    monkeypatch.setattr(runtime, "release_free_memory", lambda: released.append(True))
+    monkeypatch.setattr(onnx_network, "release_free_memory", lambda: released.append(True))
     network = OnnxNetwork(path, threads=1)
     assert released == [True]  # the heap trimmed once, after the load
     options = network.session.get_session_options()
@@ -347,7 +347,7 @@ def test_package_works_without_onnx_and_says_what_to_install(tmp_path):
 import sys
 for name in ("onnx", "onnxruntime", "onnxscript"):
     sys.modules[name] = None  # "import name" raises ImportError
-import monomvsnet, monomvsnet.inference.runner, monomvsnet.export.exporter, monomvsnet.export.runtime
+import monomvsnet, monomvsnet.inference.runner, monomvsnet.export.exporter, monomvsnet.inference.onnx_network
 from monomvsnet.inference.cli import cli_main
 from monomvsnet.export.cli import cli_main as export_main
 run = ["dataset.root={tmp_path}", "output_dir={out}", "runtime=onnxruntime", "onnx_model={model}"]

@@ -30,10 +30,10 @@ from monomvsnet.inference.config import (
     build_test_dataset,
     confidence_mode,
     load_inference_config,
-    model_keys,
 )
 from monomvsnet.inference.runner import run_inference
-from monomvsnet.models.checkpoint import build_model, save_model_checkpoint
+from monomvsnet.inference.runtime import build_runner
+from monomvsnet.models.checkpoint import save_model_checkpoint
 from monomvsnet.models.stage import final_confidence
 from monomvsnet.synthetic.layouts import render_scene
 from monomvsnet.synthetic.scene import build_scene, scene_mesh
@@ -52,7 +52,7 @@ def scene(tmp_path_factory):
     return root
 
 
-def generic_run(scene: Path, out: Path, *extra: str) -> tuple[InferenceConfig, set[str]]:
+def generic_run(scene: Path, out: Path, *extra: str) -> InferenceConfig:
     overrides = [f"dataset.root={scene / 'generic'}", f"output_dir={out}", *COMMON, *extra]
     return load_inference_config(CONFIGS / "generic_test.yaml", overrides)
 
@@ -61,18 +61,17 @@ def generic_run(scene: Path, out: Path, *extra: str) -> tuple[InferenceConfig, s
 def base_run(scene, tmp_path_factory):
     """Single process, batch size 1: the reference output of the other tests."""
     out = tmp_path_factory.mktemp("base")
-    cfg, keys = generic_run(scene, out)
+    cfg = generic_run(scene, out)
     with pytest.MonkeyPatch.context() as mp:
         mallopt_calls = record_mallopt(mp)
-        summary = run_inference(cfg, keys)
+        summary = run_inference(cfg)
     assert mallopt_calls == []  # see test_malloc_policy_is_the_entry_points
     return cfg, out, summary
 
 
-def inference_model(cfg: InferenceConfig, keys: set[str] | None = None) -> MonoMVSNet:
-    """The network run_inference builds: the project's one builder with inference's arguments."""
-    keys = model_keys(cfg, keys)
-    return build_model(cfg.model, cfg.weights, seed=cfg.seed, model_keys=keys, need_checkpoint=True).eval()
+def inference_model(cfg: InferenceConfig) -> MonoMVSNet:
+    """The network run_inference builds (its runtime step, over the project's one builder)."""
+    return build_runner(cfg)
 
 
 @pytest.fixture(scope="module")
@@ -169,8 +168,8 @@ def test_batch_of_three_writes_the_same_views_as_batch_of_one(scene, base_run, t
     up to floating-point reordering (batched kernels round differently; with random weights a few
     near-tied WTA pixels may flip)."""
     _, base_out, _ = base_run
-    cfg, keys = generic_run(scene, tmp_path, "batch_size=3")
-    run_inference(cfg, keys)
+    cfg = generic_run(scene, tmp_path, "batch_size=3")
+    run_inference(cfg)
     a, b = output_files(base_out), output_files(tmp_path)
     assert a.keys() == b.keys()
     for rel in a:
@@ -205,8 +204,8 @@ def test_torchrun_two_processes_give_the_single_process_files(scene, base_run, t
 def test_product_confidence_on_the_dtu_test_layout(scene, model, tmp_path):
     """confidence=product writes c1*c2*c3*c4, each stage bilinearly upsampled (cv2 INTER_LINEAR agrees)."""
     overrides = [f"dataset.root={scene / 'dtu_test'}", "dataset.scans=[scan1]", f"output_dir={tmp_path}"]
-    cfg, keys = load_inference_config(CONFIGS / "dtu_test.yaml", overrides + COMMON + ["confidence=product"])
-    run_inference(cfg, keys)
+    cfg = load_inference_config(CONFIGS / "dtu_test.yaml", overrides + COMMON + ["confidence=product"])
+    run_inference(cfg)
     sample = build_test_dataset(cfg.dataset)[0]
     pred = forward_single_threaded(model, sample)
     written = read_pfm(tmp_path / "scan1" / "confidence" / f"{sample['ref_id']:08d}.pfm")
@@ -256,12 +255,11 @@ def test_presets_load_and_require_root_and_output(name, expected):
     """Each preset loads with the documented settings; dataset.root and output_dir are required."""
     with pytest.raises(ConfigError, match=r"dataset\.root.*output_dir|output_dir.*dataset\.root"):
         load_inference_config(CONFIGS / name, ["weights.random=true"])
-    cfg, keys = load_inference_config(
-        CONFIGS / name, ["dataset.root=/x", "output_dir=/y", "weights.random=true"]
-    )
-    assert (cfg.dataset.name, cfg.dataset.fields["num_views"]) == (expected["name"], expected["num_views"])
-    assert cfg.model.ndepths == expected["ndepths"] and cfg.model.input_norm == expected["norm"]
-    assert "ndepths" in keys
+    cfg = load_inference_config(CONFIGS / name, ["dataset.root=/x", "output_dir=/y", "weights.random=true"])
+    assert (cfg.dataset.name, cfg.loader_config().num_views) == (expected["name"], expected["num_views"])
+    model = ModelConfig(**{**ModelConfig().to_dict(), **cfg.model})  # over the released config
+    assert model.ndepths == expected["ndepths"] and model.input_norm == expected["norm"]
+    assert cfg.model["ndepths"] == expected["ndepths"]  # the preset sets it
 
 
 def test_missing_weights_and_unknown_keys_are_config_errors():
@@ -284,9 +282,9 @@ def test_unwritable_output_dir_fails_before_data_or_weights_are_read(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     overrides = ["dataset.root=/does/not/exist", f"output_dir={blocker / 'out'}", "weights.random=true"]
-    cfg, keys = load_inference_config(CONFIGS / "generic_test.yaml", overrides)
+    cfg = load_inference_config(CONFIGS / "generic_test.yaml", overrides)
     with pytest.raises(ConfigError, match="output_dir=.*not a writable folder"):
-        run_inference(cfg, keys)
+        run_inference(cfg)
 
 
 LIGHT = ModelConfig(use_mono_feature=False, mono_sampling=False, return_mono_depth=False)  # no DA-V2, no TEED
@@ -301,9 +299,9 @@ def test_checkpoint_for_another_stage_configuration_names_keys_and_config_fields
     cfg = load_config(
         InferenceConfig, None, ["dataset.root=/x", "output_dir=/y", f"weights.checkpoint={path}"]
     )
-    cfg.model = LIGHT
+    cfg.model = LIGHT.to_dict()
     with pytest.raises(ConfigError, match=r"(?s)shape mismatches.*reg\.2.*model\.group_channels"):
-        inference_model(cfg, set())
+        inference_model(cfg)
 
 
 def test_our_checkpoint_config_is_kept_unless_the_run_sets_a_field(tmp_path):
@@ -315,12 +313,13 @@ def test_our_checkpoint_config_is_kept_unless_the_run_sets_a_field(tmp_path):
     cfg = load_config(
         InferenceConfig, None, ["dataset.root=/x", "output_dir=/y", f"weights.checkpoint={path}"]
     )
-    cfg.model = ModelConfig(ndepths=(16, 8, 4, 4))
-    model = inference_model(cfg, {"ndepths"})
+    cfg.model = {"ndepths": (16, 8, 4, 4)}
+    model = inference_model(cfg)
     assert model.config.group_channels == (8, 8, 8, 8) and model.config.ndepths == (16, 8, 4, 4)
     assert model.mono is None
+    cfg.model = {"group_channels": (8, 8, 4, 4)}
     with pytest.raises(ConfigError, match="model.group_channels"):
-        inference_model(cfg, {"group_channels"})
+        inference_model(cfg)
 
 
 def test_checkpoint_without_backbones_needs_their_weight_files(model, tmp_path):
@@ -333,10 +332,10 @@ def test_checkpoint_without_backbones_needs_their_weight_files(model, tmp_path):
         InferenceConfig, None, ["dataset.root=/x", "output_dir=/y", f"weights.checkpoint={path}"]
     )
     with pytest.raises(ConfigError, match="no 'mono.\\*' weights: set weights.mono="):
-        inference_model(cfg, set())
+        inference_model(cfg)
     cfg.weights.mono = str(tmp_path / "depth_anything_v2_vits.pth")
     cfg.seed = 1  # other random weights: everything must come from the two files
-    loaded = inference_model(cfg, set())
+    loaded = inference_model(cfg)
     for key, value in loaded.state_dict().items():
         assert torch.equal(value, state[key]), key
 

@@ -28,8 +28,9 @@ LAYERS = [
     ["monomvsnet.training", "monomvsnet.fusion"],
     ["monomvsnet.export.onnx_ops"],  # ONNX translations of operators the exporter lacks
     ["monomvsnet.export"],  # checkpoint -> model.onnx + sidecar (the exporter and its CLI)
-    ["monomvsnet.export.runtime"],  # an export in ONNX Runtime (inference's runtime=onnxruntime)
-    ["monomvsnet.inference"],  # the run config, the runner and test.py's CLI
+    [
+        "monomvsnet.inference"
+    ],  # the run config, the runner and its backends (torch, ONNX Runtime), test.py's CLI
     ["monomvsnet.sfm"],  # COLMAP conversion and the photos-to-cloud pipeline (runs inference and fusion)
     ["monomvsnet.report", "monomvsnet.viewer"],  # what a run made, drawn: panels, HTML page, 3-D viewer
     # the demo, the export's agreement check (it renders a scene and runs both runtimes), the package root
@@ -130,17 +131,26 @@ def test_files_stay_short():
 LIGHT_IMPORTS = [
     (
         "monomvsnet.inference.layout",  # fusion and eval, below the runner, import it
-        ["torch", "monomvsnet.inference.config", "monomvsnet.inference.runner", "monomvsnet.inference.cli"],
+        [
+            "torch",
+            "monomvsnet.inference.config",
+            "monomvsnet.inference.runner",
+            "monomvsnet.inference.runtime",
+            "monomvsnet.inference.onnx_network",
+            "monomvsnet.inference.cli",
+        ],
         "from monomvsnet.inference import InferenceConfig, build_runner, cli_main, load_inference_config, "
         "run_inference",
     ),
     (
-        "monomvsnet.export.runtime",  # inference's runtime=onnxruntime, below inference
+        "monomvsnet.inference.onnx_network",  # inference's runtime=onnxruntime
         [
             "monomvsnet.export.cli",
             "monomvsnet.export.check",
             "monomvsnet.export.onnx_ops",
-            "monomvsnet.inference",
+            "monomvsnet.inference.config",
+            "monomvsnet.inference.runner",
+            "monomvsnet.inference.cli",
         ],
         "from monomvsnet.export import cli_main, export_onnx",
     ),

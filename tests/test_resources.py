@@ -71,7 +71,7 @@ def test_an_existing_file_wins_and_unknown_names_list_the_presets(tmp_path, monk
 
 def test_every_loader_takes_preset_names(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    cfg, _ = load_inference_config("dtu_test", ["dataset.root=x", "output_dir=y", "weights.random=true"])
+    cfg = load_inference_config("dtu_test", ["dataset.root=x", "output_dir=y", "weights.random=true"])
     assert cfg.dataset.fields["scans"] == "datasets/dtu/test.txt"
     assert load_fusion_config("fusion_dtu", [], "in").input == "in"
     assert list(load_run_config("synthetic").model.ndepths) == [8, 8, 4, 4]

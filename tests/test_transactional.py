@@ -375,7 +375,7 @@ def view_files(out: Path) -> dict[str, bytes]:
 def infer_reference(infer_scene, tmp_path_factory):
     out = tmp_path_factory.mktemp("infer_reference") / "out"
     run_inference(
-        *load_inference_config(REPO / "configs" / "generic_test.yaml", infer_overrides(infer_scene, out))
+        load_inference_config(REPO / "configs" / "generic_test.yaml", infer_overrides(infer_scene, out))
     )
     return out
 
@@ -403,7 +403,7 @@ def test_test_py_refuses_an_earlier_run_and_replaces_it_as_a_whole(infer_scene, 
     assert str(out) in lines[-1] and "overwrite=true" in lines[-1]
     assert snapshot(out) == before
     run_inference(
-        *load_inference_config(
+        load_inference_config(
             REPO / "configs" / "generic_test.yaml", infer_overrides(infer_scene, out, "overwrite=true")
         )
     )
@@ -419,9 +419,9 @@ def test_failing_test_py_run_with_overwrite_keeps_the_earlier_run(
     config.yaml) byte-identical and removes its staging folder."""
     out = tmp_path / "out"
     before = earlier_output(infer_reference, out)
-    import monomvsnet.inference.runner as runner
+    import monomvsnet.inference.loop as loop
 
-    real, calls = runner._infer_batch, []
+    real, calls = loop._infer_batch, []
 
     def fail_second_batch(*args, **kwargs):
         calls.append(1)
@@ -429,12 +429,12 @@ def test_failing_test_py_run_with_overwrite_keeps_the_earlier_run(
             raise RuntimeError("simulated failure after the first view")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(runner, "_infer_batch", fail_second_batch)
+    monkeypatch.setattr(loop, "_infer_batch", fail_second_batch)
     cfg = load_inference_config(
         REPO / "configs" / "generic_test.yaml", infer_overrides(infer_scene, out, "overwrite=true")
     )
     with pytest.raises(RuntimeError, match="simulated"):
-        run_inference(*cfg)
+        run_inference(cfg)
     assert len(calls) == 2
     assert snapshot(out) == before
     assert not staging_dir_for(out).exists()
@@ -457,7 +457,7 @@ def test_kill9_of_test_py_then_rerun_gives_the_uninterrupted_outputs(infer_scene
     now = snapshot(out)
     assert now == before or view_files(out) == view_files(infer_reference)
     run_inference(
-        *load_inference_config(
+        load_inference_config(
             REPO / "configs" / "generic_test.yaml", infer_overrides(infer_scene, out, "overwrite=true")
         )
     )

@@ -13,8 +13,10 @@ one still unset.
 Merging is per leaf: ``data.train.root=X`` sets one key and keeps every other key that the defaults or
 the YAML gave ``data.train``; a nested dataclass section is always merged field by field. A free-form
 ``dict`` field (or a section's "extra" keys, :func:`extra_field`) is replaced as a whole only by an
-explicit mapping value on the command line (``data.train={root: X, scans: [scan1]}``). Renamed keys are
-still read, moved to their new names with a warning (:func:`upgrade_keys`).
+explicit mapping value on the command line (``data.train={root: X, scans: [scan1]}``). A dict field
+declared a partial dataclass (:func:`partial_of`) holds only the keys that were set, each checked
+against that dataclass's field (:func:`check_partial`). Renamed keys are still read, moved to their new
+names with a warning (:func:`upgrade_keys`).
 """
 
 from __future__ import annotations
@@ -148,6 +150,35 @@ def extra_field(cls: Any) -> str | None:
     return None
 
 
+def partial_of(cls: Any) -> dict[str, Any]:
+    """Field metadata of a dict field that holds some fields of dataclass ``cls`` (:func:`check_partial`)."""
+    return {"partial": cls}
+
+
+def check_partial(cls: Any, values: Any, prefix: str) -> dict[str, Any]:
+    """``values`` checked key by key against the fields of dataclass ``cls``: a partial ``cls``.
+
+    A section that names only the fields the user set, to be applied over a base known later (inference's
+    ``model``, over a checkpoint's stored config), keeps them as such a dict; each value is checked
+    against its field's type here, and the whole only once it is applied.
+
+    Raises:
+        ConfigError: not a mapping, an unknown key or a wrongly typed value, naming ``prefix.KEY``.
+    """
+    if not isinstance(values, dict):
+        raise ConfigError(f"{prefix}: expected a mapping of {cls.__name__} fields, got {values!r}", prefix)
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise ConfigError(
+            f"unknown config key(s) {[f'{prefix}.{k}' for k in unknown]}; valid keys of {prefix}: "
+            f"{sorted(fields)}",
+            f"{prefix}.{unknown[0]}",
+        )
+    return {k: _coerce(v, hints[k], f"{prefix}.{k}") for k, v in values.items()}
+
+
 def merge(instance: T, values: dict[str, Any], prefix: str = "") -> T:
     """A copy of dataclass ``instance`` with ``values`` (nested dicts) merged in, type-checked."""
     hints = typing.get_type_hints(type(instance))
@@ -168,10 +199,16 @@ def merge(instance: T, values: dict[str, Any], prefix: str = "") -> T:
         base = {} if isinstance(values, Replace) else getattr(instance, extra)
         changes[extra] = merge_dicts(base, given)
         values = {k: v for k, v in values.items() if k in fields}
+    partials = {
+        f.name: f.metadata["partial"] for f in dataclasses.fields(instance) if "partial" in f.metadata
+    }
     for name, value in values.items():
         key = f"{prefix}.{name}" if prefix else name
         current = getattr(instance, name)
-        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+        if name in partials:
+            base = {} if isinstance(value, Replace) else current
+            changes[name] = {**base, **check_partial(partials[name], value, key)}
+        elif dataclasses.is_dataclass(current) and isinstance(value, dict):
             changes[name] = merge(current, value, key)
         elif isinstance(current, dict) and isinstance(value, dict) and not isinstance(value, Replace):
             changes[name] = _coerce(merge_dicts(current, value), hints[name], key)

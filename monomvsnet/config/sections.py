@@ -71,6 +71,27 @@ class WeightsSection:
     edge: str | None = None  # TEED_model.pth; loaded over the checkpoint's
     random: bool = False  # go without the required weight files (see the class docstring)
 
+    def check_trained_network(self, prefix: str = "weights") -> None:
+        """Inference's rule: the trained network comes from ``checkpoint``, or ``random=true`` runs it
+        untrained.
+
+        The one place of this check: the inference config runs it before any file is read, and the
+        builder (:func:`monomvsnet.models.checkpoint.build_model`) for a caller that skipped the config.
+
+        Raises:
+            ConfigError: neither or both of them, naming the ``weights.*`` key to set.
+        """
+        if self.checkpoint is not None and self.random:
+            raise ConfigError(
+                f"{prefix}.checkpoint and {prefix}.random=true exclude each other", f"{prefix}.random"
+            )
+        if self.checkpoint is None and not self.random:
+            raise ConfigError(
+                f"no weights: set {prefix}.checkpoint=/path/to/model.ckpt (ours, or the authors' "
+                f"dtu_best.ckpt / bld_best.ckpt), or {prefix}.random=true for an untrained smoke run",
+                f"{prefix}.checkpoint",
+            )
+
 
 @dataclass
 class ComputeSection:

@@ -75,7 +75,7 @@ class BlendedMVSDataset(MVSDataset):
             cams = self.root / scan / "cams"
             if not cams.is_dir():
                 raise FileNotFoundError(f"BlendedMVS scan {scan}: folder {cams} not found")
-            pair_path = cams / "pair.txt"
+            pair_path = self.pair_file(scan)
             pairs = read_pairs(pair_path, view_ids_in(cams, "_cam.txt"), f"{cams} (no camera file)")
             if not pairs:
                 raise MVSFormatError(pair_path, "the pair file lists no views")
@@ -91,6 +91,10 @@ class BlendedMVSDataset(MVSDataset):
         self._check_not_empty(
             f"the scans under {self.root} with >= {config.num_views - 1} sources", key="num_views"
         )
+
+    def pair_file(self, scan: str) -> Path:
+        """The scan's ``cams/pair.txt`` (inference copies it beside the scan's depth maps, for fusion)."""
+        return self.root / scan / "cams" / "pair.txt"
 
     def _scan_names(self) -> list[str]:
         cfg = self.config

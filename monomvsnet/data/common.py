@@ -178,7 +178,9 @@ def make_sample(
 class MVSDataset(Dataset):
     """Base of the loaders: a list of ``metas`` and a per-sample generator.
 
-    Subclasses fill ``self.metas`` in ``__init__`` and implement :meth:`load`.
+    Subclasses fill ``self.metas`` in ``__init__`` and implement :meth:`load`. A test set (one that
+    inference runs on, :data:`monomvsnet.data.registry.TEST_SETS`) also answers ``pair_file(scan)``: the
+    scan's pair file, or its pairs where the loader computes them.
     """
 
     config_class: ClassVar[type[MVSDataConfig]] = MVSDataConfig

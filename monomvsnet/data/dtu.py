@@ -210,11 +210,15 @@ class DTUTestDataset(MVSDataset):
             cams = self.root / scan / "cams"
             if not cams.is_dir():
                 raise FileNotFoundError(f"DTU test scan {scan}: folder {cams} not found")
-            pair_path = self.root / scan / "pair.txt"
+            pair_path = self.pair_file(scan)
             pairs = read_pairs(pair_path, view_ids_in(cams, "_cam.txt"), f"{cams} (no camera file)")
             pairs = fit_sources(pairs, config.num_views, "pad", scan, pair_path)
             self.metas += [(scan, ref, srcs) for ref, srcs in pairs]
         self._check_not_empty(f"{len(scans)} scans under {self.root}")
+
+    def pair_file(self, scan: str) -> Path:
+        """The scan's ``pair.txt`` (inference copies it beside the scan's depth maps, for fusion)."""
+        return self.root / scan / "pair.txt"
 
     def image_path(self, scan: str, vid: int) -> Path:
         post = self.root / scan / "images_post" / f"{vid:08d}.jpg"

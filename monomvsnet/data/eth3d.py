@@ -156,8 +156,9 @@ class ETH3DDataset(MVSDataset):
             self.metas += [(name, ref, srcs) for ref, srcs in pairs]
         self._check_not_empty(f"the scenes under {root}")
 
-    def pair_source(self, scan: str) -> Path | list[tuple[int, list[int]]]:
-        """The scene's pair file (preprocessed layout) or its computed pairs (official layout)."""
+    def pair_file(self, scan: str) -> Path | list[tuple[int, list[int]]]:
+        """The scene's pair file (preprocessed layout) or its computed pairs (official layout), which
+        inference copies or writes beside the scene's depth maps, for fusion."""
         scene = self.scenes[scan]
         return scene.pair_path if self.config.layout == "mvsnet" else scene.pairs
 

@@ -149,6 +149,10 @@ class GenericDataset(MVSDataset):
             self.metas += [(scan, ref, srcs) for ref, srcs in pairs]
         self._check_not_empty(f"{len(scenes)} scenes under {root}")
 
+    def pair_file(self, scan: str) -> Path:
+        """The scene's ``pair.txt`` (inference copies it beside the scene's depth maps, for fusion)."""
+        return self.folders[scan] / "pair.txt"
+
     def load(self, meta, rng: np.random.Generator | None) -> dict:
         cfg = self.config
         scan, ref, srcs = meta

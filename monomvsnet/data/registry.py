@@ -25,6 +25,9 @@ DATASETS: dict[str, type[MVSDataset]] = {
     "eth3d": ETH3DDataset,
     "generic": GenericDataset,
 }
+# The loaders that inference runs on: each answers for the pair file of its scans (``pair_file(scan)``),
+# which inference copies beside the scan's depth maps for fusion.
+TEST_SETS = tuple(name for name, cls in DATASETS.items() if hasattr(cls, "pair_file"))
 
 
 def build_dataset(name: str, **cfg) -> MVSDataset:

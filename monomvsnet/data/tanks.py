@@ -99,11 +99,15 @@ class TanksDataset(MVSDataset):
             cams = self.root / scene / config.cam_dir
             if not cams.is_dir():
                 raise FileNotFoundError(f"Tanks and Temples scene {scene}: folder {cams} not found")
-            pair_path = self.root / scene / config.pair_name
+            pair_path = self.pair_file(scene)
             pairs = read_pairs(pair_path, view_ids_in(cams, "_cam.txt"), f"{cams} (no camera file)")
             pairs = fit_sources(pairs, config.num_views, policy, scene, pair_path)
             self.metas += [(scene, ref, srcs) for ref, srcs in pairs]
         self._check_not_empty(f"the scenes under {self.root}")
+
+    def pair_file(self, scene: str) -> Path:
+        """The scene's ``pair_name`` file (inference copies it beside the scene's depth maps, for fusion)."""
+        return self.root / scene / self.config.pair_name
 
     def load(self, meta, rng: np.random.Generator | None) -> dict:
         cfg = self.config

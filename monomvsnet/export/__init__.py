@@ -18,20 +18,21 @@ writes ``model.onnx`` and ``model.json`` (the sidecar: :func:`.exporter.sidecar`
 
 V, H and W are fixed per export (see :func:`.exporter.export_onnx` for why); the sidecar names them.
 ``test.py ... runtime=onnxruntime onnx_model=model.onnx`` runs the exported model
-(:mod:`monomvsnet.export.runtime`). Needs the ``onnx`` extra: ``pip install "monomvsnet[onnx]"``.
+(:mod:`monomvsnet.inference.onnx_network`, an inference backend). Needs the ``onnx`` extra:
+``pip install "monomvsnet[onnx]"``.
 
 The modules: :mod:`.exporter` (the graph and the sidecar), :mod:`.onnx_ops` (the translations of the
-operators ``torch.onnx`` lacks), :mod:`.cli` (``monomvsnet-export``), :mod:`.runtime` (an export in ONNX
-Runtime, inference's ``runtime=onnxruntime``) and :mod:`.check` (``python -m monomvsnet.export.check``:
-the export's agreement with the PyTorch network). Importing :mod:`.runtime` loads neither the command
-lines nor the agreement check.
+operators ``torch.onnx`` lacks), :mod:`.cli` (``monomvsnet-export``) and :mod:`.check` (``python -m
+monomvsnet.export.check``: the export's agreement with the PyTorch network). Importing :mod:`.exporter`
+(the ONNX Runtime backend of inference reads its sidecar format) loads neither the command lines nor the
+agreement check.
 """
 
 __all__ = ["cli_main", "export_onnx"]
 
 
 def __getattr__(name: str):
-    # Imported on first use: the runtime of inference, a module of this package, imports nothing above it.
+    # Imported on first use: inference's ONNX Runtime backend imports .exporter and nothing above it.
     if name == "export_onnx":
         from .exporter import export_onnx
 

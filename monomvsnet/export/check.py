@@ -104,9 +104,9 @@ def scene_inputs(views: int, height: int, width: int, seed: int = 0) -> tuple[to
 
 def main(argv: list[str] | None = None) -> dict:
     from ..config.sections import WeightsSection
+    from ..inference.onnx_network import OnnxNetwork
     from ..models.checkpoint import build_model
     from .exporter import example_inputs, export_onnx
-    from .runtime import OnnxNetwork
 
     p = argparse.ArgumentParser(description="Agreement of an ONNX export with the PyTorch network.")
     p.add_argument("--views", type=int, default=5)

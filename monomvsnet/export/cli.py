@@ -6,7 +6,6 @@ import argparse
 import logging
 from pathlib import Path
 
-from ..config.model import ModelConfig
 from ..models.monomvsnet import MonoMVSNet
 from ..utils.atomic import ensure_writable_dir
 from ..utils.errors import UserError, run_cli
@@ -26,27 +25,23 @@ def check_output_file(out: Path) -> None:
 
 
 def _build_model(args: argparse.Namespace, overrides: list[str]) -> MonoMVSNet:
-    """The network the arguments name, loaded as ``test.py`` loads it (errors are ConfigErrors)."""
+    """The network the arguments name, loaded as ``test.py`` loads it (errors are ConfigErrors): the
+    ``model.KEY=VALUE`` overrides set over the checkpoint's stored config, or the released one."""
     from ..config.io import ConfigError, parse_overrides
-    from ..config.sections import WeightsSection
-    from ..models.checkpoint import build_model
+    from ..models.checkpoint import load_model
 
     model_fields = parse_overrides(overrides)
     unknown = sorted(set(model_fields) - {"model"})
     if unknown:
         raise ConfigError(f"unknown override(s) {unknown}: only model.KEY=VALUE is accepted here")
-    explicit = dict(model_fields.get("model") or {})
-    try:
-        model_cfg = ModelConfig.from_dict(explicit)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(str(exc)) from None
-    weights = WeightsSection(
-        checkpoint=args.checkpoint,
+    return load_model(
+        args.checkpoint,
         mono=args.mono_weights,
         edge=args.edge_weights,
+        model=model_fields.get("model") or {},
         random=args.checkpoint is None,
+        seed=args.seed,
     )
-    return build_model(model_cfg, weights, seed=args.seed, model_keys=set(explicit)).eval()
 
 
 def main(argv: list[str] | None = None) -> None:

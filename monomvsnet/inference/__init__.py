@@ -31,9 +31,15 @@ results depend, at the last bit, on the CPU thread count and on the batch compos
 split their reductions differently); give ``compute.threads`` to compare runs bit for bit.
 
 The modules: :mod:`.config` (the run config, :class:`InferenceConfig`, and the test set it names),
-:mod:`.runner` (the network or ONNX Runtime session, the staging folder, the loop over the views,
-timing.json), :mod:`.cli` (``test.py`` / ``monomvsnet-test``) and :mod:`.layout` (the per-scan files,
-also read by fusion and evaluation, which sit below inference: importing it loads none of the others).
+:mod:`.runner` (a run, start to end) with its parts :mod:`.staging` (the checks of ``output_dir``, the
+staging folder and the swap), :mod:`.runtime` (the PyTorch network or the ONNX Runtime session of
+:mod:`.onnx_network`), :mod:`.loop` (the views, batched and written) and :mod:`.timing` (timing.json);
+:mod:`.cli` (``test.py`` / ``monomvsnet-test``) and :mod:`.layout` (the per-scan files, also read by
+fusion and evaluation, which sit below inference: importing it loads none of the others).
+
+The checkpoint's path goes one way: the command line -> :class:`InferenceConfig` (``weights.checkpoint``
+and the ``model`` fields set over the checkpoint's config) -> :func:`run_inference` -> :func:`build_runner`
+-> :func:`monomvsnet.models.checkpoint.build_model`, which reads the checkpoint.
 """
 
 __all__ = ["InferenceConfig", "build_runner", "cli_main", "load_inference_config", "run_inference"]
@@ -46,10 +52,14 @@ def __getattr__(name: str):
         from . import config
 
         return getattr(config, name)
-    if name in ("build_runner", "run_inference"):
-        from . import runner
+    if name == "build_runner":
+        from .runtime import build_runner
 
-        return getattr(runner, name)
+        return build_runner
+    if name == "run_inference":
+        from .runner import run_inference
+
+        return run_inference
     if name == "cli_main":
         from .cli import cli_main
 

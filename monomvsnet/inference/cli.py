@@ -27,8 +27,7 @@ def main(argv: list[str] | None = None) -> None:
         level=logging.INFO if rank == 0 else logging.WARNING,
         format=f"%(asctime)s %(levelname)s [rank {rank}] %(name)s: %(message)s",
     )
-    cfg, model_keys = load_inference_config(args.config, args.overrides)
-    run_inference(cfg, model_keys)
+    run_inference(load_inference_config(args.config, args.overrides))
 
 
 def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-test") -> int:

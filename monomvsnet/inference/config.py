@@ -1,34 +1,24 @@
-"""The inference run config: :class:`InferenceConfig` (defaults < YAML < ``KEY=VALUE`` overrides), the
-model fields it sets over a checkpoint's, and the test set its ``dataset`` section names.
+"""The inference run config: :class:`InferenceConfig` (defaults < YAML < ``KEY=VALUE`` overrides), with
+the model fields it sets over a checkpoint's, and the test set its ``dataset`` section names.
 
 What a run does with it is in :mod:`monomvsnet.inference` and :mod:`monomvsnet.inference.runner`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
-from ..config.io import MISSING, ConfigError, check_required, load_config, parse_overrides, read_yaml
+from ..config.io import MISSING, ConfigError, check_required, load_config, partial_of
 from ..config.model import ModelConfig
 from ..config.resources import preset_path
 from ..config.sections import ComputeSection, DatasetSection, WeightsSection
 from ..data.common import MVSDataConfig, MVSDataset
-from ..data.registry import DATASETS, dataset_config, loader_error
+from ..data.registry import DATASETS, TEST_SETS, dataset_config, loader_error
 
 CONFIDENCE_MODES = ("final", "product")
 RUNTIMES = ("torch", "onnxruntime")
-# Pair file of a scan, per loader (copied to the scan's ScanOutputs.pair, which fusion reads), or the
-# pairs themselves where the loader computes them (written there instead).
-PAIR_FILES = {
-    "dtu_test": lambda ds, scan: ds.root / scan / "pair.txt",
-    "tanks": lambda ds, scan: ds.root / scan / ds.config.pair_name,
-    "blendedmvs": lambda ds, scan: ds.root / scan / "cams" / "pair.txt",
-    "generic": lambda ds, scan: ds.folders[scan] / "pair.txt",
-    "eth3d": lambda ds, scan: ds.pair_source(scan),
-}
 # Old key -> new key (still read, with a warning): the sections shared with training.
 RENAMED = {
     "checkpoint": "weights.checkpoint",
@@ -64,9 +54,10 @@ class InferenceConfig:
         compute: ``device``, ``autocast`` (CUDA only; outputs are written as float32) and CPU ``threads``
             (:class:`~monomvsnet.config.sections.ComputeSection`).
         seed: seed of the random weights (every rank builds the same ones).
-        model: network fields. With a checkpoint that stores its config (ours), the fields set in the
-            YAML or on the command line override the stored ones and the rest come from the checkpoint;
-            otherwise (authors' checkpoints, random weights) this is the model config.
+        model: the network fields that the YAML or the command line set, by name, each checked against
+            :class:`~monomvsnet.config.model.ModelConfig` as it is read. They are set over the config
+            that a checkpoint stores (ours), else over the released one (authors' checkpoints, random
+            weights); the run's ``config.yaml`` writes the whole config that was built.
         confidence: "final" or "product" (:mod:`monomvsnet.inference`).
         confidence_final_scenes: scans that use "final" whatever ``confidence`` says.
         batch_size: reference views per forward pass.
@@ -87,7 +78,7 @@ class InferenceConfig:
     weights: WeightsSection = field(default_factory=WeightsSection)
     compute: ComputeSection = field(default_factory=ComputeSection)
     seed: int = 0
-    model: ModelConfig = field(default_factory=ModelConfig)
+    model: dict[str, Any] = field(default_factory=dict, metadata=partial_of(ModelConfig))
     confidence: str = "final"
     confidence_final_scenes: list[str] = field(default_factory=list)
     batch_size: int = 1
@@ -107,11 +98,11 @@ class InferenceConfig:
         self.compute.validate("compute")
         if self.batch_size < 1 or self.num_workers < 0:
             raise ConfigError("batch_size must be >= 1, num_workers >= 0")
-        if self.dataset.name not in PAIR_FILES:
+        if self.dataset.name not in TEST_SETS:
             raise ConfigError(
-                f"dataset.name={self.dataset.name!r}; test sets: {sorted(PAIR_FILES)}", "dataset.name"
+                f"dataset.name={self.dataset.name!r}; test sets: {sorted(TEST_SETS)}", "dataset.name"
             )
-        inference_dataset_config(self.dataset)
+        self.loader_config()
         if self.runtime not in RUNTIMES:
             raise ConfigError(f"runtime={self.runtime!r}; expected one of {RUNTIMES}", "runtime")
         if (self.runtime == "onnxruntime") != (self.onnx_model is not None):
@@ -119,26 +110,26 @@ class InferenceConfig:
                 "runtime=onnxruntime and onnx_model=/path/to/model.onnx go together", "onnx_model"
             )
         if self.runtime == "onnxruntime":
-            from ..export.runtime import import_onnxruntime
+            from .onnx_network import import_onnxruntime
 
             import_onnxruntime()  # a missing extra is an error before any data is read
             return  # the weights are the export's
-        if self.weights.checkpoint is not None and self.weights.random:
-            raise ConfigError(
-                "weights.checkpoint and weights.random=true exclude each other", "weights.random"
-            )
-        if self.weights.checkpoint is None and not self.weights.random:
-            raise ConfigError(
-                "no weights: set weights.checkpoint=/path/to/model.ckpt (ours, or the authors' "
-                "dtu_best.ckpt / bld_best.ckpt), or weights.random=true for an untrained smoke run",
-                "weights.checkpoint",
-            )
+        self.weights.check_trained_network()
+
+    def loader_config(self) -> MVSDataConfig:
+        """The test set's typed loader config (``num_views``, ``root``, ... as the loader's dataclass has
+        them), ``mode`` defaulting to the loader's deterministic one ("test", or "val" where it has none).
+
+        Raises:
+            ConfigError: an unknown, wrongly typed or missing field, naming its key (``dataset.scnas``).
+        """
+        return inference_dataset_config(self.dataset)[1]
 
 
 def load_inference_config(
     path: str | Path | None, overrides: list[str] | None = None, check: bool = True
-) -> tuple[InferenceConfig, set[str]]:
-    """The run config (defaults < YAML < overrides) and the model fields that the YAML or the overrides set.
+) -> InferenceConfig:
+    """The run config: defaults < YAML < overrides.
 
     ``path`` is a YAML file or a shipped preset (``dtu_test``, ``configs/dtu_test.yaml``: see
     :func:`monomvsnet.config.resources.preset_path`). With ``check=False`` the config is returned unchecked,
@@ -147,29 +138,12 @@ def load_inference_config(
     Raises:
         ConfigError: unknown keys, wrong types, or the problems :meth:`InferenceConfig.validate` finds.
     """
-    path = preset_path(path) if path is not None else None
-    cfg = load_config(InferenceConfig, path, overrides)
-    explicit = set(read_yaml(path).get("model") or {}) if path is not None else set()
-    explicit |= set(parse_overrides(list(overrides or [])).get("model") or {})
+    cfg = load_config(InferenceConfig, preset_path(path) if path is not None else None, overrides)
     if check:
         cfg.validate()
     elif cfg.dataset.name in DATASETS:  # the loader fields, as soon as the loader is known
         dataset_config(cfg.dataset, "dataset", required=False)
-    return cfg, explicit
-
-
-def model_keys(cfg: InferenceConfig, explicit_model_keys: set[str] | None = None) -> set[str]:
-    """The model fields to take from ``cfg.model`` over a checkpoint's stored config: ``explicit_model_keys``
-    (what the YAML or the overrides set, :func:`load_inference_config`), or, if None, the fields where
-    ``cfg.model`` differs from the defaults."""
-    if explicit_model_keys is not None:
-        return set(explicit_model_keys)
-    defaults = ModelConfig()
-    return {
-        f.name
-        for f in dataclasses.fields(ModelConfig)
-        if getattr(cfg.model, f.name) != getattr(defaults, f.name)
-    }
+    return cfg
 
 
 def inference_dataset_config(section: DatasetSection) -> tuple[str, MVSDataConfig]:

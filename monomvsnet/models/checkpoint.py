@@ -1,20 +1,22 @@
 """Whole-model checkpoints, ours (``{model, config, ...}``) and the authors' (``{model, epoch, ...}``),
 and :func:`build_model`, the one way the project builds a network from a config and its weights.
 
-    model = build_model(weights=WeightsSection(checkpoint="dtu_best.ckpt")).eval()  # its stored config
+    model = build_model(weights=WeightsSection(checkpoint="ours.ckpt"), overrides={"ndepths": [16, 8, 4, 4]})
     model = build_model(ModelConfig(), WeightsSection(mono="dav2_vits.pth", edge="TEED_model.pth"))
+
+:func:`load_model` is its public front (``monomvsnet.load_model``), with inference's rules.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Collection
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
 
-from ..config.io import ConfigError, merge
+from ..config.io import ConfigError, check_partial
 from ..config.model import ModelConfig
 from ..utils.atomic import atomic_open
 from ..utils.errors import CheckpointError
@@ -117,6 +119,24 @@ def save_model_checkpoint(model: torch.nn.Module, path: str | Path, **extra: Any
     atomic_torch_save(payload, path)
 
 
+def with_overrides(base: ModelConfig, overrides: Mapping[str, Any] | None) -> ModelConfig:
+    """``base`` with the fields ``overrides`` names set (each checked against :class:`ModelConfig`).
+
+    Raises:
+        ConfigError: an unknown field or a wrong value, naming ``model.KEY``; a combination the network
+            cannot build (``ModelConfig.validate``'s message names the fields).
+    """
+    if not overrides:
+        return base
+    values = check_partial(ModelConfig, dict(overrides), "model")
+    try:
+        return ModelConfig(**{**base.to_dict(), **values})
+    except ValueError as exc:
+        raise ConfigError(
+            f"{exc} (set over the checkpoint's or the released model config)", "model"
+        ) from None
+
+
 def _backbones(model_cfg: ModelConfig) -> list[tuple[str, str, str]]:
     """(attribute, weights field, official file name) of each frozen backbone ``model_cfg`` builds."""
     out = []
@@ -131,39 +151,40 @@ def build_model(
     model_cfg: ModelConfig | None = None,
     weights: WeightsSection | None = None,
     *,
+    overrides: Mapping[str, Any] | None = None,
     seed: int = 0,
-    model_keys: Collection[str] | None = None,
     need_checkpoint: bool = False,
 ) -> MonoMVSNet:
-    """The network of ``model_cfg`` (on the CPU, in train mode) with the weights ``weights`` names.
+    """The network (on the CPU, in train mode) of a model config, with the weights ``weights`` names.
 
-    The parameters are initialised from ``seed`` (the same on every rank), then the checkpoint is
-    loaded (ours or the authors' format, :func:`read_checkpoint`), then the backbone files ``mono`` and
-    ``edge`` over it. A frozen backbone that neither the checkpoint nor a file provides stays random
-    only with ``weights.random=true``.
+    The config is a base with ``overrides`` over it: the base is ``model_cfg`` if given, else the config
+    the checkpoint stores (ours), else the released one (``ModelConfig()``: the authors' checkpoints,
+    random weights). The parameters are initialised from ``seed`` (the same on every rank), then the
+    checkpoint is loaded (ours or the authors' format, :func:`read_checkpoint`), then the backbone files
+    ``mono`` and ``edge`` over it. A frozen backbone that neither the checkpoint nor a file provides stays
+    random only with ``weights.random=true``.
 
     Args:
-        model_cfg: the network's config; None: the config the checkpoint stores (ours), else the
-            released one (``ModelConfig()``).
+        model_cfg: the whole config (training); None: the checkpoint's or the released one.
         weights: the weights section; None: random weights and no warning (the caller loads a full
             state itself, e.g. a resumed training run).
+        overrides: model fields set over the base, by name (inference's ``model`` section: what the user
+            set), each checked against :class:`ModelConfig`.
         seed: torch seed of the initial weights.
-        model_keys: for a checkpoint that stores its model config (ours): None builds ``model_cfg``
-            as given; a collection of field names builds the stored config with those fields of
-            ``model_cfg`` over it (an empty one: the stored config as it is). A checkpoint without
-            a config (the authors') always builds ``model_cfg``, with a warning.
-        need_checkpoint: the trained network must come from ``weights.checkpoint`` (inference); without
-            one only ``weights.random=true`` builds it (untrained, warned loudly). False (training): the
-            trained part may start from random weights.
+        need_checkpoint: the trained network must come from ``weights.checkpoint`` (inference,
+            :meth:`~monomvsnet.config.sections.WeightsSection.check_trained_network`); without one only
+            ``weights.random=true`` builds it (untrained, warned loudly). False (training): the trained
+            part may start from random weights.
 
     Raises:
-        ConfigError: no weights where they are needed (naming the ``weights.*`` key to set), or a
-            checkpoint that does not fit the model (listing the mismatching keys and the model fields).
+        ConfigError: no weights where they are needed (naming the ``weights.*`` key to set), a wrong
+            ``model.*`` override, or a checkpoint that does not fit the model (listing the mismatching
+            keys and the model fields).
         CheckpointError: an unreadable checkpoint or weight file.
     """
-    if model_cfg is None:
-        model_cfg, model_keys = ModelConfig(), ()
-    state = None
+    if weights is not None and need_checkpoint:
+        weights.check_trained_network()
+    state = stored = None
     if weights is not None and weights.checkpoint is not None:
         state, stored = read_checkpoint(weights.checkpoint)
         if stored is None:
@@ -173,15 +194,10 @@ def build_model(
                 "model.cvpe_camera=legacy (ModelConfig(cvpe_camera='legacy')) to reproduce them.",
                 weights.checkpoint,
             )
-        elif model_keys is not None:
-            model_cfg = merge(stored, {k: getattr(model_cfg, k) for k in model_keys})
+    if model_cfg is None:
+        model_cfg = stored if stored is not None else ModelConfig()
+    model_cfg = with_overrides(model_cfg, overrides)
     if weights is not None:
-        if need_checkpoint and state is None and not weights.random:
-            raise ConfigError(
-                "no weights: set weights.checkpoint=/path/to/model.ckpt (ours, or the authors' "
-                "dtu_best.ckpt / bld_best.ckpt), or weights.random=true for an untrained smoke run",
-                "weights.checkpoint",
-            )
         random_backbones = []
         for attr, key, file in _backbones(model_cfg):
             in_checkpoint = state is not None and any(k.startswith(attr + ".") for k in state)
@@ -221,6 +237,49 @@ def build_model(
     elif random_backbones:
         logger.warning(RANDOM_BACKBONES_WARNING)
     return model
+
+
+def load_model(
+    checkpoint: str | Path | None = None,
+    *,
+    mono: str | Path | None = None,
+    edge: str | Path | None = None,
+    model: Mapping[str, Any] | None = None,
+    device: str | torch.device = "cpu",
+    random: bool = False,
+    seed: int = 0,
+) -> MonoMVSNet:
+    """The trained network of a checkpoint, in eval mode on ``device``: ``monomvsnet.load_model``.
+
+    The public front of :func:`build_model`, with inference's rules (``test.py`` loads the same network)::
+
+        model = monomvsnet.load_model("dtu_best.ckpt", model={"cvpe_camera": "legacy"})
+        model = monomvsnet.load_model("ours.ckpt", device="cuda")
+
+    Args:
+        checkpoint: ours (its stored model config is built) or the authors' ``dtu_best.ckpt`` /
+            ``bld_best.ckpt`` (the released config); None only with ``random=True``.
+        mono / edge: ``depth_anything_v2_vits.pth`` / ``TEED_model.pth``, loaded over the checkpoint's
+            (needed when it lacks those parts).
+        model: model fields to set over that config, by name (``{"ndepths": [16, 8, 4, 4]}``).
+        device: where the network is moved.
+        random: untrained weights from ``seed`` instead of a checkpoint (tests, demos; warned loudly).
+        seed: torch seed of the initial weights.
+
+    Raises:
+        ConfigError: no checkpoint and not ``random`` (or both), a wrong ``model`` field, a checkpoint
+            that does not fit the model; CheckpointError: an unreadable file.
+    """
+    from ..config.sections import WeightsSection
+
+    weights = WeightsSection(
+        checkpoint=None if checkpoint is None else str(checkpoint),
+        mono=None if mono is None else str(mono),
+        edge=None if edge is None else str(edge),
+        random=random,
+    )
+    net = build_model(weights=weights, overrides=model, seed=seed, need_checkpoint=True)
+    return net.to(device).eval()
 
 
 def _load_state(model: MonoMVSNet, state: dict[str, torch.Tensor], source: str) -> None:

@@ -71,7 +71,7 @@ def _preset(given: str | None, name: str, flag: str) -> str:
 
 
 def inference_config(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig):
-    """Step 7's inference config and its explicit model keys (every override checked, nothing run).
+    """Step 7's inference config (every override checked, nothing run).
 
     The preset and the ``--infer`` overrides, then the scene, the output folder and the weights given to
     this command (a weight the command does not give keeps the preset's or override's).
@@ -80,7 +80,7 @@ def inference_config(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig):
 
     preset = _preset(cfg.inference_config, "generic_test.yaml", "--inference-config")
     try:
-        icfg, explicit = load_inference_config(preset, cfg.inference_overrides, check=False)
+        icfg = load_inference_config(preset, cfg.inference_overrides, check=False)
         given = {k: v for k, v in dataclasses.asdict(cfg.weights).items() if v and k != "random"}
         icfg = dataclasses.replace(
             icfg,
@@ -91,7 +91,7 @@ def inference_config(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig):
         icfg.validate()
     except ConfigError as exc:
         raise ConfigError(f"--infer / --inference-config: {exc}", exc.key) from exc
-    return icfg, explicit
+    return icfg
 
 
 def fusion_config(depth_dir: Path, out_dir: Path, cfg: ReconstructConfig):
@@ -114,7 +114,7 @@ def run_depth(scene_dir: Path, depth_dir: Path, cfg: ReconstructConfig) -> dict:
     """
     from ..inference.runner import run_inference
 
-    return run_inference(*inference_config(scene_dir, depth_dir, cfg))
+    return run_inference(inference_config(scene_dir, depth_dir, cfg))
 
 
 def run_fusion_step(depth_dir: Path, out_dir: Path, scan: str, cfg: ReconstructConfig):

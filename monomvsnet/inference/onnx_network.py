@@ -1,4 +1,5 @@
-"""Run an exported ``model.onnx`` (:mod:`monomvsnet.export`) in ONNX Runtime, as a drop-in for the network.
+"""Run an exported ``model.onnx`` (:mod:`monomvsnet.export`) in ONNX Runtime, as a drop-in for the network:
+inference's ``runtime=onnxruntime`` backend, beside the PyTorch network (:mod:`.runtime` picks one).
 
 :class:`OnnxNetwork` takes the tensors the PyTorch network takes and returns the keys of its output that
 inference writes (``depth``, ``confidence``, ``confidence_product``, ``mono_depth``), so that
@@ -16,10 +17,10 @@ import numpy as np
 import torch
 
 from ..config.model import ModelConfig
+from ..export.exporter import INPUT_NAMES, SIDECAR_FORMAT
 from ..models.monomvsnet import check_depth_range
 from ..utils.errors import UserError, is_storage_error, one_line
 from ..utils.malloc import release_free_memory
-from .exporter import INPUT_NAMES, SIDECAR_FORMAT
 
 # What the runtime reads from the sidecar (monomvsnet.export.exporter.sidecar writes them all).
 SIDECAR_KEYS = ("views", "height", "width", "model_config")
