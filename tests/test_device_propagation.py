@@ -18,8 +18,8 @@ that must make it fail (``test_planted_cpu_tensor_fails``, ``test_planted_cpu_ge
   with none) and its backward;
 - two optimiser steps of ``Trainer.train_step`` (the gradients are packed after the first and zeroed in
   place for the second) with a GradScaler that scales, unscales and steps;
-- the inference runner's batch loop (``runner._run``: the DataLoader, ``non_blocking`` copies to the
-  device, the forward, ``.cpu()`` readback, the written views);
+- the inference runner's batch loop (``runner._run`` and its ``loop.infer_views``: the DataLoader,
+  ``non_blocking`` copies to the device, the forward, ``.cpu()`` readback, the written views);
 - the torch fusion kernel (``fuse_view``) with sources on the host and on the device.
 
 Not covered here (and why); scripts/gpu_check.sh runs each of them on a GPU:
@@ -51,6 +51,7 @@ from device_probe import PROBE, DeviceMismatch, ProbeDevice, on_probe, to_probe
 from test_model import make_inputs
 
 import monomvsnet.fusion.kernel as fusion_kernel
+import monomvsnet.inference.loop as inference_loop
 import monomvsnet.inference.runner as runner
 import monomvsnet.models.monomvsnet as network
 import monomvsnet.models.stage as stage
@@ -385,7 +386,7 @@ PLANTS = {
     ),
     "optimizer_gradient_packing": (_plant_host_gradient_buffer, lambda s, t: trainer_steps(s, t / "run")),
     "inference_confidence": (
-        _plant_result(runner, "final_confidence"),
+        _plant_result(inference_loop, "final_confidence"),
         lambda s, t: inference_on_probe(s, t / "out"),
     ),
     "fusion_host_sources": (
