@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 import scipy.io
 import torch
-from monomvsnet.data.outputs import ScanOutputs, write_maps
 
 from monomvsnet.data.io import read_image, read_pfm, write_image
-from monomvsnet.eval.pointcloud import write_ply
+from monomvsnet.data.outputs import ScanOutputs, write_maps
+from monomvsnet.data.ply import write_ply
 from monomvsnet.geometry import projection_matrix
 from monomvsnet.utils import malloc
 

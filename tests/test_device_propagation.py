@@ -18,8 +18,8 @@ that must make it fail (``test_planted_cpu_tensor_fails``, ``test_planted_cpu_ge
   with none) and its backward;
 - two optimiser steps of ``Trainer.train_step`` (the gradients are packed after the first and zeroed in
   place for the second) with a GradScaler that scales, unscales and steps;
-- the inference runner's batch loop (``runner._run``: the DataLoader, ``non_blocking`` copies to the
-  device, the forward, ``.cpu()`` readback, the written views);
+- the inference runner's batch loop (``runner._run`` and its ``loop.infer_views``: the DataLoader,
+  ``non_blocking`` copies to the device, the forward, ``.cpu()`` readback, the written views);
 - the torch fusion kernel (``fuse_view``) with sources on the host and on the device.
 
 Not covered here (and why); scripts/gpu_check.sh runs each of them on a GPU:
@@ -50,6 +50,7 @@ from device_probe import PROBE, DeviceMismatch, ProbeDevice, on_probe, to_probe
 from helpers import cpu_run_overrides, make_inputs, random_views
 
 import monomvsnet.fusion.kernel as fusion_kernel
+import monomvsnet.inference.loop as inference_loop
 import monomvsnet.inference.runner as runner
 import monomvsnet.models.monomvsnet as network
 import monomvsnet.models.stage as stage
@@ -248,7 +249,7 @@ def test_optimizer_steps_with_packed_gradients_and_grad_scaler(scene, tmp_path):
 
 def inference_on_probe(scene, out_dir) -> dict:
     """The inference runner's loop (``runner._run``) with the probe device as the device."""
-    cfg, keys = load_inference_config(
+    cfg = load_inference_config(
         REPO / "configs" / "generic_test.yaml",
         [f"dataset.root={scene / 'generic'}", f"output_dir={out_dir}", "weights.random=true"]
         + ["num_workers=0", "batch_size=2"],
@@ -256,7 +257,7 @@ def inference_on_probe(scene, out_dir) -> dict:
     staging = out_dir.parent / (out_dir.name + ".staging")
     staging.mkdir()
     with ProbeDevice():
-        summary = runner._run(cfg, keys, staging, DistInfo(device=PROBE), PROBE, out_dir)
+        summary = runner._run(cfg, staging, DistInfo(device=PROBE), PROBE, out_dir)
     return summary
 
 
@@ -379,7 +380,7 @@ PLANTS = {
     ),
     "optimizer_gradient_packing": (_plant_host_gradient_buffer, lambda s, t: trainer_steps(s, t / "run")),
     "inference_confidence": (
-        _plant_result(runner, "final_confidence"),
+        _plant_result(inference_loop, "final_confidence"),
         lambda s, t: inference_on_probe(s, t / "out"),
     ),
     "fusion_host_sources": (

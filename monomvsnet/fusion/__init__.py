@@ -2,7 +2,7 @@
 
 A separate stage after inference, re-runnable on its outputs (``python fusion.py --config
 configs/fusion_dtu.yaml --input OUT_DIR [KEY=VALUE ...]``). Input: the scan folders ``OUT_DIR/{scan}`` that
-test.py writes (:mod:`monomvsnet.inference.layout`: per view the final depth and its confidence at the
+test.py writes (:mod:`monomvsnet.data.outputs`: per view the final depth and its confidence at the
 processed resolution, E (world-to-camera) and K of that resolution, the reference image for the point
 colours), and per scan ``OUT_DIR/{scan}/pair.txt`` or ``{pair_dir}/{scan}/{pair_name}``.
 

@@ -66,7 +66,7 @@ def resolve_device(name: str) -> torch.device:
 
 
 def find_scans(input_dir: Path) -> list[str]:
-    """Sorted names of the scan folders of ``input_dir`` (:func:`monomvsnet.inference.layout.is_scan_dir`)."""
+    """Sorted names of the scan folders of ``input_dir`` (:func:`monomvsnet.data.outputs.is_scan_dir`)."""
     if not input_dir.is_dir():
         raise FusionError(f"input folder not found: {input_dir}")
     scans = sorted(p.name for p in input_dir.iterdir() if is_scan_dir(p))
