@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from monomvsnet.synthetic.layouts import render_scene
+
+from monomvsnet.synthetic import render_scene
 
 
 @pytest.fixture(scope="module")

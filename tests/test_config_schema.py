@@ -412,7 +412,7 @@ def test_speed_switches_are_runtime_settings_not_model_fields(tmp_path):
 def test_old_speed_switch_on_an_inference_command_line_is_not_a_model_field():
     """model.fast_kernels on the test command line sets compute.fast_kernels and is not taken for a model
     field over the checkpoint's stored config."""
-    cfg, explicit = load_inference_config(
+    cfg = load_inference_config(
         None,
         [
             *INFER,
@@ -422,7 +422,7 @@ def test_old_speed_switch_on_an_inference_command_line_is_not_a_model_field():
             "model.ndepths=[8,4,4,4]",
         ],
     )
-    assert cfg.compute.fast_kernels is False and explicit == {"ndepths"}
+    assert cfg.compute.fast_kernels is False and set(cfg.model) == {"ndepths"}
 
 
 def test_compute_fpn_decode_chunk_must_not_be_negative():
