@@ -298,6 +298,7 @@ def test_new_run_into_an_earlier_run_needs_overwrite(train_scene, reference_run,
     assert len(list((run_dir / "tb").iterdir())) == 1
 
 
+@pytest.mark.slow
 def test_a_second_train_py_into_a_running_run_is_refused(train_scene, tmp_path):
     """train.py --resume RUN (or a new run with log.overwrite=true) while another train.py writes RUN: exit 2
     with one line naming log.run_dir and the run in progress, RUN untouched; the first run finishes."""
@@ -462,6 +463,7 @@ def test_kill9_of_test_py_then_rerun_gives_the_uninterrupted_outputs(infer_scene
 # ---------------------------------------------------------------------------------------------- fusion
 
 
+@pytest.mark.slow
 def test_a_second_test_py_into_the_same_folder_is_refused_while_the_first_runs(
     infer_scene, infer_reference, tmp_path
 ):
