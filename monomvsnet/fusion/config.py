@@ -94,6 +94,9 @@ class FusionConfig:
     save_masks: bool = False
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:1", ...
     source_chunk: int = 10  # sources per batched pass (memory: about 80 bytes x H x W per source)
+    # Depth maps held at once (4 bytes x H x W each), read again when needed after being dropped; raised
+    # to a reference's sources + 1 where that is more. 0 = every view of the scan (nothing read twice).
+    cached_depths: int = 32
 
     def __post_init__(self) -> None:
         """Value checks; the sections check their own (a ConfigError naming the key when loaded)."""
@@ -101,6 +104,8 @@ class FusionConfig:
             raise ValueError(f"method={self.method!r}; expected one of {sorted(RULES)}")
         if self.source_chunk < 1:
             raise ValueError(f"source_chunk={self.source_chunk} must be >= 1")
+        if self.cached_depths < 0:
+            raise ValueError(f"cached_depths={self.cached_depths} must be >= 0 (0: every view)")
         if not self.ply_name:
             raise ValueError("ply_name must not be empty")
 

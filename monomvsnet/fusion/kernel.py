@@ -5,6 +5,7 @@ sources, batched in torch.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -176,11 +177,15 @@ class LevelCounter:
         return (self.sums[-1] >> self.last_shift) & ((1 << self.bits) - 1)
 
 
+def _stacked(depths: torch.Tensor | Sequence[torch.Tensor]) -> torch.Tensor:
+    return depths if isinstance(depths, torch.Tensor) else torch.stack(list(depths))
+
+
 def fuse_view(
     ref_depth: torch.Tensor,
     ref_conf: torch.Tensor,
     ref_P: torch.Tensor,
-    src_depths: torch.Tensor,
+    src_depths: torch.Tensor | Sequence[torch.Tensor],
     src_P: torch.Tensor,
     rule: ConsistencyRule,
     source_chunk: int = 10,
@@ -195,7 +200,8 @@ def fuse_view(
         ref_depth: [H, W] float32 depth.
         ref_conf: [H, W] its confidence.
         ref_P: [4, 4] float64 projection (:func:`geometry.projection_matrix`).
-        src_depths: [S, Hs, Ws] float32 source depths (S may be 0), on any device.
+        src_depths: [S, Hs, Ws] float32 source depths (S may be 0), on any device; or S maps [Hs, Ws],
+            stacked ``source_chunk`` at a time (the caller need not hold a stack of all S).
         src_P: [S, 4, 4] float64 source projections.
         rule: thresholds.
         source_chunk: sources per batched pass.
@@ -212,14 +218,14 @@ def fuse_view(
     pixels = checked.view(-1).nonzero().squeeze(1)  # K
     ref = ref_depth.reshape(-1)[pixels]
     dist_level, rel_level = LevelIndex(rule.dist, device, dtype), LevelIndex(rule.rel, device, dtype)
-    S = src_depths.shape[0] if len(pixels) else 0
+    S = len(src_depths) if len(pixels) else 0
     counter = LevelCounter(rule.min_count, S, len(pixels), device)
     depth_sum = torch.zeros(len(pixels), dtype=dtype, device=device)
     for start in range(0, S, source_chunk):
         P = src_P[start : start + source_chunk].to(device)
         depth, dist = reproject_sources(
             ref_depth,
-            src_depths[start : start + source_chunk].to(device, dtype),
+            _stacked(src_depths[start : start + source_chunk]).to(device, dtype),
             relative_projection(P, ref_P).to(dtype),
             relative_projection(ref_P.expand_as(P), P).to(dtype),
             pixels,

@@ -19,7 +19,6 @@ from tqdm import tqdm
 from ..config.io import check_required
 from ..data.io import imwrite_atomic
 from ..data.pairs import read_pair_file
-from ..eval.pointcloud import write_ply
 from ..geometry import backproject, projection_matrix
 from ..inference.layout import (
     ScanOutputs,
@@ -30,7 +29,6 @@ from ..inference.layout import (
     read_view_image,
 )
 from ..utils.atomic import (
-    atomic_open,
     atomic_write_json,
     ensure_writable_dir,
     is_temporary,
@@ -39,6 +37,7 @@ from ..utils.atomic import (
 from ..utils.run_dir import check_owned_file, owner_of, record_files
 from .config import FusionConfig, FusionError, rule_for_scan
 from .kernel import fuse_view
+from .stream import DepthCache, KeptMaskArchive, PlyStream
 
 logger = logging.getLogger(__name__)
 
@@ -170,17 +169,9 @@ def record_names(ply_rel: str) -> tuple[str, str]:
     return json_path.as_posix(), masks_path.as_posix()
 
 
-def write_fusion_record(
-    json_path: Path, masks_path: Path, record: dict, masks: dict[int, np.ndarray]
-) -> None:
-    """Write the fusion record (:func:`fusion_record_paths`): masks first, the JSON (which points at
-    them) last."""
-    shapes = {m.shape for m in masks.values()}
-    arrays = {f"v{v:08d}": np.packbits(m.reshape(-1)) for v, m in masks.items()}
-    arrays["shape"] = np.array(next(iter(shapes)) if shapes else (0, 0), dtype=np.int64)
+def _write_record_json(json_path: Path, masks_path: Path, record: dict) -> None:
+    """The fusion record's JSON (:func:`fusion_record_paths`), written after its masks, which it points at."""
     try:
-        with atomic_open(masks_path, "wb") as f:
-            np.savez_compressed(f, **arrays)
         atomic_write_json(json_path, record)
     except (OSError, ValueError) as exc:
         raise FusionError(f"could not write {json_path} / {masks_path}: {exc}") from exc
@@ -258,80 +249,100 @@ def _fuse_scan(cfg: FusionConfig, scan: str, ply_rel: str, device: torch.device 
         made |= {f"{scan}/mask/{ref:08d}_{n}.png": f"fusion:{scan}" for ref, _ in pairs for n in MASKS}
     record_files(out_dir, "fusion", made)
 
-    # Every depth map and camera of the scan is read once (the reference re-reads them per pair).
+    # Cameras are small: all are read here. Depth maps are read when a reference needs them and held
+    # cfg.cached_depths at a time (DepthCache); confidences and images are read per reference.
     views = sorted({v for r, s in pairs for v in (r, *s)})
     row = {v: k for k, v in enumerate(views)}
-    depth_list = [read_depth(scan_dir, v) for v in views]
-    shapes = {d.shape for d in depth_list}
-    if len(shapes) != 1 or len(next(iter(shapes))) != 2:
-        raise FusionError(f"scan {scan}: depth maps must be single-channel and of one size, found {shapes}")
-    depths = torch.from_numpy(np.stack(depth_list))  # V,H,W on the CPU; sources move per batch
-    del depth_list
     cams = [read_cam(scan_dir, v) for v in views]
     K = torch.tensor(np.stack([c.intrinsic for c in cams]), dtype=torch.float64)
     E = torch.tensor(np.stack([c.extrinsic for c in cams]), dtype=torch.float64)
     P = projection_matrix(K, E)
-    H, W = depths.shape[1:]
+    shape: list[tuple] = []  # the first depth map's shape, which every other must have
 
-    xyz_parts, rgb_parts = [], []
-    view_stats, kept_masks = [], {}
-    # "with": the bar is closed before an error propagates, so the error line is the last one.
-    with tqdm(pairs, desc=f"fusion {scan}", unit="view") as bar:
-        for ref, srcs in bar:
-            conf = read_confidence(scan_dir, ref)
-            image = read_view_image(scan_dir, ref)
-            if conf.shape != (H, W) or image.shape[:2] != (H, W):
-                raise FusionError(
-                    f"scan {scan} view {ref}: confidence {conf.shape} / image {image.shape[:2]} do not match "
-                    f"the depth size {(H, W)} ({scan_dir.confidence(ref)}, {scan_dir.image(ref)})"
-                )
-            r = row[ref]
-            idx = torch.tensor([row[s] for s in srcs], dtype=torch.long)
-            with torch.no_grad():
-                out = fuse_view(
-                    depths[r].to(device),
-                    torch.from_numpy(conf).to(device),
-                    P[r].to(device),
-                    depths[idx],
-                    P[idx],
-                    rule,
-                    cfg.source_chunk,
-                    all_pixels=cfg.save_masks,
-                )
-                final = out["final"]
-                pts = backproject(out["depth"][None], K[r : r + 1].to(device), E[r : r + 1].to(device))[0]
-                xyz_parts.append(pts[final].float().cpu().numpy())
-            final_np = final.cpu().numpy()
-            rgb_parts.append(image[final_np])
-            kept_masks[ref] = final_np
-            view_stats.append(
-                {
-                    "view": int(ref),
-                    "pixels": int(H * W),
-                    "valid": int((depths[r] > 0).sum()),
-                    "photo": int(out["photo"].sum()),
-                    "kept": int(final_np.sum()),
-                }
+    def load(view: int) -> torch.Tensor:
+        depth = read_depth(scan_dir, view)
+        shape[:] = shape or [depth.shape]
+        if depth.shape != shape[0] or depth.ndim != 2:
+            raise FusionError(
+                f"scan {scan}: depth maps must be single-channel and of one size: {scan_dir.depth(view)} is "
+                f"{depth.shape}, the first one read {shape[0]}"
             )
-            if cfg.save_masks:
-                for name in MASKS:
-                    _write_mask(out_dir / scan / "mask" / f"{ref:08d}_{name}.png", out[name].cpu().numpy())
+        return torch.from_numpy(depth)
 
-    xyz = np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3), np.float32)
-    rgb = np.concatenate(rgb_parts) if rgb_parts else np.zeros((0, 3), np.uint8)
+    capacity = cfg.cached_depths or len(views)
+    depths = DepthCache(load, [(ref, *srcs) for ref, srcs in pairs], capacity)
+    points, view_stats = 0, []
+    kept = KeptMaskArchive(record_masks)
+    cloud = PlyStream(ply_path)
+    try:
+        # The record's masks are renamed into place after the PLY (the record after the cloud it
+        # describes), the JSON last; a failure leaves neither new.
+        with kept.writing(), tqdm(pairs, desc=f"fusion {scan}", unit="view") as bar:
+            # "with": the bar is closed before an error propagates, so the error line is the last one.
+            for step, (ref, srcs) in enumerate(bar):
+                ref_depth, *src_depths = depths.step(step)
+                H, W = ref_depth.shape
+                conf = read_confidence(scan_dir, ref)
+                image = read_view_image(scan_dir, ref)
+                if conf.shape != (H, W) or image.shape[:2] != (H, W):
+                    raise FusionError(
+                        f"scan {scan} view {ref}: confidence {conf.shape} / image {image.shape[:2]} do not "
+                        f"match the depth size {(H, W)} ({scan_dir.confidence(ref)}, {scan_dir.image(ref)})"
+                    )
+                r = row[ref]
+                idx = torch.tensor([row[s] for s in srcs], dtype=torch.long)
+                with torch.no_grad():
+                    out = fuse_view(
+                        ref_depth.to(device),
+                        torch.from_numpy(conf).to(device),
+                        P[r].to(device),
+                        src_depths,
+                        P[idx],
+                        rule,
+                        cfg.source_chunk,
+                        all_pixels=cfg.save_masks,
+                    )
+                    final = out["final"]
+                    pts = backproject(out["depth"][None], K[r : r + 1].to(device), E[r : r + 1].to(device))[0]
+                    xyz = pts[final].float().cpu().numpy()
+                del pts
+                final_np = final.cpu().numpy()
+                cloud.append(xyz, image[final_np])
+                points += len(xyz)
+                kept.add(ref, final_np)
+                view_stats.append(
+                    {
+                        "view": int(ref),
+                        "pixels": int(H * W),
+                        "valid": int((ref_depth > 0).sum()),
+                        "photo": int(out["photo"].sum()),
+                        "kept": int(final_np.sum()),
+                    }
+                )
+                if cfg.save_masks:
+                    for name in MASKS:
+                        mask_path = out_dir / scan / "mask" / f"{ref:08d}_{name}.png"
+                        _write_mask(mask_path, out[name].cpu().numpy())
+                del out, final, ref_depth, src_depths
+            depths.clear()
+            if points:
+                cloud.commit()
+    finally:
+        cloud.close()
+
     seconds = time.perf_counter() - start
     record = {
         "scan": scan,
         "input": str(scan_dir.root.resolve()),
         "pair": str(pair_path.resolve()),
-        "ply": ply_path.name if len(xyz) else None,
-        "num_points": int(len(xyz)),
+        "ply": ply_path.name if points else None,
+        "num_points": int(points),
         "rule": dataclasses.asdict(rule),
         "config": dataclasses.asdict(cfg),
         "views": view_stats,
     }
-    if len(xyz) == 0:
-        write_fusion_record(record_json, record_masks, record, kept_masks)
+    _write_record_json(record_json, record_masks, record)
+    if points == 0:
         stale = ply_path if ply_path.is_file() else None
         logger.warning(
             "scan %s: no point survived fusion (method %s, %d views); no PLY written%s",
@@ -341,11 +352,8 @@ def _fuse_scan(cfg: FusionConfig, scan: str, ply_rel: str, device: torch.device 
             f" (the earlier {ply_path} is removed when the run has succeeded)" if stale else "",
         )
         return ScanResult(scan, 0, None, seconds, len(pairs), stale_ply=stale)
-    write_ply(ply_path, xyz, rgb)
-    # The record after the cloud it describes: a write that fails (full disk) leaves neither.
-    write_fusion_record(record_json, record_masks, record, kept_masks)
-    logger.info("scan %s: %d points -> %s (%.1f s)", scan, len(xyz), ply_path, seconds)
-    return ScanResult(scan, len(xyz), ply_path, seconds, len(pairs))
+    logger.info("scan %s: %d points -> %s (%.1f s)", scan, points, ply_path, seconds)
+    return ScanResult(scan, points, ply_path, seconds, len(pairs))
 
 
 def run_fusion(cfg: FusionConfig) -> list[ScanResult]:
