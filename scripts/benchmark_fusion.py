@@ -255,7 +255,10 @@ def benchmark_scans(args: argparse.Namespace) -> dict:
                 line = run["stdout"].splitlines()[-1]
                 plys[side] = Path(line.split(" -> ", 1)[1])
                 points = int(line.split(": ", 1)[1].split()[0])
-                rows.append({"side": side, "views": n, "points": points, **run})
+                fusion_seconds = float(line.split(" views, ", 1)[1].split(" s -> ")[0])
+                rows.append(
+                    {"side": side, "views": n, "points": points, "fusion_seconds": fusion_seconds, **run}
+                )
                 print(
                     f"{side}: {n} views, {points} points, peak RSS {run['peak_rss_gb']:.3f} GB, "
                     f"{run['seconds']:.1f} s",
@@ -286,7 +289,7 @@ def benchmark_scans(args: argparse.Namespace) -> dict:
 def markdown_table(result: dict) -> str:
     """The rows as a Markdown table (what docs/many-views.md shows)."""
     lines = [
-        "| code | views | points | peak RSS | rise per extra view | wall time | s per view | PLY equal |",
+        "| code | views | points | peak RSS | rise per extra view | fusion time | s per view | PLY equal |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(result["rows"], key=lambda r: (r["side"] != "this checkout", r["views"])):
@@ -296,7 +299,7 @@ def markdown_table(result: dict) -> str:
         equal = {True: "yes", False: "NO", None: ""}[r.get("ply_equal_to_other_side")]
         lines.append(
             f"| {r['side']} | {r['views']} | {r['points'] / 1e6:.1f} M | {r['peak_rss_gb']:.2f} GB | "
-            f"{rise} | {r['seconds']:.0f} s | {r['seconds'] / r['views']:.2f} | {equal} |"
+            f"{rise} | {r['fusion_seconds']:.0f} s | {r['fusion_seconds'] / r['views']:.2f} | {equal} |"
         )
     return "\n".join(lines)
 
