@@ -594,6 +594,9 @@ def handle_benchmark(ws: Workspace, command: str) -> None:
     command = command.replace("--height 256 --width 320", "--height 64 --width 64").replace(
         "--ab-pairs 6", "--ab-pairs 1"
     )
+    # The fusion sweep over whole scans: two small counts, this checkout only (the base revision of the
+    # docs' table need not be in a shallow clone).
+    command = re.sub(r" --base \S+", "", command.replace("--views 50,150,300", "--views 3,6"))
     ws.run(command.replace("--sources 10", "--sources 2"))
 
 

@@ -37,8 +37,12 @@ conf_override``. The reference also accepts ``count_last >= e``; that is implied
 1`` and left out. ``normal`` (``test_dtu_pcd.py``): one level, ``dist < 0.25``, ``rel < 0.001``, at
 least 2.
 
-Implementation: all depth maps and cameras of a scan are read once; for each reference all sources
-(``source_chunk`` at a time) go through one batched torch pass, on the GPU when there is one.
+Implementation: the cameras of a scan are read once; a depth map is read when a reference needs it and
+at most ``cached_depths`` are held (:class:`~monomvsnet.fusion.stream.DepthCache`, which drops the map
+needed last); each reference's points go to disk as they are made and are copied into the PLY at the end
+(:class:`~monomvsnet.fusion.stream.PlyStream`), so that the memory does not grow with the number of views.
+For each reference its sources (``source_chunk`` at a time) go through one batched torch pass, on the GPU
+when there is one.
 Camera matrices are combined in float64, per-pixel work runs in the depth maps' float32. Only pixels
 with depth > 0 that pass the photometric test are checked (all pixels with depth > 0 when masks are
 saved), which gives the same points. Per source and pixel the kernel keeps one number, the first level
