@@ -287,15 +287,21 @@ def benchmark_scans(args: argparse.Namespace) -> dict:
 
 
 def markdown_table(result: dict) -> str:
-    """The rows as a Markdown table (what docs/many-views.md shows)."""
+    """The rows as a Markdown table (what docs/many-views.md shows); the rise of the peak is from the
+    same side's previous row."""
     lines = [
         "| code | views | points | peak RSS | rise per extra view | fusion time | s per view | PLY equal |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for r in sorted(result["rows"], key=lambda r: (r["side"] != "this checkout", r["views"])):
-        slope = result["peak_rss_gb_per_extra_view"].get(r["side"])
-        first = min(x["views"] for x in result["rows"] if x["side"] == r["side"])
-        rise = f"{slope * 1000:.2f} MB" if slope is not None and r["views"] != first else ""
+    previous: dict[str, dict] = {}
+    for r in sorted(result["rows"], key=lambda r: (r["side"] != "this checkout", r["side"], r["views"])):
+        before = previous.get(r["side"])
+        previous[r["side"]] = r
+        rise = (
+            f"{(r['peak_rss_gb'] - before['peak_rss_gb']) / (r['views'] - before['views']) * 1000:.2f} MB"
+            if before
+            else ""
+        )
         equal = {True: "yes", False: "NO", None: ""}[r.get("ply_equal_to_other_side")]
         lines.append(
             f"| {r['side']} | {r['views']} | {r['points'] / 1e6:.1f} M | {r['peak_rss_gb']:.2f} GB | "
@@ -320,7 +326,11 @@ def main() -> None:
     scans.add_argument("--base", help="also fuse with fusion.py of this git revision, alternating")
     scans.add_argument("--config", default="fusion_tnt", help="fusion.py's --config (default fusion_tnt)")
     scans.add_argument("--work", help="folder for the scan's files (default: the system's temporary folder)")
+    scans.add_argument("--table", help="print the Markdown table of this earlier --json result and stop")
     args = parser.parse_args()
+    if args.table:
+        print(markdown_table(json.loads(Path(args.table).read_text())))
+        return
     if args.views:
         args.photo_fraction = 0.15 if args.photo_fraction is None else args.photo_fraction
         args.threads = args.threads or torch.get_num_threads()

@@ -86,9 +86,10 @@ def unstreamed(scan: Path, bench, views: int, out: Path) -> tuple[Path, dict[int
 
 
 def test_depth_maps_held_at_once_do_not_grow_with_the_views(scan, bench, tmp_path, monkeypatch):
-    """With cached_depths=6, a 24-view scan holds at most 6 depth maps at once (each read counted while it
-    is alive), as many as a 6-view scan; every view's map is read, and points survive."""
-    alive, most = [0], {}
+    """With cached_depths=6, a 24-view scan holds at most 6 depth maps at once, as a 6-view scan does: the
+    maps read and alive at once (each read counted until it is freed) are as many for 6 as for 24 views
+    and at most 6, the cache holds 6 slots; every view's map is read, and points survive."""
+    alive, most, caches = [0], {}, []
 
     def counted_read_depth(layout, view):
         depth = read_depth(layout, view)
@@ -97,11 +98,20 @@ def test_depth_maps_held_at_once_do_not_grow_with_the_views(scan, bench, tmp_pat
         most[views] = max(most.get(views, 0), alive[0])
         return depth
 
+    class RecordedCache(DepthCache):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            caches.append(self)
+
     monkeypatch.setattr(fusion_scan, "read_depth", counted_read_depth)
+    monkeypatch.setattr(fusion_scan, "DepthCache", RecordedCache)
     for views in (6, 24):
         result = fuse(scan, bench, views, tmp_path / str(views), f"cached_depths={CACHED}")
         assert result.num_points > 0.1 * views * H * W  # the benchmark scene is consistent
-    assert most == {6: CACHED, 24: CACHED}, most
+    assert most[6] == most[24] <= CACHED, most
+    assert [(c.max_held, c.capacity, c.loads >= v) for c, v in zip(caches, (6, 24))] == [
+        (CACHED, CACHED, True)
+    ] * 2
 
 
 def test_allocated_peak_does_not_grow_with_the_views(scan, bench, tmp_path):
@@ -147,8 +157,11 @@ def test_depth_cache_drops_the_map_needed_last():
     got = [[float(t) for t in cache.step(k)] for k in range(4)]
     assert got == [[0.0, 1.0], [2.0], [0.0], [1.0]]
     assert reads == [0, 1, 2, 1] and cache.loads == 4 and cache.max_held == 2
-    # A step needing more maps than the capacity raises it: they must all be held together.
+    assert cache.slots.shape == (2,)  # one slot per map held, allocated once
+    # A step needing more maps than the capacity raises it (they must all be held together); the
+    # capacity never exceeds the number of views.
     assert DepthCache(load, [[0, 1, 2]], capacity=1).capacity == 3
+    assert DepthCache(load, [[0, 1], [1, 0]], capacity=32).capacity == 2
 
 
 def test_ply_stream_equals_write_ply(tmp_path):

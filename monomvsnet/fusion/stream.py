@@ -31,11 +31,13 @@ _NO_SENDFILE = {errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP, errno.ENOTSUP, err
 
 class DepthCache:
     """The depth maps that the references of a pair list need, read when first needed and held at most
-    ``capacity`` at once.
+    ``capacity`` at once, in slots of one tensor allocated at the first read.
 
     The order of use is known in advance (step k needs ``schedule[k]``), so a full cache drops the map
     whose next use comes last or never (Belady's rule, the fewest reads for the capacity). The capacity is
-    raised to the largest step, whose maps must all be in memory together.
+    raised to the largest step, whose maps must all be in memory together, and lowered to the number of
+    views. The slots are allocated once, so a read adds no long-lived allocation between the per-view
+    temporaries (which, allocated anew for every view, left holes that the heap grew around).
 
     Attributes:
         loads: maps read so far (each view at least once; more when the capacity is below the scan).
@@ -45,14 +47,16 @@ class DepthCache:
     def __init__(self, load: Callable[[int], torch.Tensor], schedule: Sequence[Sequence[int]], capacity: int):
         self.load = load
         self.schedule = [list(step) for step in schedule]
-        self.capacity = max([capacity, *(len(set(step)) for step in self.schedule)])
         self.uses: dict[int, list[int]] = {}
         for k, step in enumerate(self.schedule):
             for v in step:
                 uses = self.uses.setdefault(v, [])
                 if not uses or uses[-1] != k:
                     uses.append(k)
-        self.held: dict[int, torch.Tensor] = {}
+        largest = max((len(set(step)) for step in self.schedule), default=0)
+        self.capacity = max(min(capacity, len(self.uses)), largest)
+        self.slots: torch.Tensor | None = None  # [capacity, ...] once the first map is read
+        self.held: dict[int, int] = {}  # view -> its slot
         self.loads = 0
         self.max_held = 0
 
@@ -62,21 +66,34 @@ class DepthCache:
         return uses[i] if i < len(uses) else len(self.schedule)
 
     def step(self, k: int) -> list[torch.Tensor]:
-        """The maps of ``schedule[k]``, in its order."""
+        """The maps of ``schedule[k]``, in its order: views of the slots, valid until the next call."""
         needed = self.schedule[k]
         for v in needed:
             if v in self.held:
                 continue
-            if len(self.held) >= self.capacity:
+            if len(self.held) < self.capacity:
+                slot = len(self.held)
+            else:
                 spare = [u for u in self.held if u not in needed]
-                del self.held[max(spare, key=lambda u: self._next_use(u, k))]
-            self.held[v] = self.load(v)
+                slot = self.held.pop(max(spare, key=lambda u: self._next_use(u, k)))
+            depth = self.load(v)
+            if self.slots is None:
+                self.slots = depth.new_empty((self.capacity, *depth.shape))
+            if depth.shape != self.slots.shape[1:]:
+                raise ValueError(
+                    f"DepthCache: view {v} is {tuple(depth.shape)}, the first {self.slots.shape[1:]}"
+                )
+            self.slots[slot].copy_(depth)
+            del depth
+            self.held[v] = slot
             self.loads += 1
             self.max_held = max(self.max_held, len(self.held))
-        return [self.held[v] for v in needed]
+        return [self.slots[self.held[v]] for v in needed]
 
     def clear(self) -> None:
+        """Drop every map and the slots."""
         self.held.clear()
+        self.slots = None
 
 
 def _copy_file(src: IO[bytes], dst: IO[bytes]) -> None:
