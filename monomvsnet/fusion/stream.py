@@ -36,8 +36,8 @@ class DepthCache:
     The order of use is known in advance (step k needs ``schedule[k]``), so a full cache drops the map
     whose next use comes last or never (Belady's rule, the fewest reads for the capacity). The capacity is
     raised to the largest step, whose maps must all be in memory together, and lowered to the number of
-    views. The slots are allocated once, so a read adds no long-lived allocation between the per-view
-    temporaries (which, allocated anew for every view, left holes that the heap grew around).
+    views. The slots are allocated once, so a read adds no long-lived allocation among the per-view
+    temporaries: with a new allocation per read, the process's peak grew with the number of views.
 
     Attributes:
         loads: maps read so far (each view at least once; more when the capacity is below the scan).
