@@ -19,6 +19,8 @@ from monomvsnet.fusion.kernel import fuse_view
 from monomvsnet.fusion.stream import DepthCache, KeptMaskArchive, PlyStream
 from monomvsnet.geometry import backproject, projection_matrix
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest.one_torch_thread
+
 REPO = Path(__file__).resolve().parents[1]
 H, W, SOURCES, CACHED = 96, 128, 4, 6
 
@@ -41,14 +43,6 @@ def scan(bench, tmp_path_factory) -> Path:
     for n in (6, 24):
         bench.write_scan_pairs(root / f"pairs_{n}", n, SOURCES)
     return root
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def fuse(scan: Path, bench, views: int, out: Path, *overrides: str):
