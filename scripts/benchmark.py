@@ -342,6 +342,11 @@ def main(argv=None) -> dict:
     p.add_argument("--ndepths", default="8,8,4,4")
     p.add_argument("--fpn-decode-chunk", type=int, default=0, help="compute.fpn_decode_chunk")
     p.add_argument(
+        "--stream-sources",
+        action="store_true",
+        help="compute.stream_sources=true (each source's features made again per stage; CPU inference)",
+    )
+    p.add_argument(
         "--plain-kernels", action="store_true", help="compute.fast_kernels=false (PyTorch's own dispatch)"
     )
     p.add_argument(
@@ -378,7 +383,9 @@ def main(argv=None) -> dict:
     model = build_model(None if args.checkpoint else cfg, weights, seed=0)
     model = model.to(device).eval()
     model.runtime = RuntimeSettings(
-        fast_kernels=not args.plain_kernels, fpn_decode_chunk=args.fpn_decode_chunk
+        fast_kernels=not args.plain_kernels,
+        fpn_decode_chunk=args.fpn_decode_chunk,
+        stream_sources=args.stream_sources,
     )
     timer = ModuleTimer(model, device) if args.breakdown else None
     # The yardstick: Depth Anything V2's forward alone, timed in every run (hooks cost microseconds).
@@ -394,6 +401,7 @@ def main(argv=None) -> dict:
     times, mono_times, cpu_times = [], [], []
     load_before = load_average()
     with torch.inference_mode(), autocast:
+        streamed = model.execution_policy(inputs[0]).stream
         for i in range(args.warmup + args.runs):
             yardstick.times.clear()
             sync(device)
@@ -433,6 +441,8 @@ def main(argv=None) -> dict:
         "dtype": args.dtype,
         "ndepths": ",".join(map(str, model.config.ndepths)),  # a checkpoint's own config wins
         "fpn_decode_chunk": model.runtime.fpn_decode_chunk,
+        "stream_sources": model.runtime.stream_sources,
+        "streamed": streamed,  # whether the forward's policy streamed them (CPU inference only)
         "seconds_per_view_median": statistics.median(times),
         "seconds_per_view_min": min(times),
         "seconds_per_view_max": max(times),

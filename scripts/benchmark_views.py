@@ -3,7 +3,8 @@ count, each in a process of its own (a peak RSS is a process's), one after the o
 
     python scripts/benchmark_views.py --views 5,11,21 --height 832 --width 1152 --runs 1 --warmup 0
 
-Every argument other than ``--views`` and ``--json`` goes to benchmark.py as is. Prints one row per view
+Every argument other than ``--views`` and ``--json`` goes to benchmark.py as is (``--stream-sources``:
+the streamed sources of ``compute.stream_sources``). Prints one row per view
 count (peak memory, seconds per view) and, between the first and the last count, the slope per extra
 view and the ratio of the peaks; ``--json`` writes the rows and the slopes.
 """
@@ -53,7 +54,9 @@ def main(argv=None) -> dict:
     rows = [run_benchmark(v, extra) for v in counts]
     result = {"rows": rows, **summarise(rows)}
     machine = ", ".join(f"{k} {v}" for k, v in rows[0]["machine"].items())
-    print(f"{'views':>5}  {'peak GB':>8}  {'s/view':>7}  ({rows[0]['peak_memory_kind']}; {machine})")
+    streamed = ", sources streamed" if rows[0].get("streamed") else ""
+    kind = rows[0]["peak_memory_kind"] + streamed
+    print(f"{'views':>5}  {'peak GB':>8}  {'s/view':>7}  ({kind}; {machine})")
     for r in rows:
         print(f"{r['views']:>5}  {r['peak_memory_gb']:>8.3f}  {r['seconds_per_view_median']:>7.2f}")
     print(

@@ -83,13 +83,14 @@ EXACT = {
     "lean": LEAN,
     "lean, FPN one image at a time": replace(LEAN, fpn_chunk=1),
     "lean, per source": replace(LEAN, fpn_chunk=1, per_source=True),
+    "lean, per source, streamed": replace(LEAN, fpn_chunk=1, per_source=True, stream=True),
 }
 
 
 @pytest.mark.parametrize("name", EXACT)
 def test_lean_policies_give_the_plain_outputs_bit_for_bit(model, plain_eval, name):
-    """Without autograd: in-place sums, row bands, FPN chunks of one image, the per-source CVPE path;
-    every output equals the plain path's (torch.equal)."""
+    """Without autograd: in-place sums, row bands, FPN chunks of one image, the per-source CVPE path, the
+    streamed sources (features made again per stage); every output equals the plain path's (torch.equal)."""
     inputs, plain = plain_eval
     with torch.no_grad():
         _assert_equal(model(*inputs, policy=EXACT[name]), plain)
@@ -213,8 +214,8 @@ def test_fast_kernels_give_the_plain_gradients_to_rounding(plain_step):
 
 def test_decide_reads_the_settings_and_the_state_once():
     """decide(): lean exactly without autograd, recomputation exactly with it, the automatic FPN chunk of
-    one image without autograd from chunk_min_pixels on, the per-source path only then (CPU, eval), and the
-    fast kernels off under CPU autocast."""
+    one image without autograd from chunk_min_pixels on, the per-source path only then (CPU, eval), the
+    streamed sources only on it and only when asked for, and the fast kernels off under CPU autocast."""
     small, big = torch.zeros(1, 2, 3, 64, 64), torch.zeros(1, 2, 3, 256, 256)
     settings = RuntimeSettings()
     with torch.no_grad():
@@ -223,6 +224,11 @@ def test_decide_reads_the_settings_and_the_state_once():
             lean=True, fast_kernels=True, fpn_chunk=1, per_source=True
         )
         assert not decide(settings, big, True).per_source  # train mode
+        assert not decide(settings, big, False).stream  # opt-in
+        streamed = replace(settings, stream_sources=True)
+        assert decide(streamed, big, False).stream
+        assert not decide(streamed, big, True).stream  # train mode: no per-source path to stream
+        assert not decide(streamed, small, False).stream  # the FPN decodes all images at once
         assert decide(replace(settings, fpn_decode_chunk=2), big, False).fpn_chunk == 2
     assert decide(settings, big, False) == ExecutionPolicy(recompute=True, fast_kernels=True)
     with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -230,8 +236,10 @@ def test_decide_reads_the_settings_and_the_state_once():
 
 
 def test_runtime_settings_come_from_the_compute_section():
-    """set_runtime takes fast_kernels and fpn_decode_chunk from a ComputeSection; the thresholds keep
-    their defaults."""
+    """set_runtime takes fast_kernels, fpn_decode_chunk and stream_sources from a ComputeSection; the
+    thresholds keep their defaults."""
     net = MonoMVSNet(ModelConfig(use_mono_feature=False, mono_sampling=False, return_mono_depth=False))
     assert net.set_runtime(ComputeSection(fast_kernels=False, fpn_decode_chunk=3)) is net
     assert net.runtime == RuntimeSettings(fast_kernels=False, fpn_decode_chunk=3)
+    net.set_runtime(ComputeSection(stream_sources=True))
+    assert net.runtime == RuntimeSettings(stream_sources=True)

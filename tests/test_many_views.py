@@ -20,6 +20,8 @@ from monomvsnet.models.execution import RuntimeSettings
 from monomvsnet.utils.live_memory import LiveTensorBytes
 
 H, W = 128, 192
+# The streamed forward's rise of the peak per extra source, as a multiple of one view's features.
+STREAMED_RISE = 0.1
 
 
 def feature_bytes_per_view(cfg: ModelConfig, H: int, W: int) -> int:
@@ -59,6 +61,15 @@ def models(one_torch_thread):
     batched.runtime = RuntimeSettings(fpn_decode_chunk=1000)
     batched.load_state_dict(per_source.state_dict())
     return per_source, batched
+
+
+@pytest.fixture(scope="module")
+def streamed(models):
+    """The per-source path with the sources streamed (compute.stream_sources), the same weights."""
+    model = MonoMVSNet(ModelConfig()).eval()
+    model.load_state_dict(models[0].state_dict())
+    model.runtime = RuntimeSettings(fpn_decode_chunk=1, stream_sources=True)
+    return model
 
 
 @pytest.mark.parametrize("B", [1, 2])
@@ -124,6 +135,49 @@ def test_each_extra_source_adds_about_its_features_to_the_peak(models):
     assert (p12["total"] - p3["total"]) / 9 <= 1.1 * feat, (p12["total"] - p3["total"]) / 9 / feat
     for key in ("enhancer", "attention"):
         assert (p6[key] - p3[key]) / 3 <= 1.2 * feat, (key, (p6[key] - p3[key]) / 3 / feat)
+
+
+@pytest.mark.parametrize("B", [1, 2])
+def test_streamed_sources_equal_the_default_paths_bit_for_bit(models, streamed, B):
+    """With the sources streamed (each source's FPN and pathway made again at every stage) every output
+    equals the batched path's and the per-source path's exactly (torch.equal), for one sample and two."""
+    per_source, batched = models
+    inputs = make_inputs(B, 4, H, W, seed=4)
+    with torch.no_grad():
+        assert streamed.execution_policy(inputs[0]).stream
+        assert not per_source.execution_policy(inputs[0]).stream
+        a, b, c = streamed(*inputs), batched(*inputs), per_source(*inputs)
+    for other in (b, c):
+        for key in ("depth", "confidence", "depth_expectation", "mono_depth", "edge"):
+            assert torch.equal(a[key], other[key]), key
+        for s, (x, y) in enumerate(zip(a["stages"], other["stages"])):
+            assert torch.equal(x["prob_volume"], y["prob_volume"]), s
+            assert torch.equal(x["hypotheses"], y["hypotheses"]), s
+            assert torch.equal(x["depth"], y["depth"]), s
+
+
+def _total_peak(model: MonoMVSNet, V: int) -> int:
+    """Peak live tensor bytes (inputs and parameters excluded) of one forward without autograd."""
+    inputs = make_inputs(1, V, H, W, seed=1)
+    with torch.no_grad(), LiveTensorBytes() as meter:
+        model(*inputs)
+    return meter.peak
+
+
+def test_streamed_sources_keep_the_peak_from_growing_with_the_views(models, streamed):
+    """Streamed, each extra source view (3 to 12 views) raises the forward's peak of live tensor bytes by
+    at most STREAMED_RISE (0.1x) of the bytes of one view's features at all stages: what stays per source
+    between the stages is its enhanced stage-1 map (1/15 of them, 0.067x). The attention step holds about
+    4/15 per source (layer input and output, the reference's tokens on its grid, its queries for the
+    normaliser) over a smaller fixed part, below the peak at these counts. Without streaming the rise is
+    one view's features (1.0x), so the bound fails there."""
+    per_source, _ = models
+    feat = feature_bytes_per_view(streamed.config, H, W)
+    rise = (_total_peak(streamed, 12) - _total_peak(streamed, 3)) / 9 / feat
+    rise_off = (_total_peak(per_source, 12) - _total_peak(per_source, 3)) / 9 / feat
+    print(f"rise per extra source: streamed {rise:.3f}x, not streamed {rise_off:.3f}x of its features")
+    assert rise <= STREAMED_RISE, rise
+    assert rise_off > STREAMED_RISE, rise_off
 
 
 def test_view_sweep_reports_the_slope_per_extra_view(monkeypatch, capsys):

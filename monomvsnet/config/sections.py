@@ -77,8 +77,9 @@ class WeightsSection:
 class ComputeSection:
     """Where and how the network runs (``compute.*`` in training and inference).
 
-    ``fast_kernels`` and ``fpn_decode_chunk`` choose how the network is computed, not what: they reach the
-    model's execution policy (:mod:`monomvsnet.models.execution`) and are not stored in checkpoints.
+    ``fast_kernels``, ``fpn_decode_chunk`` and ``stream_sources`` choose how the network is computed, not
+    what: they reach the model's execution policy (:mod:`monomvsnet.models.execution`) and are not stored
+    in checkpoints.
     """
 
     device: str = "auto"  # "auto" (CUDA when available, else CPU), "cpu" or "cuda"
@@ -97,6 +98,10 @@ class ComputeSection:
     # images at once with autograd (training keeps every image's maps for backward anyway). N >= 1
     # forces N images at a time (N >= B*V: all at once). The features are the same either way.
     fpn_decode_chunk: int = 0
+    # Inference on the CPU: make each source view's features again at every stage instead of keeping
+    # them, so that the peak memory hardly grows with the number of views (the same outputs, more time:
+    # docs/many-views.md). No effect with autograd, on a GPU, or where the FPN decodes all images at once.
+    stream_sources: bool = False
 
     def validate(self, prefix: str = "compute") -> None:
         """Raise ConfigError naming the key of an impossible value."""

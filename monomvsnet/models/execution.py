@@ -13,11 +13,13 @@ read no global state themselves.
   sizes in :class:`RuntimeSettings`.
 - ``fpn_chunk``: the FPN decoder's two finest levels run on this many images at a time (0: all).
 - ``per_source``: the CPU eval path that keeps each view's features apart (:mod:`.per_source`).
+- ``stream``: on the per-source path, each source's features are made again at every stage from its image
+  and its enhanced stage-1 map, so that nothing but that map is kept per source (``stream_sources``).
 - ``export``: the operator forms that suit an exported graph (ONNX Runtime).
 - ``fast_kernels``: the CPU kernel choices of :mod:`.kernels`.
 
-Each gives the plain path's numbers: ``lean``, ``recompute``, ``fpn_chunk`` and ``per_source`` bit for
-bit (no BatchNorm, no randomness in the recomputed parts; in-place float operations in the same order;
+Each gives the plain path's numbers: ``lean``, ``recompute``, ``fpn_chunk``, ``per_source`` and ``stream``
+bit for bit (no BatchNorm, no randomness in the recomputed parts; in-place float operations in the same order;
 per-image convolutions), ``fast_kernels`` to about 1e-6 relative (another summation order) and the export
 forms to float rounding (the same linear maps, regrouped). ``tests/test_execution_policy.py`` checks each.
 """
@@ -65,6 +67,12 @@ class RuntimeSettings:
     # Row bands of the lean FPN: above glibc's largest automatic mmap threshold (32 MiB), so that the band
     # temporaries are mapped and unmapped rather than fragmenting the heap.
     band_bytes: int = 48 << 20
+    # Stream the sources on the per-source path (CPU, eval, no autograd, the FPN one image at a time): each
+    # stage makes each source's features again (its FPN and the pathway from its enhanced stage-1 map) and
+    # frees them once its cost is added, so that the peak memory does not grow with the number of views
+    # by their features; the same outputs, for about three more FPN encoder passes per source
+    # (docs/many-views.md, "Streamed sources"). Elsewhere it has no effect.
+    stream_sources: bool = False
 
     def __post_init__(self) -> None:
         if self.fpn_decode_chunk < 0:
@@ -74,7 +82,11 @@ class RuntimeSettings:
     def from_compute(cls, compute: Any) -> RuntimeSettings:
         """The settings of a run config's ``compute`` section
         (:class:`~monomvsnet.config.sections.ComputeSection`); the thresholds keep their defaults."""
-        return cls(fast_kernels=compute.fast_kernels, fpn_decode_chunk=compute.fpn_decode_chunk)
+        return cls(
+            fast_kernels=compute.fast_kernels,
+            fpn_decode_chunk=compute.fpn_decode_chunk,
+            stream_sources=compute.stream_sources,
+        )
 
 
 @dataclass(frozen=True)
@@ -88,6 +100,7 @@ class ExecutionPolicy:
     fast_kernels: bool = False  # the CPU kernel choices of models/kernels.py
     fpn_chunk: int = 0  # images per call of the FPN decoder's finest levels (0: all)
     per_source: bool = False  # keep each view's features apart (CPU eval, models/per_source.py)
+    stream: bool = False  # per_source, each source's features made again per stage (stream_sources)
     settings: RuntimeSettings = field(default_factory=RuntimeSettings)  # the size thresholds
 
     @property
@@ -149,5 +162,6 @@ def decide(settings: RuntimeSettings, images: torch.Tensor, training: bool) -> E
         fast_kernels=settings.fast_kernels and not tracing() and not _cpu_autocast(),
         fpn_chunk=chunk,
         per_source=per_source,
+        stream=per_source and settings.stream_sources,
         settings=settings,
     )

@@ -65,11 +65,15 @@ class FPN4(nn.Module):
         c2 = self.conv2(c1)
         return [c0, c1, c2, self.conv3(c2)]
 
-    def decode(self, enc: list[torch.Tensor], policy: ExecutionPolicy = PLAIN) -> list[torch.Tensor]:
+    def decode(
+        self, enc: list[torch.Tensor], policy: ExecutionPolicy = PLAIN, levels: int = 4
+    ) -> list[torch.Tensor]:
         """Stage features coarse to fine: ``[N,64,H/8,W/8], [N,32,H/4,W/4], [N,16,H/2,W/2], [N,8,H,W]``.
 
         Args:
             enc: the maps of :meth:`encode`.
+            levels: only the first this many of them (1 to 4; the streamed sources of a stage need no
+                finer ones): the same values, without the work of the finer levels.
             policy: its ``fpn_chunk`` decodes the two finest levels this many images at a time (0 = all
                 at once). They hold 64-channel maps at 1/2 and full resolution, the largest tensors of
                 the network; chunking bounds the peak memory by ``chunk`` images instead of N. The coarse
@@ -82,21 +86,32 @@ class FPN4(nn.Module):
         c0, c1, c2, t3 = enc
         if _is_channels_last(c0):  # the monocular feature's sum may have left the coarsest map standard
             t3 = t3.contiguous(memory_format=torch.channels_last)
+        if levels == 1:
+            return [self.out1(t3).contiguous()]
         t2 = _lateral_add(self.inner1, c2, t3, policy)
         coarse = [self.out1(t3).contiguous(), self.out2(t2).contiguous()]
+        if levels == 2:
+            return coarse
+        finest = levels == 4
         n = c0.shape[0]
         if 0 < chunk < n:
             parts = [
-                self._decode_fine(c0[i : i + chunk], c1[i : i + chunk], t2[i : i + chunk], policy)
+                self._decode_fine(c0[i : i + chunk], c1[i : i + chunk], t2[i : i + chunk], policy, finest)
                 for i in range(0, n, chunk)
             ]
             return coarse + [torch.cat(level).contiguous() for level in zip(*parts)]
-        return coarse + [f.contiguous() for f in self._decode_fine(c0, c1, t2, policy)]
+        return coarse + [f.contiguous() for f in self._decode_fine(c0, c1, t2, policy, finest)]
 
     def _decode_fine(
-        self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor, policy: ExecutionPolicy
+        self,
+        c0: torch.Tensor,
+        c1: torch.Tensor,
+        t2: torch.Tensor,
+        policy: ExecutionPolicy,
+        finest: bool = True,
     ) -> list[torch.Tensor]:
-        """The two finest levels; with ``policy.recompute`` and large maps, recomputed in the backward.
+        """The two finest levels (the 1/2-resolution one alone unless ``finest``); with ``policy.recompute``
+        and large maps, recomputed in the backward.
 
         Their 64-channel maps at 1/2 and full resolution are the largest activations of a training step.
         This part has no BatchNorm and no randomness, so the recomputation gives the same maps and the
@@ -105,13 +120,21 @@ class FPN4(nn.Module):
         """
         n, _, h, w = c0.shape
         size, min_size = n * h * w, policy.settings.recompute_min_pixels
-        return policy.call(self._decode_fine_levels, c0, c1, t2, policy, size=size, min_size=min_size)
+        args = (c0, c1, t2, policy, finest)
+        return policy.call(self._decode_fine_levels, *args, size=size, min_size=min_size)
 
     def _decode_fine_levels(
-        self, c0: torch.Tensor, c1: torch.Tensor, t2: torch.Tensor, policy: ExecutionPolicy
+        self,
+        c0: torch.Tensor,
+        c1: torch.Tensor,
+        t2: torch.Tensor,
+        policy: ExecutionPolicy,
+        finest: bool = True,
     ) -> list[torch.Tensor]:
         t1 = _lateral_add(self.inner2, c1, t2, policy)
         out3 = _conv3x3_rows(self.out3, t1, policy)
+        if not finest:
+            return [out3]
         if policy.export:
             return [out3, _lateral_conv3x3(self.inner3, self.out4, c0, t1)]
         t0 = _lateral_add(self.inner3, c0, t1, policy)

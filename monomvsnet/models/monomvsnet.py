@@ -17,7 +17,7 @@ from .edge import TEED, load_teed_weights, prepare_edge_input
 from .execution import ExecutionPolicy, RuntimeSettings, decide
 from .fpn import FPN4, vit_down
 from .mono import DepthAnythingV2, load_depth_anything_weights, mono_prior
-from .per_source import enhance_per_source
+from .per_source import StreamedSources, enhance_per_source
 from .regularizer import CostRegularizer
 from .stage import next_inverse_range, run_stage
 
@@ -137,7 +137,22 @@ class MonoMVSNet(nn.Module):
             mono_depth = mono_depth.view(B, -1, 1, H, W)[:, 0]  # B,1,H,W of the reference
 
         stage_K = [scale_intrinsics(intrinsics, 0.5 ** (3 - s)) for s in range(cfg.num_stages)]
-        if policy.per_source:
+        if policy.stream:
+            # The per-source path, streamed: only the reference's features are kept whole; each source's
+            # are made again at each stage (models/per_source.py, StreamedSources; the same values).
+            mono_feat = self.vit_down(tokens) if self.vit_down is not None else None
+            del tokens
+
+            def source_features(n: int, levels: int) -> list[torch.Tensor]:
+                return self._view_features(images, n + 1, mono_feat, policy, levels)
+
+            ref_feats = self._view_features(images, 0, mono_feat, policy)
+            edge_prob = self._edge(images, edge_images)
+            streamed = StreamedSources(
+                source_features, V - 1, self.transformer, ref_feats[0], stage_K[0], extrinsics, depth_range
+            )
+            src_feats = [streamed.stage(s) for s in range(cfg.num_stages)]  # generators, run per stage
+        elif policy.per_source:
             # Without autograd at the sizes where the FPN decodes one image at a time: each view's features
             # are separate tensors, and each source's FPN maps are released as soon as its enhanced maps
             # exist (see many_views in the docs); the same values as the batched path below.
@@ -233,8 +248,8 @@ class MonoMVSNet(nn.Module):
             return torch.sigmoid(self.edge(prepare_edge_input(raw, self.config.edge_input)))
 
     def set_runtime(self, compute: ComputeSection) -> MonoMVSNet:
-        """Take how to run (``fast_kernels``, ``fpn_decode_chunk``) from a run config's ``compute``
-        section; the size thresholds keep their defaults. Returns the model."""
+        """Take how to run (``fast_kernels``, ``fpn_decode_chunk``, ``stream_sources``) from a run config's
+        ``compute`` section; the size thresholds keep their defaults. Returns the model."""
         self.runtime = RuntimeSettings.from_compute(compute)
         return self
 
@@ -256,19 +271,28 @@ class MonoMVSNet(nn.Module):
         Returns:
             Per view (reference first), per stage coarse to fine, ``[B, C_s, h_s, w_s]``.
         """
+        mono_feat = self.vit_down(tokens) if self.vit_down is not None else None
+        return [self._view_features(images, v, mono_feat, policy) for v in range(images.shape[1])]
+
+    def _view_features(
+        self,
+        images: torch.Tensor,
+        v: int,
+        mono_feat: torch.Tensor | None,
+        policy: ExecutionPolicy,
+        levels: int = 4,
+    ) -> list[torch.Tensor]:
+        """View ``v``'s FPN features of the first ``levels`` stages, ``[B, C_s, h_s, w_s]`` coarse to fine,
+        with the monocular feature ``mono_feat`` (``vit_down`` of the tokens, or None) added to its
+        coarsest encoder map where the config says so."""
         cfg = self.config
         B, V = images.shape[:2]
-        mono_feat = self.vit_down(tokens) if self.vit_down is not None else None
-        views = []
-        for v in range(V):
-            enc = self.feature.encode(self._normalise(images[:, v]), policy)
-            if mono_feat is not None and cfg.mono_feature_views == "all":
-                enc[3] = enc[3] + mono_feat.view(B, V, *mono_feat.shape[1:])[:, v]
-            elif mono_feat is not None and v == 0:
-                enc[3] = enc[3] + mono_feat
-            views.append(self.feature.decode(enc, policy))
-            del enc
-        return views
+        enc = self.feature.encode(self._normalise(images[:, v]), policy)
+        if mono_feat is not None and cfg.mono_feature_views == "all":
+            enc[3] = enc[3] + mono_feat.view(B, V, *mono_feat.shape[1:])[:, v]
+        elif mono_feat is not None and v == 0:
+            enc[3] = enc[3] + mono_feat
+        return self.feature.decode(enc, policy, levels)
 
     def _features(
         self, images: torch.Tensor, tokens: torch.Tensor | None, policy: ExecutionPolicy

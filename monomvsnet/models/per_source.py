@@ -10,6 +10,9 @@ products of the CVPE camera MLP, and the normaliser einsum of the linear attenti
 Everything else (the CVPE warps and convolutions, the attention's projections, key-value products,
 LayerNorms and feed-forward layers, the pathway's convolutions) gives an item the same values in a batch
 of one, so it runs one source at a time.
+
+:class:`StreamedSources` keeps per source only its enhanced stage-1 map and makes its features of each
+stage again when the stage needs them (the execution policy's ``stream``).
 """
 
 from __future__ import annotations
@@ -54,11 +57,41 @@ def enhance_per_source(
     Returns:
         Per stage, the enhanced features as a list over sources of ``[B, C_s, H_s, W_s]``.
     """
-    S = len(src)
-    B, C, h, w = ref.shape
-    src1 = torch.stack([views[0] for views in src], dim=1)  # B,S,C,h,w
+    src1 = [torch.stack([views[0] for views in src], dim=1)]  # B,S,C,h,w
     for views in src:
         views[0] = None
+    coarse = enhance_stage1(enhancer, ref, src1, K1, extrinsics, depth_range)
+    out = [[coarse[:, n] for n in range(len(src))]] + [[] for _ in src[0][1:]]
+    del coarse
+    for n, views in enumerate(src):
+        prev = out[0][n]
+        for k in range(1, len(views)):
+            prev = pathway_step(enhancer, k, prev, views[k])
+            views[k] = None  # this source's FPN map of stage k is no longer needed
+            out[k].append(prev)
+    return out
+
+
+def enhance_stage1(
+    enhancer: SourceEnhancer,
+    ref: torch.Tensor,
+    src1: list[torch.Tensor],
+    K1: torch.Tensor,
+    extrinsics: torch.Tensor,
+    depth_range: torch.Tensor,
+) -> torch.Tensor:
+    """The enhanced stage-1 maps of all sources (CVPE and attention) of :meth:`SourceEnhancer.forward`.
+
+    Args:
+        src1: one ``[B, S, 64, h, w]`` tensor of the sources' stage-1 FPN maps, owned by this call (it is
+            added to in place) and taken out of the list, so that it is freed once its tokens are used.
+        The others: as :func:`enhance_per_source`.
+
+    Returns:
+        ``[B, S, 64, h, w]``.
+    """
+    src1 = src1.pop()
+    B, S, C, h, w = src1.shape
     pe = sinusoidal_position_encoding(C, h, w, ref.device).to(ref.dtype)
     ref_in = ref.unsqueeze(1).expand(B, S, C, h, w) + pe  # B,S,C,h,w
     encoder = enhancer.FMT_with_CVPE.cam_encode
@@ -77,20 +110,68 @@ def enhance_per_source(
     tokens = [_tokens(src1.view(B * S, C, h, w)), _tokens(ref_in.view(B * S, C, h, w))]
     del src1, ref_in
     tokens = transformer_per_item(enhancer.FMT_with_CVPE, tokens)
-    coarse = tokens.transpose(1, 2).reshape(B, S, C, h, w)
-    del tokens
-    out = [[coarse[:, n] for n in range(S)]] + [[] for _ in src[0][1:]]
-    for n, views in enumerate(src):
-        prev = out[0][n]
-        for k in range(1, len(views)):
-            reduced = getattr(enhancer, f"dim_reduction_{k}")(prev)
-            up = F.interpolate(reduced, size=views[k].shape[-2:], mode="bilinear", align_corners=False)
-            del reduced
-            prev = getattr(enhancer, f"smooth_{k}")(up.add_(views[k]))
-            views[k] = None  # this source's FPN map of stage k is no longer needed
-            del up
-            out[k].append(prev)
-    return out
+    return tokens.transpose(1, 2).reshape(B, S, C, h, w)
+
+
+def pathway_step(enhancer: SourceEnhancer, k: int, prev: torch.Tensor, fine: torch.Tensor) -> torch.Tensor:
+    """One source's enhanced map of stage ``k + 1`` (0-based ``k`` >= 1) from its enhanced map ``prev`` of
+    the stage before and its FPN map ``fine`` of this stage (reduce, upsample, add, smooth)."""
+    reduced = getattr(enhancer, f"dim_reduction_{k}")(prev)
+    up = F.interpolate(reduced, size=fine.shape[-2:], mode="bilinear", align_corners=False)
+    del reduced
+    return getattr(enhancer, f"smooth_{k}")(up.add_(fine))
+
+
+class StreamedSources:
+    """The source features of each stage, made again at that stage one source at a time.
+
+    Kept per source between the stages: its enhanced stage-1 map (``[B, 64, h, w]``, 1/15 of its features
+    at the four stages) and nothing else. At stage ``s`` each source's FPN is run again on its image (the
+    encoder and the decoder down to stage ``s``), its enhanced maps follow by the pathway from the kept
+    stage-1 map, and the stage-``s`` map is handed to the cost volume, which adds it and lets it go before
+    the next source's is made. The FPN gives a view the same values at every run, and the pathway is the
+    per-source one of :func:`enhance_per_source`: the same values as that path, bit for bit.
+
+    Args:
+        features: ``features(n, levels)``: source ``n``'s (0-based) FPN maps of the first ``levels`` stages,
+            as the model's per-view FPN makes them.
+        sources: the number of source views S.
+        enhancer: the model's ``transformer`` (None: the FPN maps are the source features).
+        ref1: ``[B, 64, h, w]`` reference stage-1 feature; K1, extrinsics, depth_range: as
+            :func:`enhance_per_source`.
+    """
+
+    def __init__(self, features, sources: int, enhancer, ref1, K1, extrinsics, depth_range) -> None:
+        self.features = features
+        self.sources = sources
+        self.enhancer = enhancer
+        self.coarse = None  # B,S,64,h,w: the enhanced stage-1 maps
+        if enhancer is not None:
+            src1 = None
+            for n in range(sources):
+                (first,) = features(n, 1)
+                if src1 is None:
+                    src1 = first.new_empty((first.shape[0], sources, *first.shape[1:]))
+                src1[:, n] = first  # the values of torch.stack over the sources
+                del first
+            self.coarse = enhance_stage1(enhancer, ref1, [src1], K1, extrinsics, depth_range)
+
+    def stage(self, s: int):
+        """Yields the S source features ``[B, C_s, H_s, W_s]`` of stage ``s`` (0-based), each made when
+        asked for; drop one before asking for the next."""
+        for n in range(self.sources):
+            if self.enhancer is None:
+                yield self.features(n, s + 1)[s]
+                continue
+            prev = self.coarse[:, n]
+            if s > 0:
+                maps = self.features(n, s + 1)
+                for k in range(1, s + 1):
+                    prev = pathway_step(self.enhancer, k, prev, maps[k])
+                    maps[k] = None
+                del maps
+            yield prev
+            del prev
 
 
 def _cvpe_per_source(

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable
 
 import torch
 import torch.nn as nn
@@ -34,7 +34,7 @@ def group_correlation(
 
 def fused_cost_volume(
     ref: torch.Tensor,
-    src: torch.Tensor | Sequence[torch.Tensor],
+    src: torch.Tensor | Iterable[torch.Tensor],
     src_P_ref: torch.Tensor,
     hypotheses: torch.Tensor,
     groups: int,
@@ -49,7 +49,8 @@ def fused_cost_volume(
 
     Args:
         ref: ``[B, C, H, W]``.
-        src: ``[B, S, C, H, W]`` source features, or a sequence of S ``[B, C, H, W]``.
+        src: ``[B, S, C, H, W]`` source features, or an iterable of S ``[B, C, H, W]`` (a generator
+            without autograd: each is made when asked for).
         src_P_ref: ``[B, S, 4, 4]`` relative projections.
         hypotheses: ``[B, D, H, W]`` depths.
         groups: G.
@@ -80,7 +81,7 @@ def fused_cost_volume(
 
 def _fused_cost_volume_in_place(
     ref: torch.Tensor,
-    sources: Sequence[torch.Tensor],
+    sources: Iterable[torch.Tensor],
     src_P_ref: torch.Tensor,
     hypotheses: torch.Tensor,
     groups: int,
@@ -95,6 +96,7 @@ def _fused_cost_volume_in_place(
     C = ref.shape[1]
     for n, src_n in enumerate(sources):
         warped = policy.warp(src_n, src_P_ref[:, n], hypotheses)
+        del src_n  # streamed sources (models/per_source.py) are freed before the next one is made
         corr = group_correlation(ref, warped, groups, in_place=True)
         del warped
         weight = _visibility_weight(corr, temperature, C)
@@ -161,7 +163,7 @@ def next_inverse_range(depth: torch.Tensor, hypotheses: torch.Tensor, ratio: flo
 def run_stage(
     regularizer: nn.Module,
     ref: torch.Tensor,
-    src: torch.Tensor | Sequence[torch.Tensor],
+    src: torch.Tensor | Iterable[torch.Tensor],
     src_P_ref: torch.Tensor,
     hypotheses: torch.Tensor,
     groups: int,
