@@ -50,6 +50,7 @@ def test_training_and_inference_share_the_sections_under_the_same_names():
         "threads",
         "fast_kernels",
         "fpn_decode_chunk",
+        "stream_sources",
     ]
     old_train = {"amp", "init_from", "mono_weights", "edge_weights", "random_backbones", "device"}
     assert not old_train & {f.name for f in dataclasses.fields(type(RunConfig().train))}
