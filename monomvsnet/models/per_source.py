@@ -225,18 +225,45 @@ def _cvpe_per_source(
 def transformer_per_item(transformer: CVPETransformer, tokens: list[torch.Tensor]) -> torch.Tensor:
     """``transformer.forward`` without autograd, each layer by :func:`attention_layer_per_item`.
 
-    ``tokens`` is ``[src, ref]`` and is emptied, so that the first layer's input is freed once used.
+    ``tokens`` is ``[src, ref]`` and is emptied. The cross layers read the reference tokens only through
+    their key-value products and key sums, which depend on those tokens and the layer's weights alone:
+    they are made for all cross layers first (``[h, d, d]`` and ``[h, d]`` per item and layer), so that
+    the reference tokens are freed before the first layer runs.
     """
     src, ref = tokens
     tokens.clear()
-    for i, (name, layer) in enumerate(zip(transformer.layer_names, transformer.layers)):
+    layers = list(zip(transformer.layer_names, transformer.layers))
+    cross = {
+        i: keys_values(layer.attention, ref) for i, (name, layer) in enumerate(layers) if name == "cross"
+    }
+    del ref
+    for i, layer in enumerate(transformer.layers):
         # From the second layer on, src is the previous layer's output (contiguous, ours): overwritten.
-        src = attention_layer_per_item(layer, src, src if name == "self" else ref, out=src if i else None)
+        src = attention_layer_per_item(layer, src, src, out=src if i else None, kv=cross.pop(i, None))
     return src
 
 
+def keys_values(att, source: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Per item of ``source`` ``[N, S, C]``: the key-value product ``[1, h, d, d]`` and the key sum
+    ``[1, h, d]`` of the linear attention ``att``, one item at a time."""
+    N, _, C = source.shape
+    h = att.heads
+    kv, k_sum = [], []
+    for n in range(N):
+        k = F.elu(att.key_projection(source[n : n + 1]).view(1, -1, h, C // h)) + 1
+        v = att.value_projection(source[n : n + 1]).view(1, -1, h, C // h)
+        kv.append(torch.einsum("nshd,nshm->nhmd", k, v))
+        k_sum.append(k.sum(dim=1))
+        del k, v
+    return kv, k_sum
+
+
 def attention_layer_per_item(
-    layer: AttentionLayer, x: torch.Tensor, source: torch.Tensor, out: torch.Tensor | None = None
+    layer: AttentionLayer,
+    x: torch.Tensor,
+    source: torch.Tensor,
+    out: torch.Tensor | None = None,
+    kv: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None,
 ) -> torch.Tensor:
     """``layer(x, source)`` without autograd, one of the N items at a time; the same values.
 
@@ -247,6 +274,7 @@ def attention_layer_per_item(
     Args:
         x: ``[N, L, C]`` queries; source ``[N, S, C]`` keys/values (may be ``x``).
         out: where to write the result; may be ``x`` (each item is written after its last read).
+        kv: :func:`keys_values` of ``source``, made already (then ``source`` is not read).
 
     Returns:
         ``[N, L, C]``: ``out``, or a new tensor.
@@ -254,13 +282,7 @@ def attention_layer_per_item(
     att = layer.attention
     N, L, C = x.shape
     h = att.heads
-    kv, k_sum = [], []
-    for n in range(N):
-        k = F.elu(att.key_projection(source[n : n + 1]).view(1, -1, h, C // h)) + 1
-        v = att.value_projection(source[n : n + 1]).view(1, -1, h, C // h)
-        kv.append(torch.einsum("nshd,nshm->nhmd", k, v))
-        k_sum.append(k.sum(dim=1))
-        del k, v
+    kv, k_sum = keys_values(att, source) if kv is None else kv
     # The queries of all items, made per item, in the N,h,L,d order that the normaliser einsum's batched
     # matrix product reads (so that it needs no reordered copy of them; the same values).
     q = x.new_empty((N, h, L, C // h))
