@@ -126,7 +126,7 @@ def test_each_extra_source_adds_about_its_features_to_the_peak(models):
     """Each extra source view raises the peak of live tensor bytes of the forward by at most 1.1x the
     bytes of its features at all stages (what later stages read; 3 to 12 views, where the FPN step holds
     the peak), and the peaks inside the source enhancer (CVPE, attention, pathway) and inside its
-    attention layers (which hold three stage-1-sized maps per source besides the finer features: 1.14x)
+    attention layers (which hold two stage-1-sized maps per source besides the finer features: 1.08x)
     by at most 1.2x (3 to 6 views). The batched path adds 3.1x the features to the peak and 2.9x inside
     the enhancer."""
     per_source, _ = models

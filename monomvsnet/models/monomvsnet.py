@@ -47,7 +47,7 @@ class MonoMVSNet(nn.Module):
     automatic), large intermediates are freed as soon as they are used, and sums go in place; the outputs
     equal the autograd path's bit for bit. At those sizes on the CPU each view's FPN runs alone and the
     sources are enhanced one at a time (:mod:`monomvsnet.models.per_source`), so each extra source view
-    adds 1.0x to 1.15x its own features to the peak (docs/many-views.md); with ``compute.stream_sources``
+    adds 1.0x to 1.1x its own features to the peak (docs/many-views.md); with ``compute.stream_sources``
     each source's features are made again at every stage instead of kept (the same outputs, more time),
     and a source keeps only its enhanced stage-1 map between stages. What the model cannot do is
     choose glibc's malloc policy, which is process-wide: under glibc's default (a moving mmap threshold)

@@ -154,7 +154,8 @@ class StreamedSources:
                     src1 = first.new_empty((first.shape[0], sources, *first.shape[1:]))
                 src1[:, n] = first  # the values of torch.stack over the sources
                 del first
-            self.coarse = enhance_stage1(enhancer, ref1, [src1], K1, extrinsics, depth_range)
+            src1 = [src1]  # enhance_stage1 takes it out of the list and frees it once its tokens are used
+            self.coarse = enhance_stage1(enhancer, ref1, src1, K1, extrinsics, depth_range)
 
     def stage(self, s: int):
         """Yields the S source features ``[B, C_s, H_s, W_s]`` of stage ``s`` (0-based), each made when
