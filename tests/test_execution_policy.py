@@ -24,9 +24,7 @@ DEFAULTS = RuntimeSettings()
 KEYS = ("depth", "confidence", "depth_expectation", "mono_depth", "edge")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread(one_torch_thread):
-    """One torch thread (see conftest.one_torch_thread)."""
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # see conftest.one_torch_thread
 
 
 def _inputs(B: int, size: tuple[int, int], V: int = 3, seed: int = 0):
