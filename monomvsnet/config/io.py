@@ -169,14 +169,20 @@ def check_partial(cls: Any, values: Any, prefix: str) -> dict[str, Any]:
         raise ConfigError(f"{prefix}: expected a mapping of {cls.__name__} fields, got {values!r}", prefix)
     hints = typing.get_type_hints(cls)
     fields = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = sorted(set(values) - fields)
-    if unknown:
-        raise ConfigError(
-            f"unknown config key(s) {[f'{prefix}.{k}' for k in unknown]}; valid keys of {prefix}: "
-            f"{sorted(fields)}",
-            f"{prefix}.{unknown[0]}",
-        )
+    _refuse_unknown(sorted(set(values) - fields), fields, prefix)
     return {k: _coerce(v, hints[k], f"{prefix}.{k}") for k, v in values.items()}
+
+
+def _refuse_unknown(unknown: list[str], fields: set[str], prefix: str) -> None:
+    """A ConfigError naming the sorted ``unknown`` keys under ``prefix`` and the valid ``fields``."""
+    if not unknown:
+        return
+    where = f"{prefix}." if prefix else ""
+    raise ConfigError(
+        f"unknown config key(s) {[where + k for k in unknown]}; valid keys of {prefix or 'the config'}: "
+        f"{sorted(fields)}",
+        where + unknown[0],
+    )
 
 
 def merge(instance: T, values: dict[str, Any], prefix: str = "") -> T:
@@ -185,15 +191,10 @@ def merge(instance: T, values: dict[str, Any], prefix: str = "") -> T:
     extra = extra_field(type(instance))
     fields = {f.name for f in dataclasses.fields(instance) if f.init and f.name != extra}
     unknown = sorted(set(values) - fields)
-    if unknown and extra is None:
-        where = f"{prefix}." if prefix else ""
-        raise ConfigError(
-            f"unknown config key(s) {[where + k for k in unknown]}; valid keys of "
-            f"{prefix or 'the config'}: {sorted(fields)}",
-            where + unknown[0],
-        )
     changes: dict[str, Any] = {}
-    if extra is not None:
+    if extra is None:
+        _refuse_unknown(unknown, fields, prefix)
+    else:
         given = {k: values[k] for k in unknown}
         # A mapping given as one value replaces the extra keys as a whole; dotted keys merge.
         base = {} if isinstance(values, Replace) else getattr(instance, extra)
