@@ -595,10 +595,7 @@ def handle_benchmark(ws: Workspace, command: str) -> None:
     )
     # The fusion sweep over whole scans: two small counts, this checkout only (the base revision of the
     # docs' table need not be in a shallow clone).
-    command = command.replace("--views 50,150,300", "--views 3,6").replace("--views 50,300", "--views 3,6")
-    command = re.sub(
-        r" --base \S+", "", command.replace("--height 512 --width 960", "--height 64 --width 96")
-    )
+    command = re.sub(r" --base \S+", "", command.replace("--views 50,150,300", "--views 3,6"))
     ws.run(command.replace("--sources 10", "--sources 2"))
 
 
