@@ -11,10 +11,10 @@ Random weights (the cost is independent of the weights). Inputs: by default a vi
 built-in synthetic scene rendered at the requested size (``--scene synthetic``, a few seconds);
 ``--scene random`` uses random images with DTU-like cameras instead. Peak memory is the CUDA
 allocator peak on GPU and the process's peak RSS on CPU (which includes the model itself, as a
-user's process would). Like test.py, the script fixes glibc's mmap threshold and puts PyTorch's large
-tensors on transparent huge pages (monomvsnet.utils.malloc; ``--no-huge-pages`` leaves them on 4 KiB
-pages, the JSON's ``huge_pages`` says which); ``--fusion`` then switches to fusion.py's policy (keep
-freed memory) for the fusion measurement.
+user's process would). Like test.py, the script fixes glibc's mmap threshold (``--mmap-threshold MIB``
+sets another, for comparisons) and puts PyTorch's large tensors on transparent huge pages
+(monomvsnet.utils.malloc; ``--no-huge-pages`` leaves them on 4 KiB pages, the JSON's ``huge_pages`` says
+which); ``--fusion`` then switches to fusion.py's policy (keep freed memory) for the fusion measurement.
 With ``--dtype bf16|fp16`` a float32 run on the same inputs follows the timed ones and the JSON
 reports the largest probability difference per stage and the final depth difference. With random
 weights the probabilities are near uniform, so the WTA depth flips on tiny differences and only the
@@ -62,7 +62,7 @@ from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
 from monomvsnet.config.sections import WeightsSection  # noqa: E402
 from monomvsnet.models.checkpoint import build_model  # noqa: E402
 from monomvsnet.models.execution import RuntimeSettings  # noqa: E402
-from monomvsnet.utils.malloc import peak_memory_gb  # noqa: E402
+from monomvsnet.utils.malloc import INFERENCE_MMAP_THRESHOLD, fixed_mmap_threshold, peak_memory_gb  # noqa: E402
 from monomvsnet.utils.process import setup_fusion_process, setup_inference_process  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -350,6 +350,12 @@ def main(argv=None) -> dict:
         help="leave PyTorch's tensors on 4 KiB pages (test.py puts them on transparent huge pages)",
     )
     p.add_argument(
+        "--mmap-threshold",
+        type=int,
+        default=None,
+        help="MiB: glibc's fixed mmap threshold for this run instead of test.py's (utils.malloc)",
+    )
+    p.add_argument(
         "--ab",
         choices=AB_TOGGLES,
         help="also time forwards (and with --train-step training steps) with this switch on and off, "
@@ -371,6 +377,9 @@ def main(argv=None) -> dict:
         torch.set_num_threads(args.threads)
     # As test.py does, before the model is built.
     on_huge_pages = setup_inference_process(huge_pages=not args.no_huge_pages)
+    mmap_threshold = INFERENCE_MMAP_THRESHOLD if args.mmap_threshold is None else args.mmap_threshold << 20
+    if args.mmap_threshold is not None:
+        fixed_mmap_threshold(mmap_threshold)
     device = torch.device(args.device)
     cfg = ModelConfig(ndepths=tuple(int(d) for d in args.ndepths.split(",")))
     # A checkpoint builds the model config it stores (ours) or the released one (the authors').
@@ -445,6 +454,7 @@ def main(argv=None) -> dict:
         "cpu_seconds_per_view_median": statistics.median(cpu_times),
         "fast_kernels": not args.plain_kernels,
         "huge_pages": on_huge_pages,
+        "mmap_threshold_mib": mmap_threshold >> 20,
         "runs": len(times),
         "peak_memory_gb": round(peak, 3),
         "peak_memory_kind": peak_kind,

@@ -37,7 +37,6 @@ import shutil
 import statistics
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -56,6 +55,9 @@ from monomvsnet.fusion.kernel import fuse_view  # noqa: E402
 from monomvsnet.fusion.scan import resolve_device  # noqa: E402
 from monomvsnet.geometry import backproject, pixel_grid, projection_matrix  # noqa: E402
 from monomvsnet.utils.process import setup_fusion_process  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmark_views import checkout_of  # noqa: E402  (a revision's files, for --base)
 
 # The authors' fusion of one such view (10 sources, 1152x832) on the 2-core development machine.
 REFERENCE_SECONDS = 2.4
@@ -199,16 +201,6 @@ def write_scan_pairs(pair_dir: Path, num_views: int, sources: int) -> None:
         pairs.append((ref, near[:sources]))
     (pair_dir / SCENE).mkdir(parents=True, exist_ok=True)
     write_pair_file(pair_dir / SCENE / "pair.txt", pairs)
-
-
-def checkout_of(rev: str, into: Path) -> Path:
-    """The files of git revision ``rev`` of this repository, extracted under ``into``."""
-    tar = into / "base.tar"
-    subprocess.run(["git", "-C", str(REPO), "archive", "-o", str(tar), rev], check=True)
-    with tarfile.open(tar) as f:
-        f.extractall(into / "base", filter="data")
-    tar.unlink()
-    return into / "base"
 
 
 def fuse_in_child(code: Path, config: str, inputs: Path, pair_dir: Path, output: Path, threads: int) -> dict:

@@ -137,6 +137,44 @@ def test_each_extra_source_adds_about_its_features_to_the_peak(models):
         assert (p6[key] - p3[key]) / 3 <= 1.2 * feat, (key, (p6[key] - p3[key]) / 3 / feat)
 
 
+def test_the_edge_network_runs_before_any_view_has_features(models, streamed):
+    """TEED runs on the reference while no view's features exist, on every path: its full-resolution
+    temporaries then come on top of the inputs only, not on top of every view's features. At its start
+    the live tensor bytes of the forward are below one view's features (the monocular prior's outputs
+    are all that is live); run after the FPN, as before, they would be at least V views' features."""
+    feat = feature_bytes_per_view(models[0].config, H, W)
+    inputs = make_inputs(1, 6, H, W, seed=1)
+    for model in (*models, streamed):
+        at_edge = []
+        with torch.no_grad(), LiveTensorBytes() as meter:
+            hook = model.edge.register_forward_pre_hook(lambda *_, seen=at_edge: seen.append(meter.current))
+            try:
+                model(*inputs)
+            finally:
+                hook.remove()
+        assert len(at_edge) == 1 and at_edge[0] < feat, (at_edge, feat)
+
+
+def test_the_per_source_forward_hands_free_heap_back_after_each_stage(models, monkeypatch):
+    """On the per-source path the forward hands the heap's free pages back to the system
+    (``utils.malloc.release_free_memory``) once after each stage, when that stage's features have been
+    dropped; the batched path and a forward with autograd never do (a training step reuses its freed
+    memory). The per-source maps of a stage lie below the mmap threshold; without this the next stage's
+    large temporaries come on top of them as free but resident heap (docs/many-views.md)."""
+    per_source, batched = models
+    calls = []
+    monkeypatch.setattr(network_module, "release_free_memory", lambda: calls.append(len(calls)))
+    inputs = make_inputs(1, 3, H, W, seed=1)
+    with torch.no_grad():
+        per_source(*inputs)
+    assert calls == list(range(per_source.config.num_stages))
+    calls.clear()
+    with torch.no_grad():
+        batched(*inputs)
+    per_source(*inputs)  # autograd on
+    assert calls == []
+
+
 @pytest.mark.parametrize("B", [1, 2])
 def test_streamed_sources_equal_the_default_paths_bit_for_bit(models, streamed, B):
     """With the sources streamed (each source's FPN and pathway made again at every stage) every output
@@ -188,7 +226,8 @@ def test_view_sweep_reports_the_slope_per_extra_view(monkeypatch, capsys):
 
     calls = []
 
-    def fake(views, extra):
+    def fake(views, extra, code=None):
+        assert code is None  # no --base: this checkout only
         calls.append((views, extra))
         return {
             "views": views,
@@ -204,6 +243,51 @@ def test_view_sweep_reports_the_slope_per_extra_view(monkeypatch, capsys):
     assert out["peak_memory_gb_per_extra_view"] == pytest.approx(0.05)
     assert out["seconds_per_extra_view"] == pytest.approx(2.0)
     assert out["peak_ratio_last_to_first"] == pytest.approx(2.05 / 1.25)
-    assert "per extra view: 0.0500 GB" in capsys.readouterr().out
+    assert "per extra view: 0.0500 GiB" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         benchmark_views.main(["--views", "5"])
+
+
+def test_view_sweep_alternates_with_a_base_and_prints_the_docs_table(monkeypatch, capsys, tmp_path):
+    """With ``--base REV --rounds 2`` the sweep runs this checkout and the base's benchmark.py (the files of
+    REV, extracted) view count by view count, alternating, twice; it reports each side's slopes, the ratio
+    of the seconds per extra view (this checkout / base) per round, and ``--table`` prints the Markdown
+    table with the machine, date and commits in its header; ``--table FILE`` prints it again from the
+    JSON."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "scripts"))
+    import benchmark_views
+
+    calls = []
+
+    def fake(views, extra, code=None):
+        side = "this" if code is None else "base"
+        calls.append((side, views))
+        assert code is None or (code / "scripts" / "benchmark.py").is_file()
+        per_view = 1.0 if code is None else 2.0
+        return {
+            "views": views,
+            "peak_memory_gb": 1.0 + 0.05 * views,
+            "seconds_per_view_median": per_view * views,
+            "cpu_seconds_per_view_median": 2 * per_view * views,
+            "peak_memory_kind": "process_max_rss",
+            "machine": {"cpu": "test"},
+            "torch": "x",
+            "load_average_before": [0.5, 0.5, 0.5],
+        }
+
+    monkeypatch.setattr(benchmark_views, "run_benchmark", fake)
+    out = benchmark_views.main(
+        ["--views", "5,21", "--base", "HEAD", "--rounds", "2", "--table", "--json", str(tmp_path / "r.json")]
+    )
+    assert calls == [("this", 5), ("base", 5), ("this", 21), ("base", 21)] * 2
+    (base,) = [side for side in out["sides"] if side != "this checkout"]
+    assert out["time_ratio_to_base"] == {base: [pytest.approx(0.5), pytest.approx(0.5)]}
+    printed = capsys.readouterr().out
+    assert f"this checkout / {base}, per round: 0.50x, 0.50x" in printed
+    assert (
+        "| this checkout | 2 | 1.250 / 2.050 | 0.0500 | 1.64x | 5.00 / 21.00 | 1.000 | 2.00 | 0.5/0.5 |"
+        in printed
+    )
+    assert printed.count("| base ") == 2 and "Measured " in printed and "cpu test" in printed
+    benchmark_views.main(["--table", str(tmp_path / "r.json")])
+    assert "| this checkout | 2 | 1.250 / 2.050 |" in capsys.readouterr().out

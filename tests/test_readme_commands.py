@@ -593,9 +593,10 @@ def handle_benchmark(ws: Workspace, command: str) -> None:
     command = command.replace("--height 256 --width 320", "--height 64 --width 64").replace(
         "--ab-pairs 6", "--ab-pairs 1"
     )
-    # The fusion sweep over whole scans: two small counts, this checkout only (the base revision of the
-    # docs' table need not be in a shallow clone).
+    # The fusion and view sweeps: this checkout only (the base revisions of the docs' tables need not be
+    # in a shallow clone), fusion over two small counts, the view sweep once.
     command = re.sub(r" --base \S+", "", command.replace("--views 50,150,300", "--views 3,6"))
+    command = command.replace("--rounds 2", "--rounds 1")
     ws.run(command.replace("--sources 10", "--sources 2"))
 
 

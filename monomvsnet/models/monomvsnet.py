@@ -12,6 +12,7 @@ from ..config.model import IMAGENET_MEAN, IMAGENET_STD, SIZE_MULTIPLE, ModelConf
 from ..config.sections import ComputeSection
 from ..geometry import check_shape, projection_matrix, relative_projection, scale_intrinsics
 from ..sampling import initial_hypotheses, refined_hypotheses
+from ..utils.malloc import release_free_memory
 from .cvpe import SourceEnhancer
 from .edge import TEED, load_teed_weights, prepare_edge_input
 from .execution import ExecutionPolicy, RuntimeSettings, decide
@@ -47,7 +48,8 @@ class MonoMVSNet(nn.Module):
     automatic), large intermediates are freed as soon as they are used, and sums go in place; the outputs
     equal the autograd path's bit for bit. At those sizes on the CPU each view's FPN runs alone and the
     sources are enhanced one at a time (:mod:`monomvsnet.models.per_source`), so each extra source view
-    adds 1.0x to 1.1x its own features to the peak (docs/many-views.md); with ``compute.stream_sources``
+    adds 1.0x to 1.1x its own features to the peak, and the heap's free pages go back to the system after
+    each stage (docs/many-views.md); with ``compute.stream_sources``
     each source's features are made again at every stage instead of kept (the same outputs, more time),
     and a source keeps only its enhanced stage-1 map between stages. What the model cannot do is
     choose glibc's malloc policy, which is process-wide: under glibc's default (a moving mmap threshold)
@@ -138,6 +140,9 @@ class MonoMVSNet(nn.Module):
             del mono_in
             mono_depth = mono_depth.view(B, -1, 1, H, W)[:, 0]  # B,1,H,W of the reference
 
+        # Before the features exist: TEED's full-resolution temporaries (0.45 GiB at 1152x832) then add to
+        # a process that holds the inputs only, not to every view's features (docs/many-views.md).
+        edge_prob = self._edge(images, edge_images)
         stage_K = [scale_intrinsics(intrinsics, 0.5 ** (3 - s)) for s in range(cfg.num_stages)]
         if policy.stream:
             # The per-source path, streamed: only the reference's features are kept whole; each source's
@@ -149,7 +154,6 @@ class MonoMVSNet(nn.Module):
                 return self._view_features(images, n + 1, mono_feat, policy, levels)
 
             ref_feats = self._view_features(images, 0, mono_feat, policy)
-            edge_prob = self._edge(images, edge_images)
             streamed = StreamedSources(
                 source_features, V - 1, self.transformer, ref_feats[0], stage_K[0], extrinsics, depth_range
             )
@@ -163,7 +167,6 @@ class MonoMVSNet(nn.Module):
             ref_feats = views[0]
             sources = views[1:]
             del views
-            edge_prob = self._edge(images, edge_images)
             if self.transformer is not None:
                 src_feats = enhance_per_source(
                     self.transformer, ref_feats[0], sources, stage_K[0], extrinsics, depth_range
@@ -176,7 +179,6 @@ class MonoMVSNet(nn.Module):
             del tokens
             ref_feats = [f[:, 0] for f in feats]
             src_feats = [f[:, 1:] for f in feats]
-            edge_prob = self._edge(images, edge_images)
             if self.transformer is not None:
                 src_feats = self.transformer(
                     ref_feats[0], src_feats, stage_K[0], extrinsics, depth_range, policy
@@ -230,6 +232,11 @@ class MonoMVSNet(nn.Module):
             inv_near, inv_far = next_inverse_range(out["depth"], hyp, cfg.depth_interval_ratio[s])
             stages.append(out)
             ref_feats[s] = src_feats[s] = None  # done with this stage's features
+            if policy.per_source:
+                # The stage's per-source maps lie below the mmap threshold, on the heap, and the next
+                # stages' large temporaries cannot reuse them: their pages go back to the system, so that
+                # the heap's free memory does not rise with the number of views (docs/many-views.md).
+                release_free_memory()
 
         last = stages[-1]
         return {

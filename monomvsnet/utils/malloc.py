@@ -10,9 +10,9 @@ The settings hold for the whole process, so the library never calls these functi
 point (train.py, test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks) calls the set-up
 function of its kind of process in :mod:`monomvsnet.utils.process`, one policy per process.
 :func:`release_free_memory` sets nothing: it hands the heap's free pages back once, so the library may
-call it after a load that frees much (an ONNX Runtime session). All three are no-ops without glibc (other
-platforms, musl). :func:`huge_pages` puts inference's large tensors on transparent huge pages (PyTorch's
-own switch, Linux only).
+call it after a step that frees much (loading an ONNX Runtime session, a stage of the per-source
+forward). All three are no-ops without glibc (other platforms, musl). :func:`huge_pages` puts
+inference's large tensors on transparent huge pages (PyTorch's own switch, Linux only).
 
 :func:`peak_memory_gb` is the one peak-memory measure that inference's timing.json and the benchmarks
 report.
@@ -30,6 +30,8 @@ if TYPE_CHECKING:
     import torch
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+# Inference's fixed mmap threshold (fixed_mmap_threshold's default).
+INFERENCE_MMAP_THRESHOLD = 16 << 20
 
 
 def _mallopt(param: int, value: int) -> bool:
@@ -39,7 +41,7 @@ def _mallopt(param: int, value: int) -> bool:
         return False
 
 
-def fixed_mmap_threshold(nbytes: int = 16 << 20) -> bool:
+def fixed_mmap_threshold(nbytes: int = INFERENCE_MMAP_THRESHOLD) -> bool:
     """Inference: blocks of ``nbytes`` and more always use mmap (a fixed threshold stops the creep).
 
     A smaller threshold lowers the peak a little more but page-faults more large temporaries afresh
