@@ -69,9 +69,10 @@ DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 def dtu_like_inputs(B: int, V: int, H: int, W: int, device: torch.device, seed: int = 0):
-    """Random images; cameras on an arc 650 mm from the origin, looking at it; DTU depth range."""
+    """Random uint8 images (the loaders' kind of un-augmented image); cameras on an arc 650 mm from the
+    origin, looking at it; DTU depth range."""
     g = torch.Generator().manual_seed(seed)
-    images = torch.rand(B, V, 3, H, W, generator=g)
+    images = torch.randint(0, 256, (B, V, 3, H, W), generator=g, dtype=torch.uint8)
     f = 1.2 * W
     K = torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]]).expand(B, V, 3, 3).clone()
     E = torch.eye(4).repeat(B, V, 1, 1)

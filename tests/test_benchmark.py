@@ -20,10 +20,11 @@ def bench_script(monkeypatch):
 
 
 def test_synthetic_inputs_are_a_rendered_view_set(bench_script):
-    """The default inputs are the synthetic scene's images in [0, 1] with its cameras and depth range."""
+    """The default inputs are the synthetic scene's images, uint8 pixels as the loaders give them, with its
+    cameras and depth range."""
     images, K, E, depth_range = bench_script.synthetic_inputs(3, 128, 192, torch.device("cpu"))
     assert images.shape == (1, 3, 3, 128, 192) and K.shape == (1, 3, 3, 3) and E.shape == (1, 3, 4, 4)
-    assert 0.0 <= float(images.min()) and float(images.max()) <= 1.0 and float(images.std()) > 0.05
+    assert images.dtype == torch.uint8 and float(images.float().std()) > 0.05 * 255
     assert not torch.equal(E[0, 0], E[0, 1])  # distinct cameras
     assert 0 < float(depth_range[0, 0]) < float(depth_range[0, 1])
 

@@ -30,6 +30,7 @@ from monomvsnet.data.sizes import fit_size, nearest_resize
 from monomvsnet.data.tanks import center_crop_to_multiple
 from monomvsnet.data.views import read_scan_list
 from monomvsnet.training.losses import LossConfig, MonoMVSLoss
+from monomvsnet.utils.pixels import unit_images
 
 W, H, NUM_VIEWS = 320, 256, 6  # multiples of 64: the DTU-training and BlendedMVS loaders do not resize
 TNT_W, TNT_H = 1920, 1080
@@ -112,9 +113,14 @@ def assert_same_sample(a, b):
 
 
 def assert_sample_format(s, num_views, height, width, with_gt):
-    assert s["images"].shape == (num_views, 3, height, width) and s["images"].dtype == torch.float32
-    assert 0.0 <= float(s["images"].min()) and float(s["images"].max()) <= 1.0
-    assert s["edge_images"].shape == (3, height, width)
+    # uint8 pixels where nothing augments them, float32 in [0, 1] where train-mode augmentation did.
+    assert s["images"].shape == (num_views, 3, height, width) and s["images"].dtype in (
+        torch.uint8,
+        torch.float32,
+    )
+    images = unit_images(s["images"])
+    assert 0.0 <= float(images.min()) and float(images.max()) <= 1.0
+    assert s["edge_images"].shape == (3, height, width) and s["edge_images"].dtype == torch.uint8
     assert s["intrinsics"].shape == (num_views, 3, 3) and s["extrinsics"].shape == (num_views, 4, 4)
     assert s["depth_range"].shape == (2,) and 0 < s["depth_range"][0] < s["depth_range"][1]
     assert s["view_ids"].dtype == torch.int64 and int(s["view_ids"][0]) == s["ref_id"]
@@ -192,8 +198,9 @@ def test_dtu_train_known_answers(scene):
     np.testing.assert_array_equal(s["depth_gt"][-1].numpy(), gt)
     np.testing.assert_array_equal(s["mask"][-1].numpy(), (gt > 0).astype(np.float32))
     png = read_image(root / "dtu_training/Rectified/scan1_train/rect_004_5_r5000.png")
-    np.testing.assert_allclose(s["images"][0].permute(1, 2, 0).numpy(), png / 255.0, atol=1e-6)
-    torch.testing.assert_close(s["edge_images"], s["images"][0])
+    assert s["images"].dtype == torch.uint8  # val mode augments nothing: the file's pixels
+    np.testing.assert_array_equal(s["images"][0].permute(1, 2, 0).numpy(), png)
+    torch.testing.assert_close(s["edge_images"], s["images"][0], rtol=0, atol=0)
 
 
 def test_dtu_train_scale_and_reprojection(scene):
@@ -302,7 +309,7 @@ def test_tanks_crop_and_resize_rules(scene):
     expected[1, 2] -= 28
     np.testing.assert_allclose(family["intrinsics"][0].numpy(), expected, rtol=1e-6)
     image = read_image(root / "tnt/intermediate/Family/images/00000001.jpg")
-    np.testing.assert_allclose(family["images"][0].permute(1, 2, 0).numpy(), image[28:1052] / 255, atol=1e-6)
+    np.testing.assert_array_equal(family["images"][0].permute(1, 2, 0).numpy(), image[28:1052])
     torch.testing.assert_close(family["depth_range"], torch.tensor([cam.depth_min, 900.0]))
     panther = make(scene, "tanks", scans=["Panther"])[1]
     assert panther["images"].shape[-2:] == (640, 1216)
@@ -338,7 +345,8 @@ def test_train_randomness_is_reproducible(scene, name, cfg):
     assert not torch.equal(sa["images"], c[2]["images"])
     a.set_epoch(1)
     assert not torch.equal(sa["images"], a[2]["images"])
-    assert not torch.equal(sa["images"][0], sa["edge_images"])
+    assert sa["images"].dtype == torch.float32 and sa["edge_images"].dtype == torch.uint8
+    assert not torch.equal(sa["images"][0], unit_images(sa["edge_images"]))
 
 
 def test_augmentations_known_answers():

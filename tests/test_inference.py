@@ -126,7 +126,8 @@ def test_writes_the_fusion_layout_and_pfms_equal_the_model_output(scene, base_ru
         name = f"{sample['ref_id']:08d}"
         assert np.array_equal(read_pfm(folder / "depth_est" / f"{name}.pfm"), pred["depth"][0].numpy())
         assert np.array_equal(read_pfm(folder / "confidence" / f"{name}.pfm"), pred["confidence"][0].numpy())
-        processed = np.rint(sample["images"][0].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+        assert sample["images"].dtype == torch.uint8  # the processed image's pixels, as the network read them
+        processed = sample["images"][0].permute(1, 2, 0).numpy()
         ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(processed, cv2.COLOR_RGB2BGR))  # OpenCV quality 95
         assert ok and (folder / "images" / f"{name}.jpg").read_bytes() == jpeg.tobytes()
 

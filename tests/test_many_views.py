@@ -89,10 +89,13 @@ def test_per_source_path_equals_the_batched_path_bit_for_bit(models, B):
         assert torch.equal(x["hypotheses"], y["hypotheses"]), s
 
 
-def _peaks(model: MonoMVSNet, V: int) -> dict[str, int]:
+def _peaks(model: MonoMVSNet, V: int, pixels: bool = False) -> dict[str, int]:
     """Peak live tensor bytes (inputs excluded) of the whole forward (``total``), inside the source
-    enhancer (``enhancer``: CVPE, attention, pathway) and inside its attention layers (``attention``)."""
+    enhancer (``enhancer``: CVPE, attention, pathway) and inside its attention layers (``attention``);
+    with ``pixels``, of uint8 images."""
     inputs = make_inputs(1, V, H, W, seed=1)
+    if pixels:
+        inputs = ((inputs[0] * 255).round().to(torch.uint8), *inputs[1:])
     peaks = {"enhancer": 0, "attention": 0}
 
     def watch(method, key):
@@ -122,17 +125,21 @@ def _peaks(model: MonoMVSNet, V: int) -> dict[str, int]:
     return {"total": meter.peak, **peaks}
 
 
-def test_each_extra_source_adds_about_its_features_to_the_peak(models):
+@pytest.mark.parametrize("pixels", [False, True], ids=["float", "uint8"])
+def test_each_extra_source_adds_about_its_features_to_the_peak(models, pixels):
     """Each extra source view raises the peak of live tensor bytes of the forward by at most 1.1x the
     bytes of its features at all stages (what later stages read; 3 to 12 views, where the FPN step holds
     the peak), and the peaks inside the source enhancer (CVPE, attention, pathway) and inside its
     attention layers (which hold two stage-1-sized maps per source besides the finer features: 1.08x)
     by at most 1.2x (3 to 6 views). The batched path adds 3.1x the features to the peak and 2.9x inside
-    the enhancer."""
+    the enhancer. With uint8 images the same holds: a view's float conversion exists while its FPN runs
+    (converting all views at once would add 0.2x per view, 12 of the features' 60 bytes per pixel)."""
     per_source, _ = models
     feat = feature_bytes_per_view(per_source.config, H, W)
-    p3, p6, p12 = (_peaks(per_source, V) for V in (3, 6, 12))
-    assert (p12["total"] - p3["total"]) / 9 <= 1.1 * feat, (p12["total"] - p3["total"]) / 9 / feat
+    p3, p6, p12 = (_peaks(per_source, V, pixels) for V in (3, 6, 12))
+    rise = (p12["total"] - p3["total"]) / 9 / feat
+    print(f"rise per extra source: {rise:.3f}x of its features")
+    assert rise <= 1.1, rise
     for key in ("enhancer", "attention"):
         assert (p6[key] - p3[key]) / 3 <= 1.2 * feat, (key, (p6[key] - p3[key]) / 3 / feat)
 

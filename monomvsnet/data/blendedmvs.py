@@ -142,9 +142,9 @@ class BlendedMVSDataset(MVSDataset):
         depth = nearest_resize(depth, width, height)
         mask = ((depth >= d_min) & (depth <= d_max)).astype(np.float32)
 
-        edge = to_float_image(raw[0])
+        edge = raw[0]
         if rng is None:
-            images = [to_float_image(img) for img in raw]
+            images = list(raw)
         else:
             jittered = (brightness_contrast_jitter(img, rng, cfg.brightness, cfg.contrast) for img in raw)
             images = [motion_blur(to_float_image(img), rng, cfg.max_blur_kernel) for img in jittered]

@@ -4,9 +4,12 @@ the base class. Scan lists and view selection are in :mod:`.views`, image sizes 
 Every loader of :mod:`monomvsnet.data` returns the same sample, a dict of tensors that the default
 ``DataLoader`` collate batches and that ``MonoMVSNet.forward`` and ``MonoMVSLoss`` consume directly:
 
-* ``images`` float32 ``[V, 3, H, W]``: RGB in [0, 1], view 0 is the reference; train-mode
-  augmentations are applied, ImageNet normalisation is not (the model does it per ``input_norm``).
-* ``edge_images`` float32 ``[3, H, W]``: the un-augmented reference image in [0, 1] (edge network input).
+* ``images`` ``[V, 3, H, W]`` RGB, view 0 is the reference: uint8, the pixels of the files (after any
+  resize), where nothing augments them (test and val modes, train mode without augmentation); float32 in
+  [0, 1] where train-mode augmentations were applied. ImageNet normalisation is not applied (the model
+  does it per ``input_norm``); the model converts uint8 where it reads a view, with the arithmetic of
+  :func:`to_float_image` (:mod:`monomvsnet.utils.pixels`), so both kinds give the same outputs.
+* ``edge_images`` uint8 ``[3, H, W]``: the un-augmented reference image (edge network input).
 * ``intrinsics`` float32 ``[V, 3, 3]``: K of the full ``H x W`` image, after every crop and resize.
 * ``extrinsics`` float32 ``[V, 4, 4]``: world-to-camera, translation scaled with the scene.
 * ``depth_range`` float32 ``[2]``: (d_min, d_max) of the reference, by the dataset's rule.
@@ -44,6 +47,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..config.io import ConfigError
+from ..utils.pixels import PIXEL_SCALE
 from .cams import CAM_NUM_DEPTH, CamFile, depth_range_from_cam
 from .io import MVSFormatError, imread_checked, read_pfm
 
@@ -133,8 +137,18 @@ def read_depth(path: PathLike) -> np.ndarray:
 
 
 def to_float_image(rgb: np.ndarray) -> np.ndarray:
-    """[H, W, 3] uint8 -> float32 in [0, 1]."""
-    return np.multiply(rgb, np.float32(1.0 / 255.0), dtype=np.float32)
+    """[H, W, 3] uint8 -> float32 in [0, 1]: times :data:`~monomvsnet.utils.pixels.PIXEL_SCALE` in float32
+    (the model's conversion of uint8 images)."""
+    return np.multiply(rgb, np.float32(PIXEL_SCALE), dtype=np.float32)
+
+
+def _stack_images(images: Sequence[np.ndarray]) -> torch.Tensor:
+    """``[H, W, 3]`` images -> ``[V, 3, H, W]`` in one copy: uint8 if all are uint8, else float32 in [0, 1]
+    (uint8 ones among floats converted by :func:`to_float_image`)."""
+    if not all(img.dtype == np.uint8 for img in images):
+        images = [to_float_image(x) if x.dtype == np.uint8 else np.asarray(x, np.float32) for x in images]
+    # One copy into a V,3,H,W array (stacking per-view tensors would copy twice).
+    return torch.from_numpy(np.stack([img.transpose(2, 0, 1) for img in images]))
 
 
 def make_sample(
@@ -149,17 +163,12 @@ def make_sample(
     depth: np.ndarray | None = None,
     mask: np.ndarray | None = None,
 ) -> dict:
-    """Assemble the sample dict of the module docstring from [H, W, 3] float images in [0, 1] and
-    full-resolution cameras; ``depth``/``mask`` ``[H, W]`` become the per-stage lists."""
+    """Assemble the sample dict of the module docstring from [H, W, 3] images (uint8, or float in [0, 1])
+    and full-resolution cameras; ``depth``/``mask`` ``[H, W]`` become the per-stage lists."""
 
     sample = {
-        # One copy into a V,3,H,W array (stacking per-view tensors would copy twice).
-        "images": torch.from_numpy(
-            np.asarray(np.stack([img.transpose(2, 0, 1) for img in images]), dtype=np.float32)
-        ),
-        "edge_images": torch.from_numpy(
-            np.ascontiguousarray(edge_image.transpose(2, 0, 1), dtype=np.float32)
-        ),
+        "images": _stack_images(images),
+        "edge_images": _stack_images([edge_image])[0],
         "intrinsics": torch.from_numpy(np.stack(intrinsics).astype(np.float32)),
         "extrinsics": torch.from_numpy(np.stack(extrinsics).astype(np.float32)),
         "depth_range": torch.tensor(depth_range, dtype=torch.float32),

@@ -37,7 +37,6 @@ from .common import (
     make_sample,
     read_depth,
     read_mask_png,
-    to_float_image,
 )
 from .io import MVSFormatError, read_image
 from .sizes import (
@@ -156,10 +155,10 @@ class DTUTrainDataset(MVSDataset):
         mask = crop_raw_to_image(read_mask_png(mask_path, cfg.mask_threshold), height, width, mask_path)
 
         if jitter is None:
-            images = [to_float_image(img) for img in raw]
+            images = list(raw)
         else:
             images = [apply_color_jitter(img, jitter) for img in raw]
-        edge = to_float_image(raw[0])
+        edge = raw[0]
         return make_sample(
             images, edge, Ks, Es, (d_min * scale, d_max * scale), views, scan, ref, depth=depth, mask=mask
         )
@@ -241,7 +240,7 @@ class DTUTestDataset(MVSDataset):
                 check_network_size(image_path, img.shape[1], img.shape[0], width, height, rule)
             # All views take the reference's size (the reference's fix_res=False path).
             img, K = resize_view(img, cam.intrinsic, width, height)
-            images.append(to_float_image(img))
+            images.append(img)
             Ks.append(K)
             Es.append(cam.extrinsic)
         depth_range = depth_range_of(ref_cam, cam_paths[0], "test", cfg.interval_scale, cfg.num_depth)

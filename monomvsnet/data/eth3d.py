@@ -38,7 +38,7 @@ import numpy as np
 from ..config.io import ConfigError
 from .cams import read_cam_file
 from .colmap_text import read_text_model
-from .common import MVSDataConfig, MVSDataset, depth_range_of, make_sample, to_float_image
+from .common import MVSDataConfig, MVSDataset, depth_range_of, make_sample
 from .io import MVSFormatError, read_image
 from .sizes import check_same_size, fit_size, resize_view
 from .sparse import SparseViewConfig, depth_ranges, select_sources, view_selection_scores
@@ -184,5 +184,4 @@ class ETH3DDataset(MVSDataset):
             raise MVSFormatError(
                 scene.pair_path, f"view {ref}: depth range {d_min:g}..{d_max:g} is not 0 < min < max"
             )
-        images = [to_float_image(img) for img in images]
         return make_sample(images, images[0], Ks, Es, (d_min, d_max), views, name, ref)

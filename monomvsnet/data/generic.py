@@ -188,7 +188,7 @@ class GenericDataset(MVSDataset):
             if mask_path.is_file():
                 mask *= nearest_resize(read_mask_png(mask_path, cfg.mask_threshold), width, height)
 
-        edge = to_float_image(images[0])
+        edge = images[0]
         if rng is not None and cfg.augment == "dtu":
             params = sample_color_jitter(cfg.jitter, rng)
             images = [apply_color_jitter(img, params) for img in images]
@@ -196,8 +196,6 @@ class GenericDataset(MVSDataset):
             images = [
                 motion_blur(to_float_image(brightness_contrast_jitter(img, rng)), rng) for img in images
             ]
-        else:
-            images = [to_float_image(img) for img in images]
         return make_sample(
             images, edge, Ks, Es, (d_min * scale, d_max * scale), views, scan, ref, depth=depth, mask=mask
         )

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..config.model import SIZE_MULTIPLE
 from .cams import read_cam_file
-from .common import MVSDataConfig, MVSDataset, PathLike, depth_range_of, make_sample, to_float_image
+from .common import MVSDataConfig, MVSDataset, PathLike, depth_range_of, make_sample
 from .io import read_image
 from .sizes import check_network_size, check_same_size, fit_size, floor_to_multiple, resize_view
 from .views import choose_views, fit_sources, read_pairs, read_scan_list, view_ids_in
@@ -133,5 +133,4 @@ class TanksDataset(MVSDataset):
                 ref_cam, ref_cam_path = cam, cam_path
         check_same_size(images, paths, " after the size rule")
         depth_range = depth_range_of(ref_cam, ref_cam_path, "file")
-        images = [to_float_image(img) for img in images]
         return make_sample(images, images[0], Ks, Es, depth_range, views, scene, ref)

@@ -18,6 +18,8 @@ from collections.abc import Sequence
 
 import torch
 
+from ..utils.pixels import unit_images
+
 ERROR_THRESHOLDS = (2.0, 4.0, 8.0)
 
 
@@ -105,7 +107,7 @@ def mvs_visuals(pred: dict, batch: dict, index: int = 0, error_max: float = 20.0
     d_min, d_max = batch["depth_range"][index].float()
     depth = pred["depth"][index].detach()
     out = {
-        "ref_image": batch["images"][index, 0].float().clamp(0, 1),
+        "ref_image": unit_images(batch["images"][index, 0]).float().clamp(0, 1),
         "depth_pred": _unit(depth, d_min, d_max),
     }
     if "depth_gt" in batch:

@@ -8,7 +8,6 @@ import time
 from contextlib import nullcontext
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
@@ -20,6 +19,7 @@ from ..models.monomvsnet import MonoMVSNet
 from ..models.stage import final_confidence
 from ..utils.atomic import atomic_copy
 from ..utils.distributed import DistInfo
+from ..utils.pixels import uint8_image
 from .config import InferenceConfig, confidence_mode
 from .timing import Batches
 
@@ -95,11 +95,6 @@ def infer_views(
     return batches
 
 
-def to_uint8_image(x: torch.Tensor) -> np.ndarray:
-    """[3, H, W] float in [0, 1] -> [H, W, 3] uint8, rounded (the loaders' images come from uint8 exactly)."""
-    return (x.float().clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).cpu().numpy()
-
-
 def _infer_batch(
     model: MonoMVSNet,
     batch: dict,
@@ -132,7 +127,7 @@ def _infer_batch(
             ref,
             depth[b],
             confidence[b],
-            to_uint8_image(batch["images"][b, 0]),
+            uint8_image(batch["images"][b, 0]).numpy(),
             batch["intrinsics"][b, 0].numpy(),
             batch["extrinsics"][b, 0].numpy(),
             tuple(batch["depth_range"][b].tolist()),

@@ -21,6 +21,7 @@ from ..export.exporter import INPUT_NAMES, SIDECAR_FORMAT
 from ..models.monomvsnet import check_depth_range
 from ..utils.errors import UserError, is_storage_error, one_line
 from ..utils.malloc import release_free_memory
+from ..utils.pixels import unit_images
 
 # What the runtime reads from the sidecar (monomvsnet.export.exporter.sidecar writes them all).
 SIDECAR_KEYS = ("views", "height", "width", "model_config")
@@ -174,6 +175,7 @@ class OnnxNetwork:
         if edge_images is not None and not torch.equal(edge_images, images[:, 0]):
             raise ValueError("the exported graph feeds TEED images[:, 0]; edge_images differs from it")
         self.check_inputs(images, depth_range)
+        images = unit_images(images)  # the graph takes floats in [0, 1]
         feeds = [t.detach().float().cpu().numpy() for t in (images, intrinsics, extrinsics, depth_range)]
         runs = [
             self.session.run(

@@ -13,6 +13,7 @@ from ..config.sections import ComputeSection
 from ..geometry import check_shape, projection_matrix, relative_projection, scale_intrinsics
 from ..sampling import initial_hypotheses, refined_hypotheses
 from ..utils.malloc import release_free_memory
+from ..utils.pixels import check_image_dtype, unit_images
 from .cvpe import SourceEnhancer
 from .edge import TEED, load_teed_weights, prepare_edge_input
 from .execution import ExecutionPolicy, RuntimeSettings, decide
@@ -108,11 +109,13 @@ class MonoMVSNet(nn.Module):
         """Predict the reference depth.
 
         Args:
-            images: ``[B, V, 3, H, W]`` RGB in [0, 1]; view 0 is the reference. H, W multiples of 64.
+            images: ``[B, V, 3, H, W]`` RGB, floats in [0, 1] or uint8 pixels (converted where a view is
+                read, as :mod:`monomvsnet.utils.pixels` says: the same outputs); view 0 is the reference.
+                H, W multiples of 64.
             intrinsics: ``[B, V, 3, 3]`` of the full-resolution images.
             extrinsics: ``[B, V, 4, 4]`` camera-from-world.
             depth_range: ``[B, 2]`` (d_min, d_max) of the reference.
-            edge_images: optional ``[B, 3, H, W]`` un-augmented reference image in [0, 1] for the edge
+            edge_images: optional ``[B, 3, H, W]`` un-augmented reference image (as ``images``) for the edge
                 network (training feeds the colour-jittered image elsewhere); default ``images[:, 0]``.
             policy: how to run it; default: :func:`~monomvsnet.models.execution.decide` from
                 ``self.runtime`` and torch's state (a given one must have ``lean`` only without autograd).
@@ -127,15 +130,21 @@ class MonoMVSNet(nn.Module):
         """
         cfg = self.config
         self._check_shapes(images, intrinsics, extrinsics, depth_range)
+        if edge_images is not None:
+            check_image_dtype(edge_images, "edge_images")
         if policy is None:
             policy = self.execution_policy(images)  # the one place this call's execution is decided
         if not policy.export:  # a value check cannot be traced; the ONNX runner checks the range on the host
             check_depth_range(depth_range)
+        if not policy.per_source:
+            # One conversion of all views; the per-source path converts a view where it reads it, so that
+            # the caller's uint8 images are the only copy of the views that is kept.
+            images = unit_images(images)
         B, V, _, H, W = images.shape
         mono_depth = tokens = None
         if self.mono is not None:
             all_views = cfg.use_mono_feature and cfg.mono_feature_views == "all"
-            mono_in = self._normalise(images.flatten(0, 1) if all_views else images[:, 0])
+            mono_in = self._normalise(unit_images(images.flatten(0, 1) if all_views else images[:, 0]))
             mono_depth, tokens = mono_prior(self.mono, mono_in)
             del mono_in
             mono_depth = mono_depth.view(B, -1, 1, H, W)[:, 0]  # B,1,H,W of the reference
@@ -253,7 +262,7 @@ class MonoMVSNet(nn.Module):
         if self.edge is None:
             return None
         with torch.no_grad():
-            raw = images[:, 0] if edge_images is None else edge_images
+            raw = unit_images(images[:, 0] if edge_images is None else edge_images)
             return torch.sigmoid(self.edge(prepare_edge_input(raw, self.config.edge_input)))
 
     def set_runtime(self, compute: ComputeSection) -> MonoMVSNet:
@@ -296,7 +305,7 @@ class MonoMVSNet(nn.Module):
         coarsest encoder map where the config says so."""
         cfg = self.config
         B, V = images.shape[:2]
-        enc = self.feature.encode(self._normalise(images[:, v]), policy)
+        enc = self.feature.encode(self._normalise(unit_images(images[:, v])), policy)
         if mono_feat is not None and cfg.mono_feature_views == "all":
             enc[3] = enc[3] + mono_feat.view(B, V, *mono_feat.shape[1:])[:, v]
         elif mono_feat is not None and v == 0:
@@ -346,6 +355,7 @@ class MonoMVSNet(nn.Module):
 
     def _check_shapes(self, images, intrinsics, extrinsics, depth_range) -> None:
         check_shape(images, ["B", "V", 3, "H", "W"], "images")
+        check_image_dtype(images)
         B, V, _, H, W = images.shape
         if V < 2:
             raise ValueError(f"images: need a reference and at least one source view, got V={V}")
