@@ -162,20 +162,55 @@ def test_the_edge_network_runs_before_any_view_has_features(models, streamed):
         assert len(at_edge) == 1 and at_edge[0] < feat, (at_edge, feat)
 
 
-def test_the_per_source_forward_hands_free_heap_back_after_each_stage(models, monkeypatch):
+def _phases_at_each_release(model, monkeypatch, inputs) -> list[tuple[int, int, int, int]]:
+    """Run ``model`` without autograd; at each ``release_free_memory`` call, how many TEED calls, FPN
+    encoder calls, source enhancements and stages had run by then."""
+    done = {"edge": 0, "fpn": 0, "enhance": 0, "stage": 0}
+
+    def count(key):
+        def hook(*_):
+            done[key] += 1
+
+        return hook
+
+    hooks = [model.edge.register_forward_hook(count("edge"))]
+    hooks += [reg.register_forward_hook(count("stage")) for reg in model.reg]
+    encode, enhance = model.feature.encode, network_module.enhance_per_source
+    monkeypatch.setattr(model.feature, "encode", lambda *a: count("fpn")() or encode(*a))
+    monkeypatch.setattr(network_module, "enhance_per_source", lambda *a: count("enhance")() or enhance(*a))
+    calls = []
+    monkeypatch.setattr(network_module, "release_free_memory", lambda: calls.append(tuple(done.values())))
+    try:
+        with torch.no_grad():
+            model(*inputs)
+    finally:
+        for hook in hooks:
+            hook.remove()
+    return calls
+
+
+def test_the_per_source_forward_hands_free_heap_back_between_its_phases(models, streamed, monkeypatch):
     """On the per-source path the forward hands the heap's free pages back to the system
-    (``utils.malloc.release_free_memory``) once after each stage, when that stage's features have been
-    dropped; the batched path and a forward with autograd never do (a training step reuses its freed
-    memory). The per-source maps of a stage lie below the mmap threshold; without this the next stage's
-    large temporaries come on top of them as free but resident heap (docs/many-views.md)."""
+    (``utils.malloc.release_free_memory``) between its phases: after the priors (TEED has run, no FPN
+    yet), after every view's FPN, after the source enhancement and after each stage; streamed, after the
+    priors and each stage. The batched path and a forward with autograd never do (a training step reuses
+    its freed memory). Inference keeps freed memory for reuse, and each phase frees blocks of sizes the
+    next one does not ask for; without this they stay resident under the next phase's peak
+    (docs/many-views.md)."""
     per_source, batched = models
+    V = 3
+    inputs = make_inputs(1, V, H, W, seed=1)
+    after_stages = [(1, V, 1, s) for s in range(1, per_source.config.num_stages + 1)]
+    assert _phases_at_each_release(per_source, monkeypatch, inputs) == [
+        (1, 0, 0, 0),
+        (1, V, 0, 0),
+        (1, V, 1, 0),
+        *after_stages,
+    ]
+    stages = [c[3] for c in _phases_at_each_release(streamed, monkeypatch, inputs)]
+    assert stages == list(range(streamed.config.num_stages + 1))
     calls = []
     monkeypatch.setattr(network_module, "release_free_memory", lambda: calls.append(len(calls)))
-    inputs = make_inputs(1, 3, H, W, seed=1)
-    with torch.no_grad():
-        per_source(*inputs)
-    assert calls == list(range(per_source.config.num_stages))
-    calls.clear()
     with torch.no_grad():
         batched(*inputs)
     per_source(*inputs)  # autograd on

@@ -1,18 +1,26 @@
-"""Process-wide glibc malloc settings for the two memory patterns of this package.
+"""Process-wide glibc malloc settings.
 
 PyTorch's CPU tensors come straight from malloc. glibc serves blocks above its mmap threshold with
-mmap (returned to the system on free) and smaller ones from its heap (kept, and fragmented). The
-threshold starts at 128 KiB and rises to the size of each freed mmapped block, up to 32 MiB, so after
-a few forward passes every temporary below 32 MiB lives in a growing, fragmented heap, and the peak RSS
-of inference creeps up from view to view (figures in docs/performance.md, "Memory policy").
+mmap (returned to the system on free, and zeroed afresh by the kernel when they are mapped again) and
+smaller ones from its heap (kept, and fragmented). The threshold starts at 128 KiB and rises to the size
+of each freed mmapped block, up to 32 MiB, so under glibc's default policy the heap takes every
+temporary below 32 MiB, fragments, and the peak RSS of repeated forward passes creeps up.
 
-The settings hold for the whole process, so the library never calls these functions itself: each entry
-point (train.py, test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks) calls the set-up
+Every kind of process of this package keeps freed memory (:func:`keep_freed_memory`: the mmap and trim
+thresholds raised to 1 GiB), so that the large temporaries of one view, source or step serve the next
+one's without being faulted in again. On the CPU the inference forward hands the free heap back after
+each of its phases (:func:`release_free_memory`, called by the model), which keeps its peak from
+creeping (figures in docs/performance.md, "Memory policy").
+
+The settings hold for the whole process, so the library never sets them itself: each entry point
+(train.py, test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks) calls the set-up
 function of its kind of process in :mod:`monomvsnet.utils.process`, one policy per process.
-:func:`release_free_memory` sets nothing: it hands the heap's free pages back once, so the library may
-call it after a step that frees much (loading an ONNX Runtime session, a stage of the per-source
-forward). All three are no-ops without glibc (other platforms, musl). :func:`huge_pages` puts
-inference's large tensors on transparent huge pages (PyTorch's own switch, Linux only).
+:func:`fixed_mmap_threshold` is the earlier inference policy, kept for comparisons
+(``scripts/benchmark.py --mmap-threshold``). :func:`release_free_memory` sets nothing: it hands the
+heap's free pages back once, so the library may call it after a step that frees much (loading an ONNX
+Runtime session, a phase of the per-source forward). All are no-ops without glibc (other platforms,
+musl). :func:`huge_pages` puts inference's large tensors on transparent huge pages (PyTorch's own
+switch, Linux only).
 
 :func:`peak_memory_gb` is the one peak-memory measure that inference's timing.json and the benchmarks
 report.
@@ -30,8 +38,8 @@ if TYPE_CHECKING:
     import torch
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-# Inference's fixed mmap threshold (fixed_mmap_threshold's default).
-INFERENCE_MMAP_THRESHOLD = 16 << 20
+# keep_freed_memory's mmap and trim thresholds.
+KEEP_THRESHOLD = 1 << 30
 
 
 def _mallopt(param: int, value: int) -> bool:
@@ -41,25 +49,25 @@ def _mallopt(param: int, value: int) -> bool:
         return False
 
 
-def fixed_mmap_threshold(nbytes: int = INFERENCE_MMAP_THRESHOLD) -> bool:
-    """Inference: blocks of ``nbytes`` and more always use mmap (a fixed threshold stops the creep).
+def keep_freed_memory() -> bool:
+    """Keep freed large blocks in the heap for reuse instead of unmapping them (every kind of process).
 
-    A smaller threshold lowers the peak a little more but page-faults more large temporaries afresh
-    (slower); 16 MiB is the trade-off chosen (docs/performance.md, "Memory policy"). Returns whether glibc
-    accepted it.
+    The per-view temporaries of the fusion, a training step's activations and the per-source temporaries
+    of an inference forward are large and repeat; unmapped, they are page-faulted and zeroed again for
+    the next view, step or source. Raising the mmap and trim thresholds to 1 GiB (for the rest of the
+    process) keeps them. Returns whether glibc accepted it.
+    """
+    return _mallopt(_M_MMAP_THRESHOLD, KEEP_THRESHOLD) and _mallopt(_M_TRIM_THRESHOLD, KEEP_THRESHOLD)
+
+
+def fixed_mmap_threshold(nbytes: int) -> bool:
+    """Blocks of ``nbytes`` and more always use mmap (a fixed threshold: glibc's moving one stays put).
+
+    Inference's policy before it kept freed memory (16 MiB): a lower peak by a fixed amount, slower per
+    source view (docs/performance.md, "Memory policy"); ``scripts/benchmark.py --mmap-threshold MIB``
+    sets it for a comparison. Returns whether glibc accepted it.
     """
     return _mallopt(_M_MMAP_THRESHOLD, nbytes)
-
-
-def keep_freed_memory() -> bool:
-    """Fusion and training: keep freed large blocks in the heap for reuse instead of unmapping them.
-
-    Every per-view temporary of the fusion is large, as are a training step's activations; unmapped,
-    they are page-faulted and zeroed again for the next view or step, which makes fusion on CPU much
-    slower and a training step slower. Raising the mmap and trim thresholds to 1 GiB (for the rest of
-    the process) keeps them. Returns whether glibc accepted it.
-    """
-    return _mallopt(_M_MMAP_THRESHOLD, 1 << 30) and _mallopt(_M_TRIM_THRESHOLD, 1 << 30)
 
 
 def release_free_memory() -> bool:
