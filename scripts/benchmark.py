@@ -7,14 +7,15 @@ per-module split.
     python scripts/benchmark.py --runtime onnxruntime --onnx-model model.onnx ...  # an export (ORT, CPU)
     python scripts/benchmark.py ... --train-step --ab recompute   # a switch on and off, alternating
 
-Random weights (the cost is independent of the weights). Inputs: by default a view set of the
-built-in synthetic scene rendered at the requested size (``--scene synthetic``, a few seconds);
-``--scene random`` uses random images with DTU-like cameras instead. Peak memory is the CUDA
-allocator peak on GPU and the process's peak RSS on CPU (which includes the model itself, as a
-user's process would). Like test.py, the script keeps freed memory for reuse (monomvsnet.utils.malloc;
+Random weights (the cost is independent of the weights). Inputs: by default a view set of the built-in
+synthetic scene rendered at the requested size (``--scene synthetic``, a few seconds); ``--scene
+random`` uses random images with DTU-like cameras instead. Peak memory is the CUDA allocator peak on GPU
+and the process's peak RSS on CPU (which includes the model itself, as a user's process would); the JSON
+also holds the peak after each forward (``peak_memory_gb_after_each_forward``: whether repeated forwards
+in one process creep). Like test.py, the script keeps freed memory for reuse (monomvsnet.utils.malloc;
 ``--mmap-threshold MIB`` fixes glibc's mmap threshold instead, for comparisons: 16 was test.py's earlier
-policy) and puts PyTorch's large tensors on transparent huge pages (``--no-huge-pages`` leaves them on
-4 KiB pages, the JSON's ``huge_pages`` says which); ``--fusion`` then sets fusion.py's policy for the
+policy) and puts PyTorch's large tensors on transparent huge pages (``--no-huge-pages`` leaves them on 4
+KiB pages, the JSON's ``huge_pages`` says which); ``--fusion`` then sets fusion.py's policy for the
 fusion measurement (the same one, unless ``--mmap-threshold`` changed it).
 With ``--dtype bf16|fp16`` a float32 run on the same inputs follows the timed ones and the JSON
 reports the largest probability difference per stage and the final depth difference. With random
@@ -404,7 +405,7 @@ def main(argv=None) -> dict:
     autocast = torch.autocast(device.type, dtype=dtype) if dtype is not None else nullcontext()
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    times, mono_times, cpu_times = [], [], []
+    times, mono_times, cpu_times, peaks = [], [], [], []
     load_before = load_average()
     with torch.inference_mode(), autocast:
         streamed = model.execution_policy(inputs[0]).stream
@@ -418,6 +419,7 @@ def main(argv=None) -> dict:
                 times.append(time.perf_counter() - t)
                 cpu_times.append(time.process_time() - cpu)
                 mono_times.append(yardstick.times.get("depth_anything", 0.0))
+            peaks.append(round(peak_memory_gb(device)[0], 3))  # the process's peak after each forward
     peak, peak_kind = peak_memory_gb(device)  # before the float32 comparison run
     if dtype is not None:
         # What autocast costs in accuracy: the final depth against a float32 run on the same inputs.
@@ -460,6 +462,8 @@ def main(argv=None) -> dict:
         "runs": len(times),
         "peak_memory_gb": round(peak, 3),
         "peak_memory_kind": peak_kind,
+        # after each forward, warm-up ones included: whether the peak creeps over a scan's forwards
+        "peak_memory_gb_after_each_forward": peaks,
         "depth_anything_seconds_median": mono_s,
         "seconds_per_view_per_depth_anything": statistics.median(times) / mono_s if mono_s else None,
         "seconds_without_depth_anything_median": statistics.median(t - m for t, m in zip(times, mono_times)),

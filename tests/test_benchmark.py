@@ -30,14 +30,17 @@ def test_synthetic_inputs_are_a_rendered_view_set(bench_script):
 
 
 def test_benchmark_reports_time_memory_breakdown_and_fusion(bench_script, tmp_path):
-    """One run at 128x128 with 3 views: positive times, a peak RSS above the model's own size, the
+    """A warm-up and one run at 128x128 with 3 views: positive times, a peak RSS above the model's own
+    size and the peak after each of the two forwards (not falling, the last one the reported peak), the
     per-module split and the fusion time, all in the JSON."""
     out = tmp_path / "bench.json"
-    argv = "--height 128 --width 128 --views 3 --runs 1 --warmup 0 --breakdown".split()
+    argv = "--height 128 --width 128 --views 3 --runs 1 --warmup 1 --breakdown".split()
     result = bench_script.main([*argv, "--fusion", "--fusion-sources", "2", "--json", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(result))
     assert result["scene"] == "synthetic" and result["seconds_per_view_median"] > 0
     assert result["peak_memory_kind"] == "process_max_rss" and result["peak_memory_gb"] > 0.1
+    first, last = result["peak_memory_gb_after_each_forward"]
+    assert 0.1 < first <= last == result["peak_memory_gb"]
     assert {"depth_anything", "fpn_encoder", "cvpe_attention", "regularizer_stage4"} <= set(
         result["breakdown_seconds_last_run"]
     )

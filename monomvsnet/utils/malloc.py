@@ -74,8 +74,8 @@ def release_free_memory() -> bool:
     """Hand the free pages of glibc's heaps back to the system now (``malloc_trim(0)``), changing no setting.
 
     Loading an ONNX Runtime session reads the model file, parses it and copies its weights: the first two
-    are freed again but, under a fixed mmap threshold, stay in the heap as free memory (0.25 GB of RSS at
-    the export of 1152x832). Returns whether glibc released anything.
+    are freed again but stay in the heap as free memory (0.25 GB of RSS at the export of 1152x832).
+    Returns whether glibc released anything.
     """
     try:
         return bool(ctypes.CDLL("libc.so.6").malloc_trim(0))
@@ -100,10 +100,10 @@ def thp_mode() -> str:
 def huge_pages() -> bool:
     """Inference: PyTorch's CPU tensors of 2 MiB and more on transparent huge pages; returns whether they are.
 
-    Above the mmap threshold every large temporary of a forward is fresh memory, and the kernel faults
-    it in one 4 KiB page at a time: at 1152x832 that was a large share of the forward outside Depth
-    Anything (figures in docs/performance.md, "Huge pages"). Where the kernel gives huge pages only on
-    request (mode ``madvise``, the Debian and Ubuntu default), PyTorch asks for them
+    Every large temporary of a forward that the heap cannot serve from freed memory is fresh memory, and
+    the kernel faults it in one 4 KiB page at a time: at 1152x832 that was a large share of the forward
+    outside Depth Anything (figures in docs/performance.md, "Huge pages"). Where the kernel gives huge
+    pages only on request (mode ``madvise``, the Debian and Ubuntu default), PyTorch asks for them
     (``madvise(MADV_HUGEPAGE)`` on each allocation of 2 MiB and more) when the environment variable
     ``THP_MEM_ALLOC_ENABLE`` is 1. PyTorch reads the variable once, at its first such allocation, so
     this must run before the model is built; it sets the variable unless the user has
