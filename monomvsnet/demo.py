@@ -188,8 +188,8 @@ def run_demo(out: Path, seed: int = 0, steps: int = 400) -> dict:
     succeeded. ``out`` must be new, empty, or the folder of an earlier demo holding no file of the
     user's (:func:`monomvsnet.utils.run_dir.check_output_folder`); anything else is refused untouched.
 
-    It leaves glibc's malloc policy to the caller; :func:`main` sets inference's once for the whole run
-    (:func:`monomvsnet.utils.process.setup_inference_process`: freed memory kept for reuse).
+    It leaves glibc's malloc policy to the caller; :func:`main` fixes the mmap threshold once for the
+    whole run (:func:`monomvsnet.utils.malloc.fixed_mmap_threshold`).
     """
     final = out
     recover_interrupted_swap(final)
@@ -341,8 +341,9 @@ def summary(m: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     """``python -m monomvsnet.demo``: the exit status (2 with ``error: ...`` for a user error).
 
-    One malloc policy for the whole process, inference's (freed memory kept for reuse,
-    :func:`~monomvsnet.utils.malloc.keep_freed_memory`, as for training and fusion), without huge pages.
+    One malloc policy for the whole process: inference's fixed mmap threshold, which keeps the peak
+    memory lower than fusion's :func:`~monomvsnet.utils.malloc.keep_freed_memory` (the fusion of this small
+    scene hardly depends on it).
     """
     setup_inference_process(huge_pages=False)  # it trains too: no huge pages
     return run_cli(_main, argv, prog="monomvsnet.demo")

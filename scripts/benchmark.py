@@ -12,11 +12,10 @@ synthetic scene rendered at the requested size (``--scene synthetic``, a few sec
 random`` uses random images with DTU-like cameras instead. Peak memory is the CUDA allocator peak on GPU
 and the process's peak RSS on CPU (which includes the model itself, as a user's process would); the JSON
 also holds the peak after each forward (``peak_memory_gb_after_each_forward``: whether repeated forwards
-in one process creep). Like test.py, the script keeps freed memory for reuse (monomvsnet.utils.malloc;
-``--mmap-threshold MIB`` fixes glibc's mmap threshold instead, for comparisons: 16 was test.py's earlier
-policy) and puts PyTorch's large tensors on transparent huge pages (``--no-huge-pages`` leaves them on 4
-KiB pages, the JSON's ``huge_pages`` says which); ``--fusion`` then sets fusion.py's policy for the
-fusion measurement (the same one, unless ``--mmap-threshold`` changed it).
+in one process creep). Like test.py, the script fixes glibc's mmap threshold (``--mmap-threshold MIB``
+sets another, for comparisons) and puts PyTorch's large tensors on transparent huge pages
+(monomvsnet.utils.malloc; ``--no-huge-pages`` leaves them on 4 KiB pages, the JSON's ``huge_pages`` says
+which); ``--fusion`` then switches to fusion.py's policy (keep freed memory) for the fusion measurement.
 With ``--dtype bf16|fp16`` a float32 run on the same inputs follows the timed ones and the JSON
 reports the largest probability difference per stage and the final depth difference. With random
 weights the probabilities are near uniform, so the WTA depth flips on tiny differences and only the
@@ -64,7 +63,7 @@ from monomvsnet import ModelConfig, MonoMVSNet  # noqa: E402
 from monomvsnet.config.sections import WeightsSection  # noqa: E402
 from monomvsnet.models.checkpoint import build_model  # noqa: E402
 from monomvsnet.models.execution import RuntimeSettings  # noqa: E402
-from monomvsnet.utils.malloc import KEEP_THRESHOLD, fixed_mmap_threshold, peak_memory_gb  # noqa: E402
+from monomvsnet.utils.malloc import INFERENCE_MMAP_THRESHOLD, fixed_mmap_threshold, peak_memory_gb  # noqa: E402
 from monomvsnet.utils.process import setup_fusion_process, setup_inference_process  # noqa: E402
 
 DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -356,7 +355,7 @@ def main(argv=None) -> dict:
         "--mmap-threshold",
         type=int,
         default=None,
-        help="MiB: a fixed glibc mmap threshold instead of test.py's kept freed memory (utils.malloc)",
+        help="MiB: glibc's fixed mmap threshold for this run instead of test.py's (utils.malloc)",
     )
     p.add_argument(
         "--ab",
@@ -380,7 +379,7 @@ def main(argv=None) -> dict:
         torch.set_num_threads(args.threads)
     # As test.py does, before the model is built.
     on_huge_pages = setup_inference_process(huge_pages=not args.no_huge_pages)
-    mmap_threshold = KEEP_THRESHOLD if args.mmap_threshold is None else args.mmap_threshold << 20
+    mmap_threshold = INFERENCE_MMAP_THRESHOLD if args.mmap_threshold is None else args.mmap_threshold << 20
     if args.mmap_threshold is not None:
         fixed_mmap_threshold(mmap_threshold)
     device = torch.device(args.device)

@@ -367,10 +367,10 @@ def test_cli_reports_a_mismatching_checkpoint_with_the_config_hint(scene, tmp_pa
 
 def test_malloc_policy_is_the_entry_points(base_run, tmp_path, monkeypatch):
     """run_inference leaves glibc's malloc settings alone (base_run checks it on a whole run); the CLI
-    entry (test.py, monomvsnet-test) keeps freed memory and asks for huge pages, even before it
+    entry (test.py, monomvsnet-test) fixes the mmap threshold and asks for huge pages, even before it
     reads its arguments (so before any model is built)."""
     calls = record_mallopt(monkeypatch)
     monkeypatch.setattr(malloc, "huge_pages", lambda: calls.append("huge_pages") or True)
     assert cli_main(["--config", str(tmp_path / "missing.yaml")]) == 2
-    # M_MMAP_THRESHOLD and M_TRIM_THRESHOLD (monomvsnet.utils.malloc.keep_freed_memory), then huge_pages
-    assert calls == [(-3, 1 << 30), (-1, 1 << 30), "huge_pages"]
+    # M_MMAP_THRESHOLD (monomvsnet.utils.malloc.fixed_mmap_threshold), then monomvsnet.utils.malloc.huge_pages
+    assert calls == [(-3, 16 << 20), "huge_pages"]

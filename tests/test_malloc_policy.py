@@ -1,6 +1,6 @@
 """The entry points that run inference and fusion in one process (the demo, monomvsnet-reconstruct) set
-one malloc policy for it, inference's (freed memory kept for reuse), before reading their arguments;
-train.py keeps freed memory too; the library functions they call leave it alone (tests/test_inference.py,
+one malloc policy for it, inference's fixed mmap threshold, before reading their arguments; train.py
+keeps freed memory; the library functions they call leave it alone (tests/test_inference.py,
 tests/test_fusion.py). Inference's entry
 points also put PyTorch's large tensors on transparent huge pages (huge_pages, tested here in fresh
 processes: PyTorch reads its switch once)."""
@@ -20,17 +20,18 @@ from monomvsnet.utils import malloc
 
 REPO = Path(__file__).resolve().parents[1]
 
+FIXED_MMAP_THRESHOLD = [(-3, 16 << 20)]  # M_MMAP_THRESHOLD, monomvsnet.utils.malloc.fixed_mmap_threshold()
 KEEP_FREED_MEMORY = [(-3, 1 << 30), (-1, 1 << 30)]  # M_MMAP_THRESHOLD, M_TRIM_THRESHOLD: keep_freed_memory()
 
 
-def test_demo_main_keeps_freed_memory_without_huge_pages(monkeypatch):
-    """The demo trains, which measured slower on huge pages: it keeps freed memory only (where the
+def test_demo_main_fixes_the_mmap_threshold(monkeypatch):
+    """The demo trains, which measured slower on huge pages: it fixes the mmap threshold only (where the
     kernel's mode is madvise, huge_pages would have set PyTorch's switch in the environment, which
     conftest clears before each test)."""
     calls = record_mallopt(monkeypatch)
     with pytest.raises(SystemExit):  # argparse: --steps needs a number
         demo.main(["--steps", "many"])
-    assert calls == KEEP_FREED_MEMORY
+    assert calls == FIXED_MMAP_THRESHOLD
     assert "THP_MEM_ALLOC_ENABLE" not in os.environ
 
 
@@ -43,12 +44,12 @@ def test_train_cli_keeps_freed_memory(monkeypatch, tmp_path):
     assert "THP_MEM_ALLOC_ENABLE" not in os.environ
 
 
-def test_reconstruct_main_keeps_freed_memory_and_asks_for_huge_pages(monkeypatch, tmp_path):
+def test_reconstruct_main_fixes_the_mmap_threshold_and_asks_for_huge_pages(monkeypatch, tmp_path):
     """monomvsnet-reconstruct infers and fuses under inference's policy, on huge pages (no training)."""
     calls = record_mallopt(monkeypatch)
     monkeypatch.setattr(malloc, "huge_pages", lambda: calls.append("huge_pages") or True)
     assert reconstruct.main([str(tmp_path / "no_photos"), str(tmp_path / "out")]) == 2
-    assert calls == [*KEEP_FREED_MEMORY, "huge_pages"]
+    assert calls == [*FIXED_MMAP_THRESHOLD, "huge_pages"]
 
 
 # --- transparent huge pages (monomvsnet.utils.malloc.huge_pages) ---------------------------------------

@@ -189,26 +189,20 @@ def _phases_at_each_release(model, monkeypatch, inputs) -> list[tuple[int, int, 
     return calls
 
 
-def test_the_per_source_forward_hands_free_heap_back_between_its_phases(models, streamed, monkeypatch):
+def test_the_per_source_forward_hands_free_heap_back_after_each_stage(models, streamed, monkeypatch):
     """On the per-source path the forward hands the heap's free pages back to the system
-    (``utils.malloc.release_free_memory``) between its phases: after the priors (TEED has run, no FPN
-    yet), after every view's FPN, after the source enhancement and after each stage; streamed, after the
-    priors and each stage. The batched path and a forward with autograd never do (a training step reuses
-    its freed memory). Inference keeps freed memory for reuse, and each phase frees blocks of sizes the
-    next one does not ask for; without this they stay resident under the next phase's peak
-    (docs/many-views.md)."""
+    (``utils.malloc.release_free_memory``) once after each stage, when its features have been dropped
+    (every view's FPN and the source enhancement have run by the first); streamed too. The batched path
+    and a forward with autograd never do (a training step reuses its freed memory). The per-source maps
+    of a stage lie below the mmap threshold; without this the next stage's large temporaries come on top
+    of them as free but resident heap (docs/many-views.md)."""
     per_source, batched = models
     V = 3
     inputs = make_inputs(1, V, H, W, seed=1)
     after_stages = [(1, V, 1, s) for s in range(1, per_source.config.num_stages + 1)]
-    assert _phases_at_each_release(per_source, monkeypatch, inputs) == [
-        (1, 0, 0, 0),
-        (1, V, 0, 0),
-        (1, V, 1, 0),
-        *after_stages,
-    ]
+    assert _phases_at_each_release(per_source, monkeypatch, inputs) == after_stages
     stages = [c[3] for c in _phases_at_each_release(streamed, monkeypatch, inputs)]
-    assert stages == list(range(streamed.config.num_stages + 1))
+    assert stages == list(range(1, streamed.config.num_stages + 1))
     calls = []
     monkeypatch.setattr(network_module, "release_free_memory", lambda: calls.append(len(calls)))
     with torch.no_grad():

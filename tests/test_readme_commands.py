@@ -596,7 +596,7 @@ def handle_benchmark(ws: Workspace, command: str) -> None:
     # The fusion and view sweeps: this checkout only (the base revisions of the docs' tables need not be
     # in a shallow clone), fusion over two small counts, the view sweep once.
     command = re.sub(r" --base \S+", "", command.replace("--views 50,150,300", "--views 3,6"))
-    command = command.replace("--rounds 2", "--rounds 1")
+    command = re.sub(r"--rounds \d+", "--rounds 1", command)
     ws.run(command.replace("--sources 10", "--sources 2"))
 
 

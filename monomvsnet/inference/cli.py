@@ -33,9 +33,9 @@ def main(argv: list[str] | None = None) -> None:
 def cli_main(argv: list[str] | None = None, prog: str = "monomvsnet-test") -> int:
     """:func:`main` under the CLI error contract (:func:`monomvsnet.utils.errors.run_cli`): the exit status.
 
-    Sets inference's malloc policy for the whole process first (freed memory kept for reuse,
-    :func:`monomvsnet.utils.process.setup_inference_process`) and, before the model is built, puts
-    PyTorch's large tensors on transparent huge pages (:func:`monomvsnet.utils.malloc.huge_pages`).
+    Fixes glibc's mmap threshold for the whole process first
+    (:func:`monomvsnet.utils.malloc.fixed_mmap_threshold`) and, before the model is built, puts PyTorch's
+    large tensors on transparent huge pages (:func:`monomvsnet.utils.malloc.huge_pages`).
     """
     setup_inference_process()
     return run_cli(main, argv, prog=prog)

@@ -79,7 +79,7 @@ def check_graph_inputs(model_path: str | Path, meta: dict, inputs: list) -> None
 # How the session holds its memory (docs/export.md, "Session settings"; neither changes an output bit).
 # The memory pattern is off: planned after the first run, it is one more block beside the arena's.
 # The arena shrinks after every run, since its fragmentation otherwise grows run by run; the arena itself
-# stays, as a malloc per tensor fragments glibc's heap.
+# stays, as a malloc per tensor fragments the heap under the entry points' mmap threshold.
 MEMORY_PATTERN = False
 RUN_CONFIG = {"memory.enable_memory_arena_shrinkage": "cpu:0"}
 # Graph optimisations up to "extended": the "all" level adds the CPU provider's NCHWc layout, whose padding

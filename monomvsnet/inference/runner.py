@@ -35,9 +35,9 @@ def run_inference(cfg: InferenceConfig) -> dict:
     (:mod:`monomvsnet.inference`); a failing run leaves ``output_dir`` as it was.
 
     It leaves glibc's malloc policy to the caller: a process that infers many views may want to call
-    :func:`monomvsnet.utils.process.setup_inference_process` once at start-up, before the model is built
-    (``test.py`` does): freed memory kept for reuse and large tensors on huge pages, for fewer page
-    faults.
+    :func:`monomvsnet.utils.malloc.fixed_mmap_threshold` once at start-up (``test.py`` does), for a peak
+    memory that does not creep from view to view, and :func:`monomvsnet.utils.malloc.huge_pages` before
+    the model is built, for fewer page faults.
 
     Returns:
         the timing summary that is also written to ``timing.json``.

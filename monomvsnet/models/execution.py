@@ -64,8 +64,8 @@ class RuntimeSettings:
     # Exported graphs warp maps of at least this many channels by gather_bilinear: in ONNX Runtime (CPU) it
     # takes 0.5-0.6x the time of GridSample on 16- to 64-channel maps, 1.1x on the 8-channel ones.
     gather_min_channels: int = 16
-    # Row bands of the lean FPN: the bytes of one band's temporaries, which bound the FPN's full-resolution
-    # temporaries (12 MiB bands measured no different at 1152x832).
+    # Row bands of the lean FPN: above glibc's largest automatic mmap threshold (32 MiB), so that the band
+    # temporaries are mapped and unmapped rather than fragmenting the heap.
     band_bytes: int = 48 << 20
     # Stream the sources on the per-source path (CPU, eval, no autograd, the FPN one image at a time): each
     # stage makes each source's features again (its FPN and the pathway from its enhanced stage-1 map) and

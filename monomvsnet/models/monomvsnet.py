@@ -50,15 +50,16 @@ class MonoMVSNet(nn.Module):
     equal the autograd path's bit for bit. At those sizes on the CPU each view's FPN runs alone and the
     sources are enhanced one at a time (:mod:`monomvsnet.models.per_source`), so each extra source view
     adds 1.0x to 1.1x its own features to the peak, and the heap's free pages go back to the system after
-    each phase of the forward (docs/many-views.md); with ``compute.stream_sources``
+    each stage (docs/many-views.md); with ``compute.stream_sources``
     each source's features are made again at every stage instead of kept (the same outputs, more time),
     and a source keeps only its enhanced stage-1 map between stages. What the model cannot do is
     choose glibc's malloc policy, which is process-wide: under glibc's default (a moving mmap threshold)
-    the large per-source temporaries are mapped and zeroed afresh for every source. A process that runs
-    forwards on the CPU should call ``monomvsnet.utils.process.setup_inference_process()`` once at
-    start-up, before the model is built, as ``test.py`` and ``scripts/benchmark.py`` do: freed memory is
-    kept for reuse (the next source's temporaries are the same sizes) and large tensors go on
-    transparent huge pages (fewer page faults; the same outputs).
+    the heap fragments and the peak RSS of repeated 1152x832 forwards creeps (1.72 to 1.98 GB over four
+    views). A process that runs many forwards should call
+    ``monomvsnet.utils.malloc.fixed_mmap_threshold()`` once at start-up, as ``test.py`` and
+    ``scripts/benchmark.py`` do, and on CPU ``monomvsnet.utils.malloc.huge_pages()`` before the model is
+    built (large tensors on transparent huge pages: fewer page faults, a faster forward with the same
+    outputs).
 
     Training: in train mode the FPN runs once per view and the CVPE camera encoder once per source
     view and direction, so that BatchNorm sees the authors' per-view batches
@@ -151,13 +152,6 @@ class MonoMVSNet(nn.Module):
         # Before the features exist: TEED's full-resolution temporaries (0.45 GiB at 1152x832) then add to
         # a process that holds the inputs only, not to every view's features (docs/many-views.md).
         edge_prob = self._edge(images, edge_images)
-        if policy.per_source:
-            # Each phase of the per-source forward (the priors, every view's FPN, the source enhancement,
-            # each stage) frees many blocks of sizes the next phase does not ask for: their pages go back
-            # to the system between phases, so that this free heap does not add to the next phase's peak,
-            # while within a phase one source's freed temporaries serve the next source's without being
-            # faulted in afresh (inference keeps freed memory: utils.process; docs/many-views.md).
-            release_free_memory()
         stage_K = [scale_intrinsics(intrinsics, 0.5 ** (3 - s)) for s in range(cfg.num_stages)]
         if policy.stream:
             # The per-source path, streamed: only the reference's features are kept whole; each source's
@@ -179,7 +173,6 @@ class MonoMVSNet(nn.Module):
             # exist (see many_views in the docs); the same values as the batched path below.
             views = self._features_per_view(images, tokens, policy)
             del tokens
-            release_free_memory()  # the FPN phase's free heap (see the priors)
             ref_feats = views[0]
             sources = views[1:]
             del views
@@ -190,7 +183,6 @@ class MonoMVSNet(nn.Module):
             else:
                 src_feats = [[v[s] for v in sources] for s in range(cfg.num_stages)]
             del sources
-            release_free_memory()  # the enhancement's free heap
         else:
             feats = self._features(images, tokens, policy)  # per stage B,V,C,h,w
             del tokens
@@ -250,7 +242,10 @@ class MonoMVSNet(nn.Module):
             stages.append(out)
             ref_feats[s] = src_feats[s] = None  # done with this stage's features
             if policy.per_source:
-                release_free_memory()  # the stage's free heap (see the priors)
+                # The stage's per-source maps lie below the mmap threshold, on the heap, and the next
+                # stages' large temporaries cannot reuse them: their pages go back to the system, so that
+                # the heap's free memory does not rise with the number of views (docs/many-views.md).
+                release_free_memory()
 
         last = stages[-1]
         return {

@@ -1,26 +1,18 @@
-"""Process-wide glibc malloc settings.
+"""Process-wide glibc malloc settings for the two memory patterns of this package.
 
 PyTorch's CPU tensors come straight from malloc. glibc serves blocks above its mmap threshold with
-mmap (returned to the system on free, and zeroed afresh by the kernel when they are mapped again) and
-smaller ones from its heap (kept, and fragmented). The threshold starts at 128 KiB and rises to the size
-of each freed mmapped block, up to 32 MiB, so under glibc's default policy the heap takes every
-temporary below 32 MiB, fragments, and the peak RSS of repeated forward passes creeps up.
+mmap (returned to the system on free) and smaller ones from its heap (kept, and fragmented). The
+threshold starts at 128 KiB and rises to the size of each freed mmapped block, up to 32 MiB, so after
+a few forward passes every temporary below 32 MiB lives in a growing, fragmented heap, and the peak RSS
+of inference creeps up from view to view (figures in docs/performance.md, "Memory policy").
 
-Every kind of process of this package keeps freed memory (:func:`keep_freed_memory`: the mmap and trim
-thresholds raised to 1 GiB), so that the large temporaries of one view, source or step serve the next
-one's without being faulted in again. On the CPU the inference forward hands the free heap back after
-each of its phases (:func:`release_free_memory`, called by the model), which keeps its peak from
-creeping (figures in docs/performance.md, "Memory policy").
-
-The settings hold for the whole process, so the library never sets them itself: each entry point
-(train.py, test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks) calls the set-up
+The settings hold for the whole process, so the library never calls these functions itself: each entry
+point (train.py, test.py, fusion.py, the demo, monomvsnet-reconstruct, the benchmarks) calls the set-up
 function of its kind of process in :mod:`monomvsnet.utils.process`, one policy per process.
-:func:`fixed_mmap_threshold` is the earlier inference policy, kept for comparisons
-(``scripts/benchmark.py --mmap-threshold``). :func:`release_free_memory` sets nothing: it hands the
-heap's free pages back once, so the library may call it after a step that frees much (loading an ONNX
-Runtime session, a phase of the per-source forward). All are no-ops without glibc (other platforms,
-musl). :func:`huge_pages` puts inference's large tensors on transparent huge pages (PyTorch's own
-switch, Linux only).
+:func:`release_free_memory` sets nothing: it hands the heap's free pages back once, so the library may
+call it after a step that frees much (loading an ONNX Runtime session, a stage of the per-source
+forward). All three are no-ops without glibc (other platforms, musl). :func:`huge_pages` puts
+inference's large tensors on transparent huge pages (PyTorch's own switch, Linux only).
 
 :func:`peak_memory_gb` is the one peak-memory measure that inference's timing.json and the benchmarks
 report.
@@ -38,8 +30,8 @@ if TYPE_CHECKING:
     import torch
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-# keep_freed_memory's mmap and trim thresholds.
-KEEP_THRESHOLD = 1 << 30
+# Inference's fixed mmap threshold (fixed_mmap_threshold's default).
+INFERENCE_MMAP_THRESHOLD = 16 << 20
 
 
 def _mallopt(param: int, value: int) -> bool:
@@ -49,33 +41,33 @@ def _mallopt(param: int, value: int) -> bool:
         return False
 
 
-def keep_freed_memory() -> bool:
-    """Keep freed large blocks in the heap for reuse instead of unmapping them (every kind of process).
+def fixed_mmap_threshold(nbytes: int = INFERENCE_MMAP_THRESHOLD) -> bool:
+    """Inference: blocks of ``nbytes`` and more always use mmap (a fixed threshold stops the creep).
 
-    The per-view temporaries of the fusion, a training step's activations and the per-source temporaries
-    of an inference forward are large and repeat; unmapped, they are page-faulted and zeroed again for
-    the next view, step or source. Raising the mmap and trim thresholds to 1 GiB (for the rest of the
-    process) keeps them. Returns whether glibc accepted it.
-    """
-    return _mallopt(_M_MMAP_THRESHOLD, KEEP_THRESHOLD) and _mallopt(_M_TRIM_THRESHOLD, KEEP_THRESHOLD)
-
-
-def fixed_mmap_threshold(nbytes: int) -> bool:
-    """Blocks of ``nbytes`` and more always use mmap (a fixed threshold: glibc's moving one stays put).
-
-    Inference's policy before it kept freed memory (16 MiB): a lower peak by a fixed amount, slower per
-    source view (docs/performance.md, "Memory policy"); ``scripts/benchmark.py --mmap-threshold MIB``
-    sets it for a comparison. Returns whether glibc accepted it.
+    A smaller threshold lowers the peak a little more but page-faults more large temporaries afresh
+    (slower); 16 MiB is the trade-off chosen (docs/performance.md, "Memory policy"). Returns whether glibc
+    accepted it.
     """
     return _mallopt(_M_MMAP_THRESHOLD, nbytes)
+
+
+def keep_freed_memory() -> bool:
+    """Fusion and training: keep freed large blocks in the heap for reuse instead of unmapping them.
+
+    Every per-view temporary of the fusion is large, as are a training step's activations; unmapped,
+    they are page-faulted and zeroed again for the next view or step, which makes fusion on CPU much
+    slower and a training step slower. Raising the mmap and trim thresholds to 1 GiB (for the rest of
+    the process) keeps them. Returns whether glibc accepted it.
+    """
+    return _mallopt(_M_MMAP_THRESHOLD, 1 << 30) and _mallopt(_M_TRIM_THRESHOLD, 1 << 30)
 
 
 def release_free_memory() -> bool:
     """Hand the free pages of glibc's heaps back to the system now (``malloc_trim(0)``), changing no setting.
 
     Loading an ONNX Runtime session reads the model file, parses it and copies its weights: the first two
-    are freed again but stay in the heap as free memory (0.25 GB of RSS at the export of 1152x832).
-    Returns whether glibc released anything.
+    are freed again but, under a fixed mmap threshold, stay in the heap as free memory (0.25 GB of RSS at
+    the export of 1152x832). Returns whether glibc released anything.
     """
     try:
         return bool(ctypes.CDLL("libc.so.6").malloc_trim(0))
@@ -100,10 +92,10 @@ def thp_mode() -> str:
 def huge_pages() -> bool:
     """Inference: PyTorch's CPU tensors of 2 MiB and more on transparent huge pages; returns whether they are.
 
-    Every large temporary of a forward that the heap cannot serve from freed memory is fresh memory, and
-    the kernel faults it in one 4 KiB page at a time: at 1152x832 that was a large share of the forward
-    outside Depth Anything (figures in docs/performance.md, "Huge pages"). Where the kernel gives huge
-    pages only on request (mode ``madvise``, the Debian and Ubuntu default), PyTorch asks for them
+    Above the mmap threshold every large temporary of a forward is fresh memory, and the kernel faults
+    it in one 4 KiB page at a time: at 1152x832 that was a large share of the forward outside Depth
+    Anything (figures in docs/performance.md, "Huge pages"). Where the kernel gives huge pages only on
+    request (mode ``madvise``, the Debian and Ubuntu default), PyTorch asks for them
     (``madvise(MADV_HUGEPAGE)`` on each allocation of 2 MiB and more) when the environment variable
     ``THP_MEM_ALLOC_ENABLE`` is 1. PyTorch reads the variable once, at its first such allocation, so
     this must run before the model is built; it sets the variable unless the user has

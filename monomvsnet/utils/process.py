@@ -31,14 +31,9 @@ def setup_training_process() -> None:
 
 
 def setup_inference_process(huge_pages: bool = True) -> bool:
-    """Inference: freed memory kept for reuse (:func:`~monomvsnet.utils.malloc.keep_freed_memory`), and
-    PyTorch's large tensors on transparent huge pages (:func:`~monomvsnet.utils.malloc.huge_pages`) unless
-    ``huge_pages`` is False.
-
-    On the CPU each source view's large temporaries (its warps, its FPN's upsampled maps and row bands)
-    are the sizes of the previous source's; kept, they are not faulted in and zeroed again per source.
-    The forward hands the free heap back between its phases, so the peak does not creep from view to
-    view (:mod:`monomvsnet.utils.malloc`).
+    """Inference: a fixed mmap threshold (:func:`~monomvsnet.utils.malloc.fixed_mmap_threshold`), so the
+    peak memory does not creep from view to view, and PyTorch's large tensors on transparent huge pages
+    (:func:`~monomvsnet.utils.malloc.huge_pages`) unless ``huge_pages`` is False.
 
     Args:
         huge_pages: ask for huge pages; False for a process that also trains (the demo) and for a
@@ -47,7 +42,7 @@ def setup_inference_process(huge_pages: bool = True) -> bool:
     Returns:
         Whether PyTorch's large tensors are on huge pages.
     """
-    malloc.keep_freed_memory()
+    malloc.fixed_mmap_threshold()
     return huge_pages and malloc.huge_pages()
 
 
