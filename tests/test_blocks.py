@@ -113,28 +113,6 @@ def test_banded_lean_decoder_equals_autograd_decoder():
                 assert torch.equal(a, b), chunk
 
 
-def test_fpn_decoder_into_reused_maps_equals_fresh_maps():
-    """Decoding into ReusedMaps (the per-source forward's FPN phase): the upsampled maps are one tensor
-    per shape, written over by each call, and every call's features equal a decode with fresh maps bit
-    for bit, in row bands and in chunks, whatever the previous call left in the maps."""
-    small_bands = replace(LEAN, settings=RuntimeSettings(band_bytes=1 << 20))
-    fpn = FPN4().eval()
-    maps = execution_module.ReusedMaps()
-    taken = []
-    take = maps.take
-    maps.take = lambda *a: taken.append(take(*a)) or taken[-1]
-    with torch.no_grad():
-        for seed, chunk in [(0, 0), (1, 1), (2, 0)]:  # other images each time: the maps hold stale values
-            enc = fpn.encode(torch.rand(2, 3, 128, 192, generator=torch.Generator().manual_seed(seed)), LEAN)
-            fresh = fpn.decode(enc, replace(small_bands, fpn_chunk=chunk))
-            reused = fpn.decode(enc, replace(small_bands, fpn_chunk=chunk, fpn_maps=maps))
-            for a, b in zip(reused, fresh):
-                assert torch.equal(a, b), (seed, chunk)
-    # 1/4 resolution (both images), then 1/2 and full resolution (both images, or one per chunk)
-    assert len({t.data_ptr() for t in taken}) == 5 and len(maps._maps) == 5
-    assert all(not any(t.data_ptr() == f.data_ptr() for f in reused) for t in taken)
-
-
 def test_exported_fpn_decoder_equals_eager_decoder():
     """The export branch of the decoder (the finest lateral 1x1 conv folded into out4, its bias through
     out4's zero padding) gives the eager features to float rounding, border pixels included."""

@@ -14,8 +14,8 @@ import torch
 from helpers import make_inputs
 
 from monomvsnet import ModelConfig, MonoMVSNet
-from monomvsnet.models import execution, per_source
 from monomvsnet.models import monomvsnet as network_module
+from monomvsnet.models import per_source
 from monomvsnet.models.execution import RuntimeSettings
 from monomvsnet.utils.live_memory import LiveTensorBytes
 
@@ -209,25 +209,6 @@ def test_the_per_source_forward_hands_free_heap_back_after_each_stage(models, st
         batched(*inputs)
     per_source(*inputs)  # autograd on
     assert calls == []
-
-
-def test_the_per_source_fpn_phase_reuses_its_upsampled_maps(models, streamed, monkeypatch):
-    """On the per-source path (not streamed) every view's FPN call takes its decoder's upsampled maps from
-    one ReusedMaps for the forward: one map per shape (1/4, 1/2 and full resolution), whatever the number
-    of views, so their memory is not mapped afresh per view; the streamed and the batched paths make
-    fresh ones (their outputs equal the per-source path's: the tests above)."""
-    per_source, batched = models
-    taken = []
-    take = execution.ReusedMaps.take
-    record = lambda self, *a: taken.append(take(self, *a)) or taken[-1]  # noqa: E731
-    monkeypatch.setattr(execution.ReusedMaps, "take", record)
-    with torch.no_grad():
-        per_source(*make_inputs(1, 4, H, W, seed=1))
-        assert len(taken) == 3 * 4 and len({t.data_ptr() for t in taken}) == 3
-        taken.clear()
-        streamed(*make_inputs(1, 4, H, W, seed=1))
-        batched(*make_inputs(1, 4, H, W, seed=1))
-    assert taken == []
 
 
 @pytest.mark.parametrize("B", [1, 2])

@@ -89,29 +89,6 @@ class RuntimeSettings:
         )
 
 
-class ReusedMaps:
-    """Maps that one view's FPN hands on to the next view's: one tensor per shape, dtype, device and
-    memory format, made once and written over by every view after.
-
-    On the per-source path each view's FPN runs alone and nothing of it outlives the call but its
-    features, so the two large upsampled maps of its decoder (64 channels at 1/2 and full resolution,
-    0.3 GB at 1152x832) can be the previous view's: the kernel does not map and zero them afresh for
-    every view. Whoever takes a map must be done with it before the next call asks for the same one.
-    """
-
-    def __init__(self) -> None:
-        self._maps: dict[tuple, torch.Tensor] = {}
-
-    def take(self, shape: tuple[int, ...], like: torch.Tensor, channels_last: bool) -> torch.Tensor:
-        """The map of ``shape`` with ``like``'s dtype and device, in channels-last or standard layout; its
-        values are whatever the last user left."""
-        key = (tuple(shape), like.dtype, like.device, channels_last)
-        if key not in self._maps:
-            layout = torch.channels_last if channels_last else torch.contiguous_format
-            self._maps[key] = torch.empty(shape, dtype=like.dtype, device=like.device, memory_format=layout)
-        return self._maps[key]
-
-
 @dataclass(frozen=True)
 class ExecutionPolicy:
     """The ways of running one forward call (module docstring). The defaults are the plain path: autograd
@@ -125,9 +102,6 @@ class ExecutionPolicy:
     per_source: bool = False  # keep each view's features apart (CPU eval, models/per_source.py)
     stream: bool = False  # per_source, each source's features made again per stage (stream_sources)
     settings: RuntimeSettings = field(default_factory=RuntimeSettings)  # the size thresholds
-    # The FPN decoder's upsampled maps, shared from one view's FPN call to the next: set by the forward for
-    # the FPN phase of the per-source path only (ReusedMaps); None makes fresh ones.
-    fpn_maps: ReusedMaps | None = field(default=None, compare=False, repr=False)
 
     @property
     def banded(self) -> bool:

@@ -7,7 +7,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..utils.tracing import running_sum
-from .execution import PLAIN, ExecutionPolicy, ReusedMaps
+from .execution import PLAIN, ExecutionPolicy
 from .kernels import batch_norm, use_onednn
 
 
@@ -29,14 +29,6 @@ def _down_block(cin: int, cout: int) -> nn.Sequential:
 
 def _up2(x: torch.Tensor) -> torch.Tensor:
     return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=True)
-
-
-def _up2_into(x: torch.Tensor, maps: ReusedMaps) -> torch.Tensor:
-    """``_up2(x)`` written into a map of ``maps`` (the same kernel with the same arguments: the same
-    values, in ``x``'s layout, as ``F.interpolate`` gives)."""
-    n, c, h, w = x.shape
-    out = maps.take((n, c, 2 * h, 2 * w), x, _is_channels_last(x))
-    return torch.ops.aten.upsample_bilinear2d.out(x, [2 * h, 2 * w], True, 2.0, 2.0, out=out)
 
 
 class FPN4(nn.Module):
@@ -169,7 +161,7 @@ def _lateral_add(
     """
     if not policy.banded:
         return inner(fine).add_(_up2(coarse))
-    out = _up2(coarse) if policy.fpn_maps is None else _up2_into(coarse, policy.fpn_maps)
+    out = _up2(coarse)
     rows = _band_rows(inner.out_channels, fine, policy.settings.band_bytes)
     for r in range(0, fine.shape[-2], rows):
         out[:, :, r : r + rows].add_(inner(fine[:, :, r : r + rows]))

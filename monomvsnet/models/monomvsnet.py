@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -17,7 +16,7 @@ from ..utils.malloc import release_free_memory
 from ..utils.pixels import check_image_dtype, unit_images
 from .cvpe import SourceEnhancer
 from .edge import TEED, load_teed_weights, prepare_edge_input
-from .execution import ExecutionPolicy, ReusedMaps, RuntimeSettings, decide
+from .execution import ExecutionPolicy, RuntimeSettings, decide
 from .fpn import FPN4, vit_down
 from .mono import DepthAnythingV2, load_depth_anything_weights, mono_prior
 from .per_source import StreamedSources, enhance_per_source
@@ -172,9 +171,7 @@ class MonoMVSNet(nn.Module):
             # Without autograd at the sizes where the FPN decodes one image at a time: each view's features
             # are separate tensors, and each source's FPN maps are released as soon as its enhanced maps
             # exist (see many_views in the docs); the same values as the batched path below.
-            # One view's FPN after the other: each hands its decoder's upsampled maps to the next (ReusedMaps,
-            # dropped with the phase); the same values.
-            views = self._features_per_view(images, tokens, replace(policy, fpn_maps=ReusedMaps()))
+            views = self._features_per_view(images, tokens, policy)
             del tokens
             ref_feats = views[0]
             sources = views[1:]
