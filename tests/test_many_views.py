@@ -175,7 +175,7 @@ def _phases_at_each_release(model, monkeypatch, inputs) -> list[tuple[int, int, 
 
     hooks = [model.edge.register_forward_hook(count("edge"))]
     hooks += [reg.register_forward_hook(count("stage")) for reg in model.reg]
-    encode, enhance = model.feature.encode, network_module.enhance_per_source
+    encode, enhance = model.feature.encode, per_source.enhance_per_source  # the module's, never a wrapper
     monkeypatch.setattr(model.feature, "encode", lambda *a: count("fpn")() or encode(*a))
     monkeypatch.setattr(network_module, "enhance_per_source", lambda *a: count("enhance")() or enhance(*a))
     calls = []
